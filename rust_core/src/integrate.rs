@@ -1,0 +1,1 @@
+//! Steered Euler integration (being written).

@@ -1,0 +1,1 @@
+//! PiPER CAN codec and arm-state aggregator (placeholder: being written).

@@ -1,0 +1,1 @@
+//! Action-chunk queue (placeholder: being written).
