@@ -1,1 +1,0 @@
-//! Action-chunk queue (placeholder: being written).
