@@ -19,6 +19,30 @@ class QueueMisuseError(CueflowError): ...
 
 # ---- integrate ----------------------------------------------------------------------------------
 
+_F32Array = npt.NDArray[np.float32]
+_FieldOutput = _F32Array | tuple[_F32Array, _F32Array | None, _F32Array | None]
+
+def euler_step(
+    chunk: _F32Array,
+    velocity: _F32Array,
+    gamma: _F32Array | None = None,
+    beta: _F32Array | None = None,
+    *,
+    dtau: float,
+    mask: _F32Array | None = None,
+    strength: float | _F32Array | None = None,
+) -> None: ...
+def integrate(
+    noise: _F32Array,
+    num_steps: int,
+    field: Callable[[_F32Array, float], _FieldOutput],
+    *,
+    mask: _F32Array | None = None,
+    strength: float | _F32Array | None = None,
+    step_weights: _F32Array | None = None,
+) -> _F32Array: ...
+def flow_times(num_steps: int) -> list[float]: ...
+
 # ---- queue --------------------------------------------------------------------------------------
 
 _QueueF32 = npt.NDArray[np.float32]

@@ -1,0 +1,69 @@
+"""The ``cueflow`` command. Subcommands import their modules lazily, so the robot side starts
+without the workstation's dependencies."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable
+
+# name -> (module, help). Each module exposes main(argv) -> int.
+BENCHMARKS: dict[str, tuple[str, str]] = {
+    "integrate": (
+        "cueflow_rt.bench.integrate",
+        "steered Euler step and loop: Rust vs numpy vs torch",
+    ),
+    "codec": ("cueflow_rt.bench.codec", "PiPER joint-command encoding: ours vs piper-sdk"),
+    "queue": ("cueflow_rt.bench.queue", "action-chunk queue push and sample costs"),
+}
+
+# name -> (module, function, help) for subcommands that own their argument parsing.
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "smoke": (
+        "cueflow_rt.smoke",
+        "main",
+        "drive the three Rust pieces from Python and print what they did",
+    ),
+    "ground": (
+        "cueflow_rt.grounding.cli",
+        "ground_main",
+        "ground an instruction on an image; write the cue overlay",
+    ),
+}
+
+
+def _load(module: str, function: str) -> Callable[[list[str]], int]:
+    entry: Callable[[list[str]], int] = getattr(importlib.import_module(module), function)
+    return entry
+
+
+def run_benchmarks(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="cueflow bench", description="Timing benchmarks.")
+    parser.add_argument("name", nargs="?", choices=[*BENCHMARKS, "all"], default="all")
+    args, rest = parser.parse_known_args(argv)
+    names = list(BENCHMARKS) if args.name == "all" else [args.name]
+    status = 0
+    for name in names:
+        module, description = BENCHMARKS[name]
+        print(f"\n## {name}: {description}\n", flush=True)
+        status |= _load(module, "main")(rest)
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="cueflow", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("bench", help="timing benchmarks", add_help=False)
+    for name, (_, _, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    args, rest = parser.parse_known_args(argv)
+    if args.command == "bench":
+        return run_benchmarks(rest)
+    module, function, _ = COMMANDS[args.command]
+    return _load(module, function)(rest)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
