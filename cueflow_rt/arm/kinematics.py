@@ -14,6 +14,7 @@ conversion a :class:`JointTarget`, each saying whether it may be sent and why no
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -200,6 +201,29 @@ class PiperKinematics:
         return np.array(
             pin.getFrameJacobian(self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         )
+
+    def point_jacobians(
+        self, q: npt.ArrayLike, points: Sequence[tuple[str, npt.ArrayLike]]
+    ) -> tuple[FloatArray, FloatArray]:
+        """Positions (n, 3) and linear Jacobians (n, 3, 6) in base-frame axes of points fixed to
+        frames, each given as (frame name, offset in that frame, m). One kinematics pass."""
+        q = np.asarray(q, dtype=np.float64)
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        positions = np.empty((len(points), 3))
+        jacobians = np.empty((len(points), 3, 6))
+        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        for i, (frame, offset) in enumerate(points):
+            fid = self.model.getFrameId(frame)
+            if fid >= self.model.nframes:
+                raise ValueError(f"unknown frame {frame!r}")
+            placement = self.data.oMf[fid]
+            lever = placement.rotation @ np.asarray(offset, dtype=np.float64)
+            jac = pin.getFrameJacobian(self.model, self.data, fid, world)
+            positions[i] = placement.translation + lever
+            # v_point = v_frame + w x lever  ->  J_point = J_v - [lever]x J_w
+            jacobians[i] = jac[:3] - pin.skew(lever) @ jac[3:]
+        return positions, jacobians
 
     # --- keep-out ---------------------------------------------------------------------------
 
