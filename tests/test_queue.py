@@ -165,8 +165,9 @@ def test_any_float32_layout_is_accepted() -> None:
     strided = stamped(0, 8, 2.0)[::2]
     q.push(fortran, 0)
     np.testing.assert_array_equal(q.leftover().actions, stamped(0, 4, 1.0))
-    q.push(strided, 0)
+    q.push(strided, np.int64(0))  # numpy integer stamps are ints too
     np.testing.assert_array_equal(q.leftover().actions, stamped(0, 8, 2.0)[::2])
+    assert q.sample(np.float64(-0.5)).status == "tracking"
 
 
 def test_outputs_are_copies() -> None:
