@@ -86,7 +86,7 @@ def test_pop_consumer_executes_every_step_once_in_order(blend: BlendPolicy) -> N
     for step, status, a0, a1 in popped:
         if status == "executed":
             # Blends mix actions meant for the same step, so dim 0 stays that step.
-            assert a0 == pytest.approx(step, abs=1e-3), f"step {step} ran action for {a0}"
+            assert a0 == pytest.approx(step, rel=1e-6, abs=1e-3), f"step {step} ran {a0}'s action"
             if blend == BlendPolicy.replace():
                 assert a1 >= last_id, "an older chunk's action ran after a newer one's"
                 last_id = a1
@@ -128,7 +128,8 @@ def test_sample_consumer_moves_forward_only() -> None:
                 failures.append(f"t={t}: consumed {s.consumed} != {s.next_step - last_next}")
             # Each action says which step it is for, so the target is never ahead of time and,
             # with Replace, never goes back to an earlier step.
-            if target > t + 1e-3 or target < last_target - 1e-3:
+            eps = 1e-3 + 1e-6 * abs(t)  # float32 targets: allow a few ulps at large steps
+            if target > t + eps or target < last_target - eps:
                 failures.append(f"t={t}: target {target} after {last_target}")
             last_next, last_target = s.next_step, target
             if seen["samples"] % 8 == 0:
