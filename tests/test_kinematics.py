@@ -186,6 +186,22 @@ def test_jacobian_matches_finite_differences(kin_new: PiperKinematics) -> None:
             np.testing.assert_allclose(jac[3:, j], angular, atol=1e-6)
 
 
+def test_point_jacobians_match_finite_differences(kin_new: PiperKinematics) -> None:
+    points = [("link2", (0.1, 0.02, -0.03)), ("link6", (0.0, 0.01, 0.05)), ("tcp", (0.0, 0.0, 0.0))]
+    for q in random_joints(kin_new, 3, seed=13):
+        positions, jacobians = kin_new.point_jacobians(q, points)
+        np.testing.assert_allclose(positions[2], kin_new.tcp_pose(q)[:3, 3], atol=1e-12)
+        h = 1e-7
+        for j in range(6):
+            dq = np.zeros(6)
+            dq[j] = h
+            plus, _ = kin_new.point_jacobians(q + dq, points)
+            minus, _ = kin_new.point_jacobians(q - dq, points)
+            np.testing.assert_allclose(jacobians[:, :, j], (plus - minus) / (2 * h), atol=1e-6)
+    with pytest.raises(ValueError, match="unknown frame"):
+        kin_new.point_jacobians(np.zeros(6), [("nope", (0.0, 0.0, 0.0))])
+
+
 def test_pose_rpy_round_trip() -> None:
     rng = np.random.default_rng(6)
     for _ in range(20):
@@ -364,7 +380,8 @@ def test_arm_side_imports_no_workstation_modules() -> None:
     import sys
 
     code = (
-        "import sys, cueflow_rt.arm.kinematics, cueflow_rt.arm.limits, cueflow_rt.config\n"
+        "import sys, cueflow_rt.config, cueflow_rt.arm.kinematics, cueflow_rt.arm.limits\n"
+        "import cueflow_rt.arm.smoothing, cueflow_rt.arm.emulator_dynamics\n"
         "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.',"
         " 'cueflow_rt.sim', 'cueflow_rt.policy', 'cueflow_rt.steer', 'cueflow_rt.grounding'))]\n"
         "print(bad); sys.exit(1 if bad else 0)\n"

@@ -81,7 +81,10 @@ class JointTarget:
 
 
 class PiperKinematics:
-    """Kinematics of one arm profile (by default its firmware's zero convention)."""
+    """Kinematics of one arm profile (by default its firmware's zero convention).
+
+    Holds one Pinocchio ``Data`` as scratch space: use one instance per thread.
+    """
 
     def __init__(
         self, profile: ArmProfile, zero_convention: Literal["new", "old"] | None = None

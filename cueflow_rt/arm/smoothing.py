@@ -70,8 +70,17 @@ class Smoother:
         inp.max_velocity = self.max_velocity.tolist()
         inp.max_acceleration = self.max_acceleration.tolist()
         inp.max_jerk = self.max_jerk.tolist()
+        inp.target_acceleration = [0.0] * N_DOF  # never changed: we stop at targets
         self._target = np.zeros(N_DOF)
         self._stopping = False
+        # What was last written into Ruckig's input (see _plan_position).
+        self._braking = True
+        self._min_list = self.min_position.tolist()
+        self._max_list = self.max_position.tolist()
+        self._applied_lower: list[float] | None = None
+        self._applied_upper: list[float] | None = None
+        self._applied_target: list[float] | None = None
+        self._applied_velocity: list[float] | None = None
         self.reset(initial_position)
 
     # --- state ----------------------------------------------------------------------------
@@ -112,16 +121,27 @@ class Smoother:
 
     def _plan_position(self, target: FloatArray, target_velocity: FloatArray) -> None:
         inp = self._input
-        inp.control_interface = ruckig.ControlInterface.Position
-        inp.synchronization = ruckig.Synchronization.Time  # all DoFs arrive together
+        if self._braking:
+            inp.control_interface = ruckig.ControlInterface.Position
+            inp.synchronization = ruckig.Synchronization.Time  # all DoFs arrive together
+            self._braking = False
         # A state outside the position limits (a measured pose inside the margin) would make
         # every plan infeasible; widen the limit to where the state is, so it can only move in.
-        current = np.asarray(inp.current_position)
-        inp.min_position = np.minimum(self.min_position, current).tolist()
-        inp.max_position = np.maximum(self.max_position, current).tolist()
-        inp.target_position = target.tolist()
-        inp.target_velocity = target_velocity.tolist()
-        inp.target_acceleration = [0.0] * N_DOF
+        # Plain lists here: this runs every tick and numpy's per-call overhead dominates 7 floats.
+        current = inp.current_position
+        lower = [min(a, b) for a, b in zip(self._min_list, current, strict=True)]
+        upper = [max(a, b) for a, b in zip(self._max_list, current, strict=True)]
+        if lower != self._applied_lower:
+            inp.min_position = self._applied_lower = lower
+        if upper != self._applied_upper:
+            inp.max_position = self._applied_upper = upper
+        # Only touch Ruckig's input when the plan changes: an unchanged input lets it continue
+        # its trajectory instead of re-planning.
+        target_list, velocity_list = target.tolist(), target_velocity.tolist()
+        if target_list != self._applied_target:
+            inp.target_position = self._applied_target = target_list
+        if velocity_list != self._applied_velocity:
+            inp.target_velocity = self._applied_velocity = velocity_list
 
     def _plan_brake(self) -> None:
         """Velocity interface toward zero velocity: the jerk-limited quickest halt."""
@@ -131,7 +151,8 @@ class Smoother:
         # stopping distance of the quicker ones.
         inp.synchronization = ruckig.Synchronization.No
         inp.target_velocity = [0.0] * N_DOF
-        inp.target_acceleration = [0.0] * N_DOF
+        self._braking = True
+        self._applied_velocity = [0.0] * N_DOF
 
     # --- the tick ---------------------------------------------------------------------------
 
