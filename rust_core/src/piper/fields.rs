@@ -22,6 +22,8 @@ pub enum Value {
     Unchanged,
     Floats(Vec<f64>),
     Ints(Vec<i64>),
+    /// Read-only per-joint flags (derived values in aggregator readings).
+    Bools(Vec<bool>),
     Bytes(Vec<u8>),
 }
 
