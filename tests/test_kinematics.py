@@ -365,6 +365,11 @@ def test_segment_samples_catch_a_box_between_link_origins(kin_new: PiperKinemati
     assert not any(h.point in ("link2", "link3") for h in hits)
 
 
+def test_a_non_finite_point_is_never_reported_clear(kin_new: PiperKinematics) -> None:
+    hits = kin_new.limits.keep_out_hits(np.full((1, 3), np.nan), ["broken"])
+    assert {h.box for h in hits} == {b.name for b in kin_new.profile.safety.keep_out}
+
+
 def test_wrist_camera_point_follows_link6(kin_new: PiperKinematics) -> None:
     q = random_joints(kin_new, 1, seed=12)[0]
     names, points = kin_new.checked_names, kin_new.checked_points(q)

@@ -152,6 +152,8 @@ class PiperKinematics:
         self._checked_ids = [model.getFrameId(n) for n in (*_CHECKED_LINKS, TCP_FRAME)]
         self._extra_points = extra_points
         self._segment_samples = profile.safety.segment_samples
+        samples = self._segment_samples
+        self._fractions = np.arange(samples + 1, dtype=np.float64) / (samples + 1)
         self.checked_names = self._make_checked_names()
         self._rest = np.asarray(profile.safety.rest_pose, dtype=np.float64)
         self._seeds = self._make_seeds()
@@ -246,16 +248,13 @@ class PiperKinematics:
         profile's extra points (the wrist camera...)."""
         self._fk(q)
         origins = np.array([self.data.oMf[i].translation for i in self._checked_ids])
-        s = self._segment_samples
-        fractions = np.arange(1, s + 1, dtype=np.float64) / (s + 1)
-        rows: list[FloatArray] = []
-        for a, b in itertools.pairwise(origins):
-            rows.append(a[None, :])
-            if s:
-                rows.append(a[None, :] + fractions[:, None] * (b - a)[None, :])
-        rows.append(origins[-1][None, :])
-        for _, fid, xyz in self._extra_points:
-            rows.append(np.asarray(self.data.oMf[fid].act(xyz))[None, :])
+        start, end = origins[:-1], origins[1:]
+        # (segments, 1 + samples, 3): each segment's start, then its samples, in name order.
+        chain = start[:, None, :] + self._fractions[None, :, None] * (end - start)[:, None, :]
+        rows = [chain.reshape(-1, 3), origins[-1:]]
+        rows.extend(
+            np.asarray(self.data.oMf[fid].act(xyz))[None, :] for _, fid, xyz in self._extra_points
+        )
         return np.concatenate(rows, axis=0)
 
     def keep_out_hits(self, q: npt.ArrayLike) -> list[KeepOutHit]:

@@ -70,9 +70,10 @@ class ArmLimits:
             return []
         # (points, boxes) membership in one vectorised test; a NaN point counts as inside
         # every box, so a broken pose is never reported clear.
-        above = ~(p[:, None, :] < self._box_lower[None, :, :])
-        below = ~(p[:, None, :] > self._box_upper[None, :, :])
-        inside = np.all(above & below, axis=2)
+        per_axis = ~(p[:, None, :] < self._box_lower) & ~(p[:, None, :] > self._box_upper)
+        inside = per_axis[..., 0] & per_axis[..., 1] & per_axis[..., 2]
+        if not inside.any():  # the common case, kept cheap for the 200 Hz tick
+            return []
         hits = []
         for i, j in zip(*np.nonzero(inside), strict=True):
             x, y, z = (float(v) for v in p[i])
