@@ -145,6 +145,56 @@ def test_urdf_fk_matches_piper_sdk(kin: PiperKinematics) -> None:
     assert worst_rot < ROT_TOLERANCE_RAD
 
 
+# The vendor's CAD export (Piper_ros_moveit), joint origins as published (ref piper_can.md §3):
+# xyz (m) and rpy (rad) per joint; the new-zero variant changes joint2 and joint3 only.
+CAD_JOINTS = {
+    "joint1": ("0 0 0.123", "0 0 0"),
+    "joint2": ("0 0 0", "1.5708 -0.10095 -3.1416"),
+    "joint3": ("0.28503 0 0", "0 0 -1.759"),
+    "joint4": ("-0.021984 -0.25075 0", "1.5708 0 0"),
+    "joint5": ("0 0 0", "-1.5708 0 0"),
+    "joint6": ("8.8259e-5 -0.091 0", "1.5708 0 0"),
+}
+CAD_NEW_ZERO = {"joint2": "1.5708 -0.1359 -3.1416", "joint3": "0 0 -1.7939"}
+
+
+def cad_urdf(convention: Convention) -> str:
+    links = ["base_link"] + [f"link{i}" for i in range(1, 7)]
+    body = "".join(f'<link name="{name}"/>' for name in links)
+    for i, (joint, (xyz, rpy)) in enumerate(CAD_JOINTS.items()):
+        if convention == "new":
+            rpy = CAD_NEW_ZERO.get(joint, rpy)
+        body += (
+            f'<joint name="{joint}" type="revolute"><parent link="{links[i]}"/>'
+            f'<child link="{links[i + 1]}"/><origin xyz="{xyz}" rpy="{rpy}"/>'
+            '<axis xyz="0 0 1"/><limit lower="-3.2" upper="3.2" effort="1" velocity="1"/></joint>'
+        )
+    return f'<robot name="cad">{body}</robot>'
+
+
+def test_every_link_frame_matches_the_vendor_cad_export(kin: PiperKinematics) -> None:
+    """Our DH-derived frames are the vendor's CAD frames (so its meshes would line up), not only
+    at the flange: every link origin within 0.2 mm and every axis within 0.02 deg."""
+    import pinocchio as pin
+
+    cad = pin.buildModelFromXML(cad_urdf(kin.zero_convention))
+    cad_data = cad.createData()
+    worst_pos = worst_rot = 0.0
+    for q in random_joints(kin, 100, seed=14, vendor=True):
+        pin.framesForwardKinematics(cad, cad_data, q)
+        for link in ("link1", "link2", "link3", "link4", "link5", "link6"):
+            ours = kin.frame_pose(q, link)
+            theirs = cad_data.oMf[cad.getFrameId(link)]
+            worst_pos = max(worst_pos, float(np.linalg.norm(ours[:3, 3] - theirs.translation)))
+            worst_rot = max(worst_rot, rotation_angle(ours[:3, :3], theirs.rotation))
+    print(
+        f"\n[{kin.zero_convention}] URDF vs CAD export: {worst_pos * 1e3:.3f} mm, "
+        f"{math.degrees(worst_rot):.4f} deg"
+    )
+    assert worst_pos < FK_TOLERANCE_M
+    assert worst_rot < math.radians(0.02)
+
+
 def test_zero_conventions_really_differ(kin_new: PiperKinematics) -> None:
     """Guards against both URDFs being the same file: at zero they differ by ~10 mm."""
     old = PiperKinematics(kin_new.profile, "old")
