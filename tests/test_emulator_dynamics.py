@@ -187,3 +187,28 @@ def test_one_long_step_matches_many_short_ones(kin: PiperKinematics) -> None:
     assert coarse.time == pytest.approx(fine.time)
     with pytest.raises(ValueError):
         coarse.step(0.0)
+
+
+def test_holding_against_gravity_shows_in_effort_and_end_pose(kin: PiperKinematics) -> None:
+    arm = enabled(kin, q0=STRETCHED)
+    state = arm.step(DT)
+    gravity, _ = arm.gravity_and_inertia(STRETCHED)
+    assert abs(gravity[1]) > 1.0  # the horizontal arm loads the shoulder
+    np.testing.assert_allclose(state.effort, -gravity, atol=1e-6)  # the servo carries it
+    xyz, _ = state.flange_xyz, state.flange_rpy
+    np.testing.assert_allclose(xyz, kin.flange_pose(state.q)[:3, 3])
+    arm.disable()
+    assert np.all(arm.step(DT).effort == 0.0)  # limp: no motor torque
+
+
+def test_gripper_effort_reads_the_grip_only_while_squeezing(kin: PiperKinematics) -> None:
+    arm = PiperDynamics(kin, gripper_width=0.05)
+    arm.object_width = 0.03
+    arm.set_gripper(0.0, 1.5, enabled=True)
+    assert arm.step(DT).gripper_effort == 0.0  # still closing
+    run(arm, 0.5)
+    assert arm.state().gripper_effort == pytest.approx(1.5)
+    arm.object_width = None  # the object slipped out: the jaws close on nothing
+    run(arm, 0.5)
+    state = arm.state()
+    assert state.gripper_width == pytest.approx(0.0) and state.gripper_effort == 0.0

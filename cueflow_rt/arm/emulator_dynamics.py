@@ -20,7 +20,10 @@ What it models, and how roughly (an emulation for tests and the demo, not a syst
   reset the arm needs two enable requests before it enables (piper_sdk#66).
 * A collision (injected) stops tracking as an e-stop does and reports status 7.
 * The gripper tracks its width target at a rate limit while enabled, stops on an object between
-  the jaws, and reads zero until its max stroke is configured (0x47D).
+  the jaws (and then reads the commanded effort), and reads zero until its max stroke is
+  configured (0x47D).
+* The state carries what the feedback frames need: joints, speeds and motor torques, the flange
+  pose from our kinematics, enable bits, status and limit flags, the gripper.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.arm.kinematics import PiperKinematics, xyz_rpy_from_pose
 
 __all__ = ["ArmStatus", "DynamicsParams", "DynamicsState", "PiperDynamics"]
 
@@ -77,8 +80,12 @@ class DynamicsState:
     time: float  # s since construction
     q: FloatArray  # (6,) rad
     qd: FloatArray  # (6,) rad/s
+    effort: FloatArray  # (6,) N m, motor torque (0 when limp)
+    flange_xyz: FloatArray  # (3,) m, the end pose the arm reports (0x2A2-0x2A4)
+    flange_rpy: FloatArray  # (3,) rad, R = Rz Ry Rx
     joint_enabled: tuple[bool, ...]
     gripper_width: float  # m, true opening
+    gripper_effort: float  # N m, grip torque (the commanded effort while squeezing an object)
     gripper_feedback: float  # m, what 0x2A8 reports (0 until the max stroke is configured)
     gripper_enabled: bool
     status: ArmStatus
@@ -122,6 +129,7 @@ class PiperDynamics:
         self.time = 0.0
         self.q = np.clip(rest, self._stop_lower, self._stop_upper)
         self.qd = np.zeros(N_JOINTS)
+        self.effort = np.zeros(N_JOINTS)  # N m, motor torque of the last substep
         self.target = self.q.copy()
         self.joint_enabled = np.zeros(N_JOINTS, dtype=bool)
         self.status = ArmStatus.NORMAL
@@ -129,6 +137,7 @@ class PiperDynamics:
         self.gripper_width = float(np.clip(gripper_width, 0.0, self._gripper_max))
         self.gripper_target = self.gripper_width
         self.gripper_effort = 0.0
+        self.gripper_effort_feedback = 0.0
         self.gripper_enabled = False
         self.gripper_stroke_configured_mm = 0
         self.object_width: float | None = None  # an object between the jaws (sim and tests)
@@ -272,6 +281,12 @@ class PiperDynamics:
         # Gravity against damping, implicit in the damping so a stiff damper stays stable.
         for mask, damping in ((damped, self._estop_damping), (limp, self._friction)):
             qd[mask] = ((qd + h * torque / inertia) / (1.0 + h * damping / inertia))[mask]
+        # Motor torque, as the driver feedback (0x251-0x256) would report it: the servo carries
+        # gravity and the acceleration it commands; the e-stop damper only resists motion.
+        effort = np.zeros(N_JOINTS)
+        effort[tracking] = (inertia * (qd - self.qd) / h - torque)[tracking]
+        effort[damped] = (-self._estop_damping * qd)[damped]
+        self.effort = effort
         q = self.q + h * qd
         # Mechanical stops: inelastic.
         hit = (q < self._stop_lower) | (q > self._stop_upper)
@@ -279,10 +294,13 @@ class PiperDynamics:
         qd[hit] = 0.0
         self.q, self.qd = q, qd
 
+        self.gripper_effort_feedback = 0.0
         if self.gripper_enabled and not stopped:
             goal = self.gripper_target
             if self.object_width is not None and goal < self.object_width <= self.gripper_width:
                 goal = self.object_width  # the jaws close on the object and stop there
+                if self.gripper_width <= self.object_width + 1e-9:
+                    self.gripper_effort_feedback = self.gripper_effort  # squeezing it
             step = np.clip(goal - self.gripper_width, -self.params.gripper_speed * h,
                            self.params.gripper_speed * h)  # fmt: skip
             self.gripper_width = float(self.gripper_width + step)
@@ -293,12 +311,17 @@ class PiperDynamics:
             and np.all(np.abs(self.qd) < 10 * self.params.reached_tolerance)
         )
         feedback = self.gripper_width if self.gripper_stroke_configured_mm > 0 else 0.0
+        xyz, rpy = xyz_rpy_from_pose(self.kinematics.flange_pose(self.q))
         return DynamicsState(
             time=self.time,
             q=self.q.copy(),
             qd=self.qd.copy(),
+            effort=self.effort.copy(),
+            flange_xyz=xyz,
+            flange_rpy=rpy,
             joint_enabled=tuple(bool(e) for e in self.joint_enabled),
             gripper_width=self.gripper_width,
+            gripper_effort=self.gripper_effort_feedback,
             gripper_feedback=feedback,
             gripper_enabled=self.gripper_enabled,
             status=self.status,
