@@ -282,3 +282,30 @@ def test_firmware_version_parse_and_order() -> None:
     assert str(FirmwareVersion.parse("S-V1.10-2")) == "S-V1.10-2"
     with pytest.raises(ValueError):
         FirmwareVersion.parse("V1.6-3")
+
+
+def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
+    r, p, y = rpy
+    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+    return np.asarray(rz @ ry @ rx)
+
+
+def test_camera_mounts_agree_with_the_arm_profile() -> None:
+    """The profiles describe one robot: the ZED sits in its keep-out box and looks forward and
+    down at the workspace; the wrist camera is the arm's checked wrist point."""
+    arm, zed, wrist = (
+        load_arm_profile("piper"),
+        load_camera_profile("zed2"),
+        load_camera_profile("d435i"),
+    )
+    mast = next(b for b in arm.safety.keep_out if b.name == "zed2_mast")
+    assert mast.contains(zed.mount.xyz).all()
+    axes = _rpy_matrix(zed.mount.rpy)  # columns: image right, image down, optical axis
+    forward, down = axes[:, 2], axes[:, 1]
+    assert forward[0] > 0.7 and forward[2] < -0.3  # toward +x, tilted down
+    assert down[2] < 0  # image "down" points down: the picture is upright
+    point = next(p for p in arm.safety.checked_points if p.name == "wrist_camera")
+    assert (point.frame, point.xyz) == (wrist.mount.parent, wrist.mount.xyz)
+    assert _rpy_matrix(wrist.mount.rpy)[2, 2] > 0.9  # looks along the flange's approach axis

@@ -111,7 +111,7 @@ class PiperKinematics:
                 f"got {tuple(model.names[1:])} (nq={model.nq})"
             )
 
-        for frame in (spec.base_frame, spec.flange_frame):
+        for frame in (spec.base_frame, spec.flange_frame, *_CHECKED_LINKS):
             if not model.existFrame(frame):  # getFrameId would return nframes, not raise
                 raise ValueError(f"{profile.source}: URDF has no frame {frame!r}")
         flange = model.frames[model.getFrameId(spec.flange_frame)]
