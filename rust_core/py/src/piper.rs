@@ -376,6 +376,10 @@ pub struct NotOurs {
 
 #[pymethods]
 impl NotOurs {
+    #[new]
+    fn new(can_id: u32) -> Self {
+        NotOurs { can_id }
+    }
     fn __repr__(&self) -> String {
         format!("NotOurs(0x{:03X})", self.can_id)
     }
