@@ -41,6 +41,82 @@ fn any_data() -> impl Strategy<Value = Vec<u8>> {
     })
 }
 
+/// Valid frames (the `ref/piper_can.md` §2 vectors): mutated, they reach the "decodes, then
+/// re-encodes" branch for the enum-heavy frames that random bytes almost never hit.
+const SEEDS: &[(u32, [u8; 8])] = &[
+    (0x150, [0x01, 0, 0, 0, 0, 0, 0, 0]),
+    (0x151, [0x01, 0x01, 0x64, 0x00, 0, 0, 0, 0]),
+    (0x151, [0x01, 0x04, 0x00, 0xAD, 0, 0, 0, 0]),
+    (0x151, [0x01, 0x06, 0x00, 0xAD, 0, 0, 0, 0]),
+    (0x152, [0xFF, 0xFD, 0xB6, 0x10, 0x00, 0x01, 0xE2, 0x40]),
+    (0x155, [0x00, 0x00, 0x27, 0x10, 0x00, 0x00, 0xAF, 0xC8]),
+    (0x158, [0x02, 0, 0, 0, 0, 0, 0, 0]),
+    (0x159, [0x00, 0x00, 0xC3, 0x50, 0x03, 0xE8, 0x01, 0x00]),
+    (0x159, [0x00, 0x00, 0x00, 0x00, 0x03, 0xE8, 0x00, 0xAE]),
+    (0x15A, [0x7F, 0xFF, 0x7F, 0xF0, 0x51, 0x94, 0x77, 0xFD]),
+    (0x15C, [0x8A, 0x3C, 0x85, 0xA1, 0x99, 0xA6, 0x58, 0xF5]),
+    (0x15F, [0x7F, 0xFF, 0x7F, 0xF0, 0x51, 0x94, 0x77, 0xFF]),
+    (0x191, [0x01, 0x01, 0x01, 0, 0, 0, 0, 0]),
+    (0x470, [0xFA, 0, 0, 0, 0, 0, 0, 0]),
+    (0x471, [0x07, 0x02, 0, 0, 0, 0, 0, 0]),
+    (0x472, [0x03, 0x02, 0, 0, 0, 0, 0, 0]),
+    (0x473, [0x01, 0x05, 0xDC, 0xFA, 0x24, 0x0B, 0xB8, 0x00]),
+    (0x474, [0x06, 0x7F, 0xFF, 0x7F, 0xFF, 0x0B, 0xB8, 0x00]),
+    (0x475, [0x07, 0xAE, 0x00, 0x7F, 0xFF, 0x00, 0, 0]),
+    (0x475, [0x02, 0x00, 0xAE, 0x01, 0x2C, 0x00, 0, 0]),
+    (0x476, [0x71, 0x00, 0, 0, 0, 0, 0, 0]),
+    (0x477, [0x01, 0x00, 0x00, 0x00, 0x03, 0, 0, 0]),
+    (0x477, [0x00, 0x00, 0x00, 0xAE, 0x01, 0, 0, 0]),
+    (0x479, [0x7F, 0xFF, 0x7F, 0xFF, 0x7F, 0xFF, 0x7F, 0xFF]),
+    (0x47A, [0x01, 0x02, 0x03, 0x04, 0x05, 0x08, 0, 0]),
+    (0x47B, [0x01, 0x02, 0x03, 0x04, 0x05, 0x08, 0, 0]),
+    (0x47C, [0x02, 0x01, 0x2C, 0, 0, 0, 0, 0]),
+    (0x47D, [0x64, 0x46, 0x01, 0, 0, 0, 0, 0]),
+    (0x47E, [0x64, 0x46, 0x01, 0, 0, 0, 0, 0]),
+    (0x4AF, [0x53, 0x2D, 0x56, 0x31, 0x2E, 0x36, 0x2D, 0x33]),
+    (0x2A1, [0x01, 0x00, 0x01, 0x00, 0x00, 0x00, 0x02, 0x01]),
+    (0x2A6, [0xFF, 0xFF, 0x8A, 0xD0, 0x00, 0x01, 0x5F, 0x90]),
+    (0x2A8, [0x00, 0x00, 0xC3, 0x50, 0x03, 0xE8, 0x40, 0x00]),
+    (0x251, [0xFB, 0x2E, 0x01, 0xF4, 0xFF, 0xFF, 0xF9, 0x2F]),
+    (0x261, [0x00, 0xF6, 0x00, 0x23, 0x1E, 0x40, 0x00, 0x96]),
+];
+
+/// Every code value the protocol uses somewhere, so a mutation often lands on another valid one.
+const CODES: [u8; 16] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 0x10, 0x20, 0x64, 0xAD, 0xAE, 0xFA, 0xFC];
+
+/// A seed frame with zero, one or two bytes replaced (by a protocol code or any byte).
+fn mutated_seed() -> impl Strategy<Value = (u32, Vec<u8>)> {
+    (0..SEEDS.len(), any::<u64>()).prop_map(|(i, r)| {
+        let (id, mut data) = (SEEDS[i].0, SEEDS[i].1);
+        for k in 0..(r % 3) as usize {
+            let at = ((r >> (8 + 8 * k)) % 8) as usize;
+            let b = (r >> (24 + 8 * k)) as u8;
+            data[at] = if (r >> (48 + k)) & 1 == 0 { CODES[(b % 16) as usize] } else { b };
+        }
+        (id, data.to_vec())
+    })
+}
+
+fn any_frame() -> impl Strategy<Value = (u32, Vec<u8>)> {
+    prop_oneof![3 => (any_id(), any_data()), 2 => mutated_seed()]
+}
+
+/// Bytes the protocol leaves reserved (bit i = byte i): written as zero, ignored when read.
+fn reserved_bytes(id: u32) -> u8 {
+    let from = |first: u32| (0xFFu32 << first) as u8;
+    match id {
+        0x151 => from(6),
+        0x158 => from(1),
+        0x191 | 0x47C..=0x47E => from(3),
+        0x470 => from(4),
+        0x477 => from(5),
+        0x471 | 0x472 | 0x476 => from(2),
+        0x473 | 0x474 | 0x2A8 => from(7),
+        0x475 | 0x47A | 0x47B => from(6),
+        _ => 0,
+    }
+}
+
 fn any_protocol() -> impl Strategy<Value = Protocol> {
     prop_oneof![Just(Protocol::V2), Just(Protocol::V3)]
 }
@@ -51,7 +127,7 @@ proptest! {
     /// The fuzz property, in `cargo test`: never a panic, and whatever decodes re-encodes to a
     /// frame that decodes to itself, and survives the generic field interface unchanged.
     #[test]
-    fn decoder_never_panics_and_is_stable(id in any_id(), data in any_data(), p in any_protocol()) {
+    fn decoder_never_panics_and_is_stable((id, data) in any_frame(), p in any_protocol()) {
         match decode(id, &data, p) {
             Ok(Decoded::NotOurs) => prop_assert!(!is_ours(id)),
             Err(e) => prop_assert!(e.is_decode_error(), "{e:?}"),
@@ -63,6 +139,13 @@ proptest! {
                 match f.encode(p) {
                     Ok(raw) => {
                         prop_assert_eq!(raw.id, id);
+                        // encode∘decode = identity on the bytes that carry meaning.
+                        prop_assert_eq!(raw.bytes().len(), data.len());
+                        let reserved = reserved_bytes(id);
+                        for (i, (got, sent)) in raw.bytes().iter().zip(&data).enumerate() {
+                            let want = if reserved & (1 << i) != 0 { 0 } else { *sent };
+                            prop_assert_eq!(*got, want, "byte {} of 0x{:03X} {:02X?}", i, id, data);
+                        }
                         prop_assert_eq!(decode(raw.id, raw.bytes(), p), Ok(Decoded::Frame(f)));
                         prop_assert_eq!(Frame::from_fields(id, &fields, p), Ok(f));
                     }
