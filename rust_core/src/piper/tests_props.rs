@@ -82,7 +82,9 @@ const SEEDS: &[(u32, [u8; 8])] = &[
 ];
 
 /// Every code value the protocol uses somewhere, so a mutation often lands on another valid one.
-const CODES: [u8; 16] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 0x10, 0x20, 0x64, 0xAD, 0xAE, 0xFA, 0xFC];
+const CODES: [u8; 16] = [
+    0, 1, 2, 3, 4, 5, 6, 7, 8, 0x10, 0x20, 0x64, 0xAD, 0xAE, 0xFA, 0xFC,
+];
 
 /// A seed frame with zero, one or two bytes replaced (by a protocol code or any byte).
 fn mutated_seed() -> impl Strategy<Value = (u32, Vec<u8>)> {
@@ -91,7 +93,11 @@ fn mutated_seed() -> impl Strategy<Value = (u32, Vec<u8>)> {
         for k in 0..(r % 3) as usize {
             let at = ((r >> (8 + 8 * k)) % 8) as usize;
             let b = (r >> (24 + 8 * k)) as u8;
-            data[at] = if (r >> (48 + k)) & 1 == 0 { CODES[(b % 16) as usize] } else { b };
+            data[at] = if (r >> (48 + k)) & 1 == 0 {
+                CODES[(b % 16) as usize]
+            } else {
+                b
+            };
         }
         (id, data.to_vec())
     })
