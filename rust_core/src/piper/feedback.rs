@@ -482,7 +482,7 @@ pub struct FirmwareChunk {
 
 impl FirmwareChunk {
     pub fn bytes(&self) -> &[u8] {
-        &self.data[..self.len as usize]
+        &self.data[..(self.len as usize).min(8)]
     }
     /// A chunk from up to 8 bytes.
     pub fn new(bytes: &[u8]) -> Result<FirmwareChunk> {

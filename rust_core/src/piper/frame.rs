@@ -59,7 +59,7 @@ impl RawFrame {
         RawFrame { id, len: 8, data }
     }
     pub fn bytes(&self) -> &[u8] {
-        &self.data[..self.len as usize]
+        &self.data[..(self.len as usize).min(8)]
     }
 }
 
@@ -291,8 +291,12 @@ macro_rules! with_body {
 
 impl Frame {
     /// The CAN ID this frame goes out on.
+    ///
+    /// For a frame built by hand with an index outside its family (pair 3, joint 0, ...) the ID
+    /// is meaningless, and [`Frame::encode`] refuses it.
     pub fn id(&self) -> u32 {
         let i = |x: u8| x as u32;
+        let j = |joint: u8| (joint as u32).saturating_sub(1);
         match self {
             Frame::MotionCtrl(_) => ids::MOTION_CTRL,
             Frame::ModeCtrl(_) => ids::MODE_CTRL,
@@ -300,7 +304,7 @@ impl Frame {
             Frame::JointTarget(b) => ids::JOINT_TARGET + i(b.pair),
             Frame::MoveCUpdate(_) => ids::MOVE_C_UPDATE,
             Frame::GripperCtrl(_) => ids::GRIPPER_CTRL,
-            Frame::Mit(b) => ids::MIT + i(b.joint) - 1,
+            Frame::Mit(b) => ids::MIT + j(b.joint),
             Frame::LeaderHome(_) => ids::LEADER_HOME,
             Frame::LinkConfig(_) => ids::LINK_CONFIG,
             Frame::MotorEnable(_) => ids::MOTOR_ENABLE,
@@ -316,8 +320,8 @@ impl Frame {
             Frame::EndPose(b) => ids::END_POSE + i(b.part),
             Frame::Joints(b) => ids::JOINTS + i(b.pair),
             Frame::Gripper(_) => ids::GRIPPER,
-            Frame::DriverHighSpeed(b) => ids::DRIVER_HIGH_SPEED + i(b.joint) - 1,
-            Frame::DriverLowSpeed(b) => ids::DRIVER_LOW_SPEED + i(b.joint) - 1,
+            Frame::DriverHighSpeed(b) => ids::DRIVER_HIGH_SPEED + j(b.joint),
+            Frame::DriverLowSpeed(b) => ids::DRIVER_LOW_SPEED + j(b.joint),
             Frame::MotorLimits(_) => ids::MOTOR_LIMITS,
             Frame::SetAck(_) => ids::SET_ACK,
             Frame::CrashLevels(_) => ids::CRASH_LEVELS,
@@ -380,13 +384,37 @@ impl Frame {
             )
     }
 
+    /// The index of a multi-ID family (joint pair, pose part, joint) must name one of its IDs.
+    fn check_index(&self) -> Result<()> {
+        let (field, value, ok) = match self {
+            Frame::EndPoseTarget(b) | Frame::EndPose(b) => ("part", b.part, b.part <= 2),
+            Frame::JointTarget(b) | Frame::Joints(b) => ("pair", b.pair, b.pair <= 2),
+            Frame::Mit(b) => ("joint", b.joint, (1..=6).contains(&b.joint)),
+            Frame::DriverHighSpeed(b) => ("joint", b.joint, (1..=6).contains(&b.joint)),
+            Frame::DriverLowSpeed(b) => ("joint", b.joint, (1..=6).contains(&b.joint)),
+            _ => return Ok(()),
+        };
+        if ok {
+            Ok(())
+        } else {
+            Err(CodecError::UnknownCode {
+                field,
+                code: value as i64,
+            })
+        }
+    }
+
     /// Encode for the bus. Range and enum checks happen here; nothing is wrapped or clamped.
     pub fn encode(&self, protocol: Protocol) -> Result<RawFrame> {
+        self.check_index()?;
         let mut data = [0u8; 8];
         with_body!(self,
             b => b.write(protocol, &mut data)?,
             firmware_query => data = FIRMWARE_QUERY,
-            firmware_chunk(c) => return Ok(RawFrame { id: ids::FIRMWARE, len: c.len, data: c.data })
+            firmware_chunk(c) => {
+                let c = FirmwareChunk::new(c.bytes())?; // refuses an empty hand-made chunk
+                return Ok(RawFrame { id: ids::FIRMWARE, len: c.len, data: c.data });
+            }
         );
         Ok(RawFrame::new(self.id(), data))
     }

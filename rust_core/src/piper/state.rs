@@ -208,27 +208,25 @@ impl ArmStateAggregator {
             Decoded::NotOurs => return FeedOutcome::NotOurs,
             Decoded::Frame(f) => f,
         };
-        let at = |i: u8| (i as usize).min(5);
+        // Decoded frames carry valid indices; `min` only keeps a hand-made frame in bounds.
+        let pair = |i: u8| (i as usize).min(2);
+        let joint = |j: u8| (j.saturating_sub(1) as usize).min(5);
         match frame {
-            Frame::Joints(p) => {
-                self.joints[at(p.pair).min(2)] = Some(Stamped { value: p.q_rad, t })
-            }
-            Frame::EndPose(p) => {
-                self.end_pose[at(p.part).min(2)] = Some(Stamped { value: p.values, t })
-            }
+            Frame::Joints(p) => self.joints[pair(p.pair)] = Some(Stamped { value: p.q_rad, t }),
+            Frame::EndPose(p) => self.end_pose[pair(p.part)] = Some(Stamped { value: p.values, t }),
             Frame::Gripper(g) => self.gripper = Some(Stamped { value: g, t }),
             Frame::ArmStatus(s) => self.status = Some(Stamped { value: s, t }),
             Frame::DriverHighSpeed(d) => {
-                self.driver_high[at(d.joint.saturating_sub(1))] = Some(Stamped { value: d, t })
+                self.driver_high[joint(d.joint)] = Some(Stamped { value: d, t })
             }
             Frame::DriverLowSpeed(d) => {
-                self.driver_low[at(d.joint.saturating_sub(1))] = Some(Stamped { value: d, t })
+                self.driver_low[joint(d.joint)] = Some(Stamped { value: d, t })
             }
             Frame::MotorLimits(m) => {
-                self.motor_limits[at(m.motor.saturating_sub(1))] = Some(Stamped { value: m, t })
+                self.motor_limits[joint(m.motor)] = Some(Stamped { value: m, t })
             }
             Frame::MotorAccLimit(m) => {
-                self.motor_acc_limits[at(m.motor.saturating_sub(1))] = Some(Stamped { value: m, t })
+                self.motor_acc_limits[joint(m.motor)] = Some(Stamped { value: m, t })
             }
             Frame::CrashLevels(c) => self.crash_levels = Some(Stamped { value: c, t }),
             Frame::GripperPendant(g) => self.gripper_pendant = Some(Stamped { value: g, t }),

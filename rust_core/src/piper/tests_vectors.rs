@@ -836,3 +836,40 @@ fn aggregator_assembles_with_ages() {
     assert!((fw.age_s - 0.49).abs() < 1e-9);
     assert_eq!(Protocol::from_firmware(fw.value), Protocol::V3);
 }
+
+#[test]
+fn hand_made_frames_with_a_bad_index_are_refused_not_panicking() {
+    let bad = [
+        Frame::JointTarget(JointPair {
+            pair: 3,
+            q_rad: [0.0; 2],
+        }),
+        Frame::EndPose(EndPosePart {
+            part: 9,
+            values: [0.0; 2],
+        }),
+        Frame::Mit(MitCommand {
+            joint: 0,
+            pos_rad: 0.0,
+            vel_radps: 0.0,
+            kp: 0.0,
+            kd: 0.0,
+            torque_nm: 0.0,
+        }),
+        Frame::DriverLowSpeed(DriverLowSpeed {
+            joint: 7,
+            voltage_v: 24.0,
+            driver_temp_c: 0,
+            motor_temp_c: 0,
+            status_bits: 0,
+            bus_current_a: 0.0,
+        }),
+    ];
+    for f in bad {
+        let _ = f.id();
+        assert!(
+            matches!(f.encode(Protocol::V2), Err(CodecError::UnknownCode { .. })),
+            "{f:?}"
+        );
+    }
+}
