@@ -266,3 +266,135 @@ proptest! {
         prop_assert_eq!(c.updated + c.ignored + c.not_ours + c.decode_errors, c.frames);
     }
 }
+
+/// Every field name some frame has, and a few that none has.
+const FIELD_NAMES: &[&str] = &[
+    "speed_precent",
+    "data",
+    "",
+    "estop",
+    "trajectory",
+    "drag_teach",
+    "trajectory_point_index",
+    "trajectory_name_index",
+    "trajectory_crc16",
+    "ctrl_mode",
+    "move_mode",
+    "speed_percent",
+    "mit_mode",
+    "offline_dwell_s",
+    "mounting",
+    "q_rad",
+    "x_m",
+    "y_m",
+    "z_m",
+    "rx_rad",
+    "ry_rad",
+    "rz_rad",
+    "point",
+    "stroke_m",
+    "effort_nm",
+    "enable",
+    "set_zero",
+    "pos_rad",
+    "vel_radps",
+    "kp",
+    "kd",
+    "torque_nm",
+    "mode",
+    "role",
+    "feedback_offset",
+    "ctrl_offset",
+    "linkage_offset",
+    "motor",
+    "action",
+    "kind",
+    "max_angle_rad",
+    "min_angle_rad",
+    "max_speed_radps",
+    "apply_acc",
+    "max_acc_radps2",
+    "clear_errors",
+    "query",
+    "reset",
+    "periodic_48x",
+    "payload_valid",
+    "payload",
+    "levels",
+    "pendant_gain_percent",
+    "max_stroke_mm",
+    "pendant_friction",
+    "arm_status",
+    "mode_feed",
+    "teach_state",
+    "target_reached",
+    "err_code",
+    "under_voltage",
+    "enabled",
+    "voltage_v",
+    "driver_temp_c",
+    "motor_temp_c",
+    "bus_current_a",
+    "speed_radps",
+    "current_a",
+    "position_rad",
+    "command_low",
+    "zero_point_set",
+    "linear_vel_mps",
+    "angular_vel_radps",
+];
+
+fn any_value() -> impl Strategy<Value = Value> {
+    let float = prop_oneof![
+        4 => -20.0f64..20.0,
+        1 => any::<f64>(),
+        1 => Just(f64::NAN),
+        1 => Just(f64::INFINITY),
+    ];
+    let int = prop_oneof![4 => -3i64..300, 1 => any::<i64>()];
+    let name = prop_oneof![
+        Just("can_command"),
+        Just("j"),
+        Just("mit"),
+        Just("enable"),
+        Just("normal"),
+        Just("leader"),
+        Just("base"),
+        Just("start"),
+        Just("nonsense"),
+        Just(""),
+    ];
+    prop_oneof![
+        int.clone().prop_map(Value::Int),
+        float.clone().prop_map(Value::Float),
+        any::<bool>().prop_map(Value::Bool),
+        name.prop_map(|n| Value::Name(n.into())),
+        Just(Value::Unchanged),
+        prop::collection::vec(float, 0..4).prop_map(Value::Floats),
+        prop::collection::vec(int, 0..8).prop_map(Value::Ints),
+        prop::collection::vec(any::<u8>(), 0..10).prop_map(Value::Bytes),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 5_000, ..ProptestConfig::default() })]
+
+    /// Whatever Python passes to `encode_frame`, the codec answers with a frame or an error.
+    #[test]
+    fn from_fields_and_encode_never_panic(
+        id in prop_oneof![(0..SEEDS.len()).prop_map(|i| SEEDS[i].0), 0u32..0x800],
+        entries in prop::collection::vec((any::<prop::sample::Index>(), any_value()), 0..8),
+        p in any_protocol(),
+    ) {
+        let mut fields = Fields::new();
+        for (i, v) in entries {
+            fields.insert(FIELD_NAMES[i.index(FIELD_NAMES.len())].to_string(), v);
+        }
+        if let Ok(frame) = Frame::from_fields(id, &fields, p) {
+            prop_assert_eq!(frame.id(), id);
+            if let Ok(raw) = frame.encode(p) {
+                prop_assert!(matches!(decode(raw.id, raw.bytes(), p), Ok(Decoded::Frame(_))));
+            }
+        }
+    }
+}
