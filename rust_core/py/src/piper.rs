@@ -815,12 +815,16 @@ impl ArmState {
         self.inner.last_error.as_ref().map(|e| e.to_string())
     }
     fn __repr__(&self) -> String {
+        let c = self.inner.counters;
+        let py_bool = |b: bool| if b { "True" } else { "False" };
         format!(
-            "ArmState(joints_rad={:?}, joints_age_s={:?}, all_enabled={}, counters={:?})",
-            self.joints_rad(),
-            self.joints_age_s(),
-            self.all_enabled(),
-            self.counters()
+            "ArmState(joints_rad={}, joints_age_s={}, all_enabled={}, frames={}, not_ours={}, decode_errors={})",
+            self.joints_rad().map_or("None".to_string(), |q| format!("{q:?}")),
+            self.joints_age_s().map_or("None".to_string(), |a| format!("{a:.4}")),
+            py_bool(self.all_enabled()),
+            c.frames,
+            c.not_ours,
+            c.decode_errors,
         )
     }
 }
