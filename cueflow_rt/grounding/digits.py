@@ -1,0 +1,238 @@
+"""Finding order-number tags and reading them, from pixels only.
+
+A tag is dark ink printed on a bright, unsaturated sticker. We look for the ink, not the
+sticker's outline, so a sticker partly hidden by the arm or another bag still reads as long as its
+digits are whole: an ink blob counts as a glyph only when a ring around it (two pixels out,
+past the anti-aliased edge) is all paper. A digit cut by an occluder touches the occluder and is
+refused instead of being guessed.
+
+Each glyph is cropped to its box, scaled onto a fixed canvas keeping its aspect, and compared by
+normalized correlation with templates of the digits 0-9 printed in every OpenCV Hershey font at
+several weights, each also squashed vertically and sheared (the sticker is seen from above and
+at an angle). Reading all ten digits, not only the 1-3 the scenes use, keeps the recognizer
+honest: a smudge that looks a bit like a "2" must beat nine other explanations. Glyphs on the same
+sticker are read left to right as one number.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from cueflow_rt.grounding.types import BoolMask, RgbImage
+
+_CANVAS = 28  # template side, px
+_FONTS = (
+    cv2.FONT_HERSHEY_SIMPLEX,
+    cv2.FONT_HERSHEY_PLAIN,
+    cv2.FONT_HERSHEY_DUPLEX,
+    cv2.FONT_HERSHEY_COMPLEX,
+    cv2.FONT_HERSHEY_TRIPLEX,
+    cv2.FONT_HERSHEY_COMPLEX_SMALL,
+)
+_WEIGHTS = (2, 4, 6)
+_SQUASH = (1.0, 0.8, 0.6)  # vertical scale: a vertical sticker seen from above
+_SHEAR = (-0.25, 0.0, 0.25)  # horizontal shear: the same sticker seen from the side
+
+PAPER_HSV = ((0, 0, 150), (180, 45, 255))
+INK_MAX_VALUE = 90
+
+
+@dataclass(frozen=True, eq=False)
+class TagReading:
+    mask: BoolMask  # the sticker's visible pixels (paper and ink)
+    sticker_box: tuple[int, int, int, int]  # the mask's box (x0, y0, x1, y1), exclusive ends
+    box: tuple[int, int, int, int]  # the glyphs' box (x0, y0, x1, y1), exclusive ends
+    value: int
+    score: float  # the weakest glyph's correlation with its best template, in [-1, 1]
+    margin: float  # the weakest glyph's lead over the best template of any other digit
+    rectified: bool  # read through the sticker's whole outline (else from the bare glyphs)
+
+
+def _normalize_glyph(ink: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32] | None:
+    """Binary ink image -> unit-norm, zero-mean canvas with the glyph's box scaled to fit."""
+    ys, xs = np.nonzero(ink)
+    if len(xs) < 4:
+        return None
+    crop = ink[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1].astype(np.float32)
+    h, w = crop.shape
+    inner = _CANVAS - 4
+    s = inner / max(h, w)
+    nh, nw = max(1, round(h * s)), max(1, round(w * s))
+    glyph = cv2.resize(crop, (nw, nh), interpolation=cv2.INTER_AREA)
+    canvas = np.zeros((_CANVAS, _CANVAS), dtype=np.float32)
+    y0, x0 = (_CANVAS - nh) // 2, (_CANVAS - nw) // 2
+    canvas[y0 : y0 + nh, x0 : x0 + nw] = glyph
+    v = canvas.reshape(-1) - canvas.mean()
+    return np.asarray((v / (np.linalg.norm(v) + 1e-9)).reshape(_CANVAS, _CANVAS), dtype=np.float32)
+
+
+@lru_cache(maxsize=1)
+def _templates() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+    glyphs, labels = [], []
+    for digit in range(10):
+        for font in _FONTS:
+            for weight in _WEIGHTS:
+                img = np.zeros((128, 128), dtype=np.uint8)
+                cv2.putText(img, str(digit), (40, 92), font, 2.2, 255, weight, cv2.LINE_AA)
+                for squash in _SQUASH:
+                    for shear in _SHEAR:
+                        warp = np.array(
+                            [[1.0, shear, -shear * 64], [0.0, squash, 64 * (1 - squash)]]
+                        )
+                        warped = cv2.warpAffine(img, warp, (128, 128), flags=cv2.INTER_LINEAR)
+                        g = _normalize_glyph((warped > 127).astype(np.uint8))
+                        if g is not None:
+                            glyphs.append(g.reshape(-1))
+                            labels.append(digit)
+    return np.stack(glyphs).astype(np.float32), np.asarray(labels)
+
+
+def read_glyph(ink: npt.NDArray[np.uint8]) -> tuple[int, float, float]:
+    """(digit, score, margin) of one binary glyph image; digit -1 when there is no glyph."""
+    glyph = _normalize_glyph(ink)
+    if glyph is None:
+        return -1, -1.0, 0.0
+    templates, labels = _templates()
+    scores = templates @ glyph.reshape(-1)
+    best = np.full(10, -1.0)
+    np.maximum.at(best, labels, scores)
+    digit = int(np.argmax(best))
+    return digit, float(best[digit]), float(best[digit] - np.delete(best, digit).max())
+
+
+def _order_corners(quad: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """TL, TR, BR, BL for an upright-ish quad (the camera is never upside down)."""
+    s = quad.sum(axis=1)
+    d = quad[:, 0] - quad[:, 1]
+    return np.array(
+        [quad[np.argmin(s)], quad[np.argmax(d)], quad[np.argmax(s)], quad[np.argmin(d)]]
+    )
+
+
+def _sticker_corners(filled: npt.NDArray[np.uint8]) -> npt.NDArray[np.float64] | None:
+    """The four corners of a whole sticker, or None when its outline is not a plausible square
+    seen in perspective (cut by an occluder, merged with another white thing)."""
+    contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    contour = max(contours, key=cv2.contourArea)
+    hull = cv2.convexHull(contour)
+    quad = cv2.approxPolyDP(hull, 0.08 * cv2.arcLength(hull, True), True)
+    if len(quad) != 4 or cv2.contourArea(quad) < 0.85 * cv2.contourArea(contour):
+        return None
+    corners = _order_corners(quad.reshape(4, 2).astype(np.float64))
+    sides = np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)
+    across, down = (sides[1] + sides[3]) / 2, (sides[0] + sides[2]) / 2
+    if sides.min() < 6 or not 1 / 1.8 <= across / down <= 1.8:
+        return None
+    return corners
+
+
+def _read_rectified(
+    image: RgbImage, corners: npt.NDArray[np.float64]
+) -> list[tuple[int, float, float]] | None:
+    """Digits of a whole sticker, read after undoing its perspective."""
+    n = 48
+    dst = np.array([[0, 0], [n - 1, 0], [n - 1, n - 1], [0, n - 1]], dtype=np.float32)
+    homography = cv2.getPerspectiveTransform(corners.astype(np.float32), dst)
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    tag = cv2.warpPerspective(grey, homography, (n, n), flags=cv2.INTER_LINEAR)
+    m = n // 10  # skip the sticker's edge, where the bag's colour bleeds in
+    inner = np.ascontiguousarray(tag[m : n - m, m : n - m])
+    if float(inner.min()) > 0.5 * float(np.percentile(inner, 90)):
+        return None
+    _, ink = cv2.threshold(inner, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
+    glyphs = []
+    for i in sorted(range(1, count), key=lambda i: int(stats[i, cv2.CC_STAT_LEFT])):
+        x, y, bw, bh, area = (int(v) for v in stats[i])
+        if bh < 6 or area < 6:
+            continue  # speckle
+        if x == 0 or y == 0 or x + bw == ink.shape[1] or y + bh == ink.shape[0]:
+            return None  # ink runs off the sticker
+        glyphs.append(read_glyph((labels == i).astype(np.uint8)))
+    return glyphs or None
+
+
+def _similar_glyphs(stats: npt.NDArray[np.int32], i: int) -> npt.NDArray[np.int64]:
+    """Ink components that could be another digit next to component ``i``."""
+    h, area = int(stats[i, cv2.CC_STAT_HEIGHT]), int(stats[i, cv2.CC_STAT_AREA])
+    ok = (stats[:, cv2.CC_STAT_HEIGHT] <= 1.5 * h) & (stats[:, cv2.CC_STAT_AREA] <= 3 * area)
+    ok[0] = False  # label 0 is "not ink"
+    return np.flatnonzero(ok)
+
+
+def find_tags(image: RgbImage, min_glyph_height_px: int = 6) -> list[TagReading]:
+    """Every sticker with whole, readable ink in the image."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
+    paper = cv2.inRange(hsv, PAPER_HSV[0], PAPER_HSV[1])
+    ink = (hsv[..., 2] < INK_MAX_VALUE).astype(np.uint8)
+    _, paper_labels, paper_stats, _ = cv2.connectedComponentsWithStats(paper, connectivity=8)
+    n_ink, ink_labels, raw_stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
+    ink_stats: npt.NDArray[np.int32] = np.asarray(raw_stats, dtype=np.int32)
+    h, w = ink.shape
+    glyphs_by_sticker: dict[int, list[tuple[int, float, float, tuple[int, int, int, int]]]] = {}
+    for i in range(1, n_ink):
+        x, y, bw, bh, area = (int(v) for v in ink_stats[i])
+        if bh < min_glyph_height_px or area < 6 or bw > 3 * bh:
+            continue
+        x0, y0 = max(x - 3, 0), max(y - 3, 0)
+        x1, y1 = min(x + bw + 3, w), min(y + bh + 3, h)
+        blob = (ink_labels[y0:y1, x0:x1] == i).astype(np.uint8)
+        near = cv2.dilate(blob, np.ones((3, 3), np.uint8))
+        far = cv2.dilate(blob, np.ones((5, 5), np.uint8))
+        ring = (far > 0) & (near == 0)
+        if not ring.any() or x0 == 0 or y0 == 0 or x1 == w or y1 == h:
+            continue
+        ring_labels = paper_labels[y0:y1, x0:x1][ring]
+        # Ring pixels may be paper, or ink of a neighbouring glyph of similar size ("12");
+        # anything else (the arm, a bag, the table) means the glyph is cut or not on a sticker.
+        neighbours = ink_labels[y0:y1, x0:x1][ring]
+        foreign = (ring_labels == 0) & ~np.isin(neighbours, _similar_glyphs(ink_stats, i))
+        if np.any(foreign) or not np.any(ring_labels):
+            continue
+        sticker = int(np.bincount(ring_labels[ring_labels > 0]).argmax())
+        if area > 0.5 * paper_stats[sticker, cv2.CC_STAT_AREA]:
+            continue  # a dark object in front of something white, not ink on a sticker
+        digit, score, margin = read_glyph(blob)
+        if digit >= 0:
+            glyphs_by_sticker.setdefault(sticker, []).append((digit, score, margin, (x, y, bw, bh)))
+
+    out: list[TagReading] = []
+    for sticker, glyphs in glyphs_by_sticker.items():
+        glyphs.sort(key=lambda g: g[3][0])
+        xs = [g[3][0] for g in glyphs] + [g[3][0] + g[3][2] for g in glyphs]
+        ys = [g[3][1] for g in glyphs] + [g[3][1] + g[3][3] for g in glyphs]
+        sx, sy, sw, sh = (int(v) for v in paper_stats[sticker, :4])
+        region = paper_labels[sy : sy + sh, sx : sx + sw] == sticker
+        mask = np.zeros((h, w), dtype=np.uint8)
+        # The sticker with its ink: fill the holes the glyphs leave in the paper.
+        filled = region.astype(np.uint8)
+        contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+        mask[sy : sy + sh, sx : sx + sw] = filled
+        readings = [(g[0], g[1], g[2]) for g in glyphs]
+        rectified = False
+        corners = _sticker_corners(filled)
+        if corners is not None:
+            better = _read_rectified(image, corners + np.array([sx, sy]))
+            if better is not None and len(better) == len(glyphs):
+                readings, rectified = better, True
+        value = int("".join(str(r[0]) for r in readings))
+        out.append(
+            TagReading(
+                mask.astype(bool),
+                (sx, sy, sx + sw, sy + sh),
+                (min(xs), min(ys), max(xs), max(ys)),
+                value,
+                min(r[1] for r in readings),
+                min(r[2] for r in readings),
+                rectified,
+            )
+        )
+    return out

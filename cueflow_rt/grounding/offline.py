@@ -1,0 +1,261 @@
+"""The offline grounding backend: HSV colour classes for descriptors, tag reading for order
+numbers, masks from segmentation. Numpy and OpenCV only, no weights.
+
+Colour classes are hue/saturation/value boxes (OpenCV units: H 0-180, S and V 0-255). Red wraps
+around hue 0, so it is two boxes. Stickers are removed from the colour masks first (their white
+paper and black ink would otherwise read as small "plastic" and "black" blobs). A class mask is
+split into connected components; fragments of one object cut apart by an occluder (the arm) are
+joined when what lies between them is not background. Two or more object-sized components of
+the asked class make the result ``Ambiguous``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from cueflow_rt.grounding.digits import TagReading, find_tags
+from cueflow_rt.grounding.instruction import TargetSpec
+from cueflow_rt.grounding.types import (
+    Ambiguous,
+    BoolMask,
+    Grounded,
+    GroundingResult,
+    NotFound,
+    RgbImage,
+    TargetMask,
+)
+
+HsvBox = tuple[tuple[int, int, int], tuple[int, int, int]]
+
+DEFAULT_COLOUR_CLASSES: dict[str, tuple[HsvBox, ...]] = {
+    "black": (((0, 0, 0), (180, 255, 50)),),
+    "plastic": (((0, 0, 138), (180, 32, 255)),),
+    "red": (((0, 110, 60), (5, 255, 255)), ((168, 110, 60), (180, 255, 255))),
+    "brown": (((7, 100, 35), (22, 255, 175)),),
+}
+
+
+@dataclass(frozen=True)
+class OfflineConfig:
+    colour_classes: dict[str, tuple[HsvBox, ...]] = field(
+        default_factory=lambda: dict(DEFAULT_COLOUR_CLASSES)
+    )
+    # Smallest object, as a fraction of the image area (a bag a quarter hidden by the arm at
+    # the far edge of the workspace is still above it at 1280x720).
+    min_area_fraction: float = 0.0004
+    # A second component at least this fraction of the largest one's area is another object.
+    ambiguity_ratio: float = 0.35
+    # Fragments are one object when less than this fraction of the gap between them is background.
+    merge_background_fraction: float = 0.3
+    min_tag_score: float = 0.55
+    min_tag_margin: float = 0.03
+    # Tag -> bag: how far a bag pixel's chromaticity may be from the sticker's surroundings, and
+    # by what factor its brightness may differ (the bag's faces are lit differently).
+    bag_chromaticity_tolerance: float = 0.04
+    bag_brightness_ratio: float = 1.8
+
+
+class OfflineBackend:
+    """Colour and tag grounding from pixels alone."""
+
+    name = "offline"
+    is_oracle = False
+
+    def __init__(self, config: OfflineConfig | None = None) -> None:
+        self.config = config or OfflineConfig()
+
+    def ground(self, image: RgbImage, target: TargetSpec) -> GroundingResult:
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError("expected an RGB uint8 image (H, W, 3)")
+        cfg = self.config
+        tags = [
+            t
+            for t in find_tags(image)
+            if t.score >= cfg.min_tag_score and t.margin >= cfg.min_tag_margin
+        ]
+        if target.tag_value is not None:
+            return self._ground_tag(image, tags, target.tag_value)
+        assert target.descriptor is not None
+        return self._ground_colour(image, tags, target.descriptor)
+
+    # -- descriptors ----------------------------------------------------------------------------
+
+    def _ground_colour(
+        self, image: RgbImage, tags: list[TagReading], descriptor: str
+    ) -> GroundingResult:
+        boxes = self.config.colour_classes.get(descriptor)
+        if boxes is None:
+            known = ", ".join(sorted(self.config.colour_classes))
+            return NotFound(f"no colour model for {descriptor!r} (known: {known})", self.name)
+        hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
+        mask = np.zeros(image.shape[:2], dtype=np.uint8)
+        for lo, hi in boxes:
+            mask |= np.asarray(cv2.inRange(hsv, lo, hi), dtype=np.uint8)
+        for tag in tags:
+            grown = cv2.dilate(tag.mask.astype(np.uint8), np.ones((5, 5), np.uint8))
+            mask[grown > 0] = 0
+        mask = np.asarray(cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)))
+        components = self._components(mask, image)
+        if not components:
+            return NotFound(f"nothing {descriptor} in view", self.name)
+        components.sort(key=lambda m: -int(m.sum()))
+        areas = [int(m.sum()) for m in components]
+        total = float(sum(areas))
+        candidates = [
+            TargetMask.from_mask(m, a / total, descriptor)
+            for m, a in zip(components, areas, strict=True)
+        ]
+        rivals = [c for c in candidates[1:] if c.area >= self.config.ambiguity_ratio * areas[0]]
+        if rivals:
+            return Ambiguous(
+                (candidates[0], *rivals),
+                f"{len(rivals) + 1} {descriptor} objects of similar size",
+                self.name,
+            )
+        return Grounded(candidates[0], tuple(candidates[1:]), self.name)
+
+    def _components(self, mask: npt.NDArray[np.uint8], image: RgbImage) -> list[BoolMask]:
+        h, w = mask.shape
+        min_area = self.config.min_area_fraction * h * w
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        # Keep fragments down to a quarter of the object size: they may join a bigger piece.
+        pieces = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area / 4]
+        pieces.sort(key=lambda i: -int(stats[i, cv2.CC_STAT_AREA]))
+        masks = [labels == i for i in pieces]
+        background = _background_like(image) if len(masks) > 1 else None
+        merged: list[BoolMask] = []
+        for m in masks:
+            for j, big in enumerate(merged):
+                if background is not None and self._same_object(big, m, background):
+                    merged[j] = big | m
+                    break
+            else:
+                merged.append(m)
+        return [m for m in merged if m.sum() >= min_area]
+
+    def _same_object(self, a: BoolMask, b: BoolMask, background: BoolMask) -> bool:
+        union = (a | b).astype(np.uint8)
+        points = cv2.findNonZero(union)
+        hull = cv2.convexHull(points)
+        region = np.zeros_like(union)
+        cv2.fillConvexPoly(region, hull, 1)
+        gap = (region > 0) & ~(a | b)
+        n_gap = int(gap.sum())
+        if n_gap == 0:
+            return True
+        return float(background[gap].mean()) < self.config.merge_background_fraction
+
+    # -- tags -----------------------------------------------------------------------------------
+
+    def _ground_tag(self, image: RgbImage, tags: list[TagReading], value: int) -> GroundingResult:
+        matches = [i for i, t in enumerate(tags) if t.value == value]
+        if not matches:
+            seen = sorted({t.value for t in tags})
+            what = ", ".join(map(str, seen)) if seen else "none"
+            return NotFound(f"no tag reads {value} (legible tags: {what})", self.name)
+        bags = self._bags_of_tags(image, tags)
+        masks = [TargetMask.from_mask(bags[i], tags[i].score, f"order {value}") for i in matches]
+        masks.sort(key=lambda m: -m.score)
+        if len(masks) > 1:
+            return Ambiguous(tuple(masks), f"{len(masks)} tags read {value}", self.name)
+        others = tuple(
+            TargetMask.from_mask(bags[i], t.score, f"order {t.value}")
+            for i, t in enumerate(tags)
+            if t.value != value
+        )
+        return Grounded(masks[0], others, self.name)
+
+    def _bags_of_tags(self, image: RgbImage, tags: list[TagReading]) -> list[BoolMask]:
+        """The bag under each sticker: the pixels of the sticker's surrounding colour, connected
+        to the sticker, within a window sized from the sticker (a bag is about two stickers wide
+        and high, plus its top and side faces); touching bags of one colour are split between
+        their stickers, and a bag whose own sticker is hidden cannot join a neighbour's beyond
+        the window."""
+        cfg = self.config
+        h, w = image.shape[:2]
+        centres, sides = [], []
+        for t in tags:
+            bx0, by0, bx1, by1 = t.sticker_box
+            ys, xs = np.nonzero(t.mask[by0:by1, bx0:bx1])
+            centres.append((float(xs.mean()) + bx0, float(ys.mean()) + by0))
+            sides.append(float(np.sqrt(len(xs))))
+        reach = int(4 * max(sides)) + 4
+        x0 = max(min(t.sticker_box[0] for t in tags) - reach, 0)
+        y0 = max(min(t.sticker_box[1] for t in tags) - reach, 0)
+        x1 = min(max(t.sticker_box[2] for t in tags) + reach, w)
+        y1 = min(max(t.sticker_box[3] for t in tags) + reach, h)
+        roi = np.ascontiguousarray(image[y0:y1, x0:x1])
+        # Chromaticity (r, g) / (r + g + b) is unchanged by shading, so every lit face of one
+        # bag has the same value; brightness is only loosely bounded.
+        rgb = roi.astype(np.float32) + 1.0
+        total = rgb.sum(axis=2)
+        chroma_rg = rgb[..., :2] / total[..., None]
+        bag_like = np.zeros(roi.shape[:2], dtype=bool)
+        seeds: list[BoolMask] = []
+        for tag, side in zip(tags, sides, strict=True):
+            sticker = tag.mask[y0:y1, x0:x1].astype(np.uint8)
+            k = max(3, int(side * 0.25) | 1)
+            inner = cv2.dilate(sticker, np.ones((3, 3), np.uint8))
+            outer = cv2.dilate(sticker, np.ones((k, k), np.uint8))
+            ring = (outer > 0) & (inner == 0)
+            ref_rg = np.median(chroma_rg[ring], axis=0)
+            ref_total = float(np.median(total[ring]))
+            close = np.linalg.norm(chroma_rg - ref_rg, axis=2) < cfg.bag_chromaticity_tolerance
+            bright = (total > ref_total / cfg.bag_brightness_ratio) & (
+                total < ref_total * cfg.bag_brightness_ratio
+            )
+            bag_like |= close & bright
+            bag_like |= sticker > 0
+            seeds.append(outer > 0)
+        # Touching bags of one colour: each pixel goes to the nearest sticker, distance measured
+        # in sticker sides and stretched below the sticker (a bag rises above its sticker more
+        # than it extends under it) -- then only the part connected to that sticker is kept.
+        rows, cols = np.mgrid[0 : y1 - y0, 0 : x1 - x0].astype(np.float32)
+        costs = np.empty((len(tags), y1 - y0, x1 - x0), dtype=np.float32)
+        for i, ((tx, ty), side) in enumerate(zip(centres, sides, strict=True)):
+            dx = (cols - (tx - x0)) / side
+            dy = (rows - (ty - y0)) / side
+            dy = np.where(dy > 0, 2.0 * dy, 0.7 * dy)
+            cost = np.sqrt(dx * dx + dy * dy)
+            cost[(np.abs(dx) > 2.2) | (dy > 2.6) | (dy < -2.1)] = np.inf
+            costs[i] = cost
+        owner = np.argmin(costs, axis=0)
+        reachable = np.isfinite(costs.min(axis=0))
+        out = []
+        for i, tag in enumerate(tags):
+            mine = (bag_like & reachable & (owner == i)).astype(np.uint8)
+            mine |= seeds[i].astype(np.uint8) & bag_like.astype(np.uint8)
+            _, labels = cv2.connectedComponents(mine, connectivity=4)
+            keep = np.unique(labels[seeds[i] & (mine > 0)])
+            region = np.asarray(
+                cv2.morphologyEx(
+                    np.isin(labels, keep[keep > 0]).astype(np.uint8),
+                    cv2.MORPH_OPEN,
+                    np.ones((3, 3), np.uint8),
+                )
+            )
+            full = np.zeros((h, w), dtype=bool)
+            full[y0:y1, x0:x1] = (region > 0) | tag.mask[y0:y1, x0:x1]
+            out.append(full)
+        return out
+
+
+def _background_like(image: RgbImage) -> BoolMask:
+    """Pixels close to one of the two most common colours (the table and the wall behind it, in
+    any view where the workspace fills the frame)."""
+    small = cv2.resize(image, (64, 36), interpolation=cv2.INTER_AREA)
+    q = (small // 32).reshape(-1, 3).astype(np.int64)
+    keys = q[:, 0] * 64 + q[:, 1] * 8 + q[:, 2]
+    counts = np.bincount(keys, minlength=512)
+    top = np.argsort(counts)[-2:]
+    lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
+    small_lab = cv2.cvtColor(small, cv2.COLOR_RGB2LAB).reshape(-1, 3).astype(np.float32)
+    out = np.zeros(image.shape[:2], dtype=bool)
+    for key in top:
+        ref = np.median(small_lab[keys == key], axis=0)
+        out |= np.linalg.norm(lab - ref, axis=2) < 14.0
+    return out
