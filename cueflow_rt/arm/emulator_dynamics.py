@@ -69,6 +69,10 @@ class DynamicsParams:
     # Reflected rotor inertia, kg m^2 (geared joints): keeps the wrist's inertia above zero.
     armature: tuple[float, ...] = (0.02, 0.02, 0.02, 0.005, 0.005, 0.005)
     friction: tuple[float, ...] = (0.3, 0.3, 0.3, 0.05, 0.05, 0.05)  # N m s/rad, disabled
+    # Coulomb friction of an unpowered geared joint, N m: a limp joint whose gravity torque is
+    # below it stays put (the folded arm's wrist does not flop when the power goes), one above
+    # it falls (the shoulder of a raised arm).
+    stiction: tuple[float, ...] = (0.5, 0.5, 0.5, 0.3, 0.3, 0.3)
     estop_damping: tuple[float, ...] = (40.0, 40.0, 40.0, 5.0, 5.0, 5.0)  # N m s/rad, e-stop
     gripper_speed: float = 0.1  # m/s
     reached_tolerance: float = 1e-3  # rad, for the "target reached" flag of 0x2A1
@@ -111,6 +115,7 @@ class PiperDynamics:
         self._mass = np.array([m for _, _, m in self.params.masses])
         self._armature = np.asarray(self.params.armature, dtype=np.float64)
         self._friction = np.asarray(self.params.friction, dtype=np.float64)
+        self._stiction = np.asarray(self.params.stiction, dtype=np.float64)
         self._estop_damping = np.asarray(self.params.estop_damping, dtype=np.float64)
 
         # Mechanical stops: the vendor limits (the arm cannot be driven past them).
@@ -281,6 +286,10 @@ class PiperDynamics:
         # Gravity against damping, implicit in the damping so a stiff damper stays stable.
         for mask, damping in ((damped, self._estop_damping), (limp, self._friction)):
             qd[mask] = ((qd + h * torque / inertia) / (1.0 + h * damping / inertia))[mask]
+        # Coulomb friction on limp joints: it takes up to stiction/inertia*h of speed per substep
+        # and never reverses the motion.
+        grip = self._stiction * h / inertia
+        qd[limp] = (np.sign(qd) * np.maximum(np.abs(qd) - grip, 0.0))[limp]
         # Motor torque, as the driver feedback (0x251-0x256) would report it: the servo carries
         # gravity and the acceleration it commands; the e-stop damper only resists motion.
         effort = np.zeros(N_JOINTS)
