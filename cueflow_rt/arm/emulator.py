@@ -403,7 +403,9 @@ def emulate_arm_main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGUSR1, on_silence)
     signal.signal(signal.SIGUSR2, on_silence)
     if args.seconds > 0:
-        threading.Timer(args.seconds, stop.set).start()
+        timer = threading.Timer(args.seconds, stop.set)
+        timer.daemon = True  # a SIGTERM before it fires must not wait for it
+        timer.start()
     print(f"emulated PiPER ({args.firmware}) on {interface}:{channel}", flush=True)
     try:
         emulator.run(stop)
