@@ -172,8 +172,8 @@ class OfflineBackend:
     def _bags_of_tags(self, image: RgbImage, tags: list[TagReading]) -> list[BoolMask]:
         """The bag under each sticker: the pixels of the sticker's surrounding colour, connected
         to the sticker, within a window sized from the sticker (a bag is about two stickers wide
-        and high, plus its top and side faces); touching bags of one colour are split between
-        their stickers, and a bag whose own sticker is hidden cannot join a neighbour's beyond
+        and high, plus its top and side faces). Touching bags of one colour are split between
+        their stickers, so a bag whose own sticker is hidden cannot join a neighbour's beyond
         the window."""
         cfg = self.config
         h, w = image.shape[:2]
@@ -183,63 +183,55 @@ class OfflineBackend:
             ys, xs = np.nonzero(t.mask[by0:by1, bx0:bx1])
             centres.append((float(xs.mean()) + bx0, float(ys.mean()) + by0))
             sides.append(float(np.sqrt(len(xs))))
-        reach = int(4 * max(sides)) + 4
-        x0 = max(min(t.sticker_box[0] for t in tags) - reach, 0)
-        y0 = max(min(t.sticker_box[1] for t in tags) - reach, 0)
-        x1 = min(max(t.sticker_box[2] for t in tags) + reach, w)
-        y1 = min(max(t.sticker_box[3] for t in tags) + reach, h)
-        roi = np.ascontiguousarray(image[y0:y1, x0:x1])
-        # Chromaticity (r, g) / (r + g + b) is unchanged by shading, so every lit face of one
-        # bag has the same value; brightness is only loosely bounded.
-        rgb = roi.astype(np.float32) + 1.0
-        total = rgb.sum(axis=2)
-        chroma_rg = rgb[..., :2] / total[..., None]
-        bag_like = np.zeros(roi.shape[:2], dtype=bool)
-        seeds: list[BoolMask] = []
-        for tag, side in zip(tags, sides, strict=True):
+        out = []
+        for i, tag in enumerate(tags):
+            (tx, ty), side = centres[i], sides[i]
+            x0, x1 = max(int(tx - 2.3 * side), 0), min(int(tx + 2.3 * side) + 1, w)
+            y0, y1 = max(int(ty - 3.1 * side), 0), min(int(ty + 1.4 * side) + 1, h)
+            # Chromaticity (r, g) / (r + g + b) does not change with shading, so every lit face
+            # of one bag has the same value; brightness is only loosely bounded.
+            rgb = image[y0:y1, x0:x1].astype(np.float32) + 1.0
+            total = rgb.sum(axis=2)
+            chroma = rgb[..., :2] / total[..., None]
             sticker = tag.mask[y0:y1, x0:x1].astype(np.uint8)
             k = max(3, int(side * 0.25) | 1)
             inner = cv2.dilate(sticker, np.ones((3, 3), np.uint8))
-            outer = cv2.dilate(sticker, np.ones((k, k), np.uint8))
-            ring = (outer > 0) & (inner == 0)
-            ref_rg = np.median(chroma_rg[ring], axis=0)
+            seed = cv2.dilate(sticker, np.ones((k, k), np.uint8)) > 0
+            ring = seed & (inner == 0)
+            ref = np.median(chroma[ring], axis=0)
             ref_total = float(np.median(total[ring]))
-            close = np.linalg.norm(chroma_rg - ref_rg, axis=2) < cfg.bag_chromaticity_tolerance
-            bright = (total > ref_total / cfg.bag_brightness_ratio) & (
-                total < ref_total * cfg.bag_brightness_ratio
-            )
-            bag_like |= close & bright
-            bag_like |= sticker > 0
-            seeds.append(outer > 0)
-        # Touching bags of one colour: each pixel goes to the nearest sticker, distance measured
-        # in sticker sides and stretched below the sticker (a bag rises above its sticker more
-        # than it extends under it) -- then only the part connected to that sticker is kept.
-        rows, cols = np.mgrid[0 : y1 - y0, 0 : x1 - x0].astype(np.float32)
-        costs = np.empty((len(tags), y1 - y0, x1 - x0), dtype=np.float32)
-        for i, ((tx, ty), side) in enumerate(zip(centres, sides, strict=True)):
-            dx = (cols - (tx - x0)) / side
-            dy = (rows - (ty - y0)) / side
-            dy = np.where(dy > 0, 2.0 * dy, 0.7 * dy)
-            cost = np.sqrt(dx * dx + dy * dy)
-            cost[(np.abs(dx) > 2.2) | (dy > 2.6) | (dy < -2.1)] = np.inf
-            costs[i] = cost
-        owner = np.argmin(costs, axis=0)
-        reachable = np.isfinite(costs.min(axis=0))
-        out = []
-        for i, tag in enumerate(tags):
-            mine = (bag_like & reachable & (owner == i)).astype(np.uint8)
-            mine |= seeds[i].astype(np.uint8) & bag_like.astype(np.uint8)
-            _, labels = cv2.connectedComponents(mine, connectivity=4)
-            keep = np.unique(labels[seeds[i] & (mine > 0)])
+            d = chroma - ref
+            bag_like = (
+                (d[..., 0] ** 2 + d[..., 1] ** 2 < cfg.bag_chromaticity_tolerance**2)
+                & (total > ref_total / cfg.bag_brightness_ratio)
+                & (total < ref_total * cfg.bag_brightness_ratio)
+            ) | (sticker > 0)
+            # Each pixel goes to the nearest sticker, in sticker sides, stretched below the
+            # sticker (a bag rises above its sticker more than it extends under it).
+            rows, cols = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+            best = np.full((y1 - y0, x1 - x0), np.inf, dtype=np.float32)
+            mine = np.zeros_like(bag_like)
+            for j, ((cx, cy), s) in enumerate(zip(centres, sides, strict=True)):
+                dx = (cols - cx) / s
+                dy = (rows - cy) / s
+                dy = np.where(dy > 0, 2.0 * dy, 0.7 * dy)
+                cost = dx * dx + dy * dy
+                cost[(np.abs(dx) > 2.2) | (dy > 2.6) | (dy < -2.1)] = np.inf
+                closer = cost < best
+                best = np.where(closer, cost, best)
+                mine = np.where(closer, j == i, mine)
+            keep = (bag_like & mine & np.isfinite(best)) | (seed & bag_like)
+            _, labels = cv2.connectedComponents(keep.astype(np.uint8), connectivity=4)
+            ids = np.unique(labels[seed & keep])
             region = np.asarray(
                 cv2.morphologyEx(
-                    np.isin(labels, keep[keep > 0]).astype(np.uint8),
+                    np.isin(labels, ids[ids > 0]).astype(np.uint8),
                     cv2.MORPH_OPEN,
                     np.ones((3, 3), np.uint8),
                 )
             )
             full = np.zeros((h, w), dtype=bool)
-            full[y0:y1, x0:x1] = (region > 0) | tag.mask[y0:y1, x0:x1]
+            full[y0:y1, x0:x1] = (region > 0) | (sticker > 0)
             out.append(full)
         return out
 

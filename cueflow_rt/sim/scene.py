@@ -197,14 +197,14 @@ def _hides(
     q: tuple[float, float],
     rq: float,
     viewer: Array,
-    cfg: SceneConfig,
+    separation: float,
 ) -> bool:
     """Whether two bags overlap too much in azimuth as seen from the camera's mount."""
     dp, dq = np.hypot(*(np.asarray(p) - viewer)), np.hypot(*(np.asarray(q) - viewer))
     ap = np.arctan2(p[1] - viewer[1], p[0] - viewer[0])
     aq = np.arctan2(q[1] - viewer[1], q[0] - viewer[0])
     half = np.arcsin(min(1.0, rp / dp)) + np.arcsin(min(1.0, rq / dq))
-    return bool(abs(ap - aq) < cfg.min_bag_separation * half)
+    return bool(abs(ap - aq) < separation * half)
 
 
 def _place(
@@ -213,30 +213,35 @@ def _place(
     viewer: Array,
     rng: np.random.Generator,
     cfg: SceneConfig,
-    tries: int = 400,
+    tries: int = 200,
 ) -> list[tuple[float, float]]:
-    """Rejection-sample centres so footprints (radii) keep a per-scene random gap, and bags (the
-    first ``n_bags``) do not stand behind one another as seen from the camera."""
+    """Rejection-sample centres so footprints (radii) keep a per-scene random gap and bags (the
+    first ``n_bags``) do not stand behind one another as seen from the camera. Bags are placed
+    first and must fit; a distractor that does not fit is left out (fewer centres returned)."""
     x0, x1, y0, y1 = cfg.bag_region
     gap = rng.uniform(*cfg.gap_range_m)
-    for _ in range(tries):
+    separation = cfg.min_bag_separation
+    for attempt in range(tries):
         placed: list[tuple[float, float]] = []
         for i, r in enumerate(footprints):
             for _ in range(60):
                 p = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
                 if all(
                     np.hypot(p[0] - q[0], p[1] - q[1]) >= r + rq + gap
-                    and not (i < n_bags and j < n_bags and _hides(p, r, q, rq, viewer, cfg))
+                    and not (i < n_bags and j < n_bags and _hides(p, r, q, rq, viewer, separation))
                     for j, (q, rq) in enumerate(zip(placed, footprints, strict=False))
                 ):
                     placed.append(p)
                     break
             else:
                 break
-        if len(placed) == len(footprints):
+        if len(placed) >= n_bags:
             return placed
+        # Crowded: shrink the gap, and late on let bags overlap a little more in view.
         gap = max(cfg.gap_range_m[0], gap * 0.9)
-    raise RuntimeError("could not place the scene's objects; widen SceneConfig.bag_region")
+        if attempt > tries // 2:
+            separation = max(0.5, separation * 0.98)
+    raise RuntimeError("could not place the scene's bags; widen SceneConfig.bag_region")
 
 
 def make_scene(
@@ -279,7 +284,7 @@ def make_scene(
         bags.append(Bag(spec, Pose.from_xyz_yaw(x, y, 0.0, float(yaw))))
     clutter = [
         ClutterItem(c, Pose.from_xyz_yaw(x, y, 0.0, float(rng.uniform(-np.pi, np.pi))))
-        for c, (x, y) in zip(clutter_specs, centres[len(specs) :], strict=True)
+        for c, (x, y) in zip(clutter_specs, centres[len(specs) :], strict=False)
     ]
     bx, by, byaw = cfg.drop_box_xy_yaw
     spread = np.asarray(cfg.q_jitter_rad)
