@@ -160,3 +160,24 @@ def test_wrist_camera_sees_a_bag_up_close(
     frame = renderer.render(scene.world, camera, with_ids=True)
     assert frame.rgb.shape == (480, 640, 3)
     assert frame.object_mask(bag.name).mean() > 0.1
+
+
+def test_policy_view_matches_the_transformed_full_frame(
+    cameras: CameraSetup, renderer: Renderer
+) -> None:
+    from cueflow_rt.grounding.transform import Mode, PolicyImageTransform
+    from cueflow_rt.sim.render import render_policy_view
+
+    scene = build_scene(Setting.III, 2, Viewpoint.TRAINING, cameras)
+    camera = scene.third_person.camera(0)
+    modes: tuple[Mode, ...] = ("letterbox", "crop", "stretch")
+    for mode in modes:
+        t = PolicyImageTransform(1280, 720, 224, 224, 14, mode)
+        direct = render_policy_view(renderer, scene.world, camera, t, with_ids=True)
+        full = renderer.render(scene.world, camera, with_ids=True)
+        assert direct.rgb.shape == (224, 224, 3) and direct.ids is not None and full.ids is not None
+        resized = t.apply(full.ids, interpolation=cv2.INTER_NEAREST)
+        # Same geometry: the id images agree except along edges.
+        assert np.mean(direct.ids == resized) > 0.97, mode
+        diff = np.abs(direct.rgb.astype(int) - t.apply(full.rgb).astype(int))
+        assert np.median(diff) <= 2, mode

@@ -37,8 +37,8 @@ from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.templates import prompt_for
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import Grounded
-from cueflow_rt.sim.render import Frame, Renderer, RenderOptions
-from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
+from cueflow_rt.sim.render import Frame, Renderer, RenderOptions, render_policy_view
+from cueflow_rt.sim.scene import Scene, Setting, Viewpoint, wrist_camera
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 
@@ -55,6 +55,9 @@ class CellResult:
     ious: list[float] = field(default_factory=list)
     peak_hits: int = 0
     times_ms: list[float] = field(default_factory=list)
+    misses: list[str] = field(
+        default_factory=list
+    )  # "seed: what happened", for a person to look at
 
     def summary(self) -> dict[str, object]:
         def med(xs: list[float]) -> float | None:
@@ -77,6 +80,7 @@ class CellResult:
             "cue_peak_on_target": round(self.peak_hits / self.n, 4) if self.n else None,
             "median_iou": med(self.ious),
             "median_ground_ms": med(self.times_ms),
+            "misses": self.misses[:20],
         }
 
 
@@ -107,6 +111,7 @@ def score_frame(
     if not isinstance(parsed, ParsedInstruction) or parsed.target != truth_spec(scene):
         cell.parse_failures += 1
         cell.outcomes["parse_failure"] = cell.outcomes.get("parse_failure", 0) + 1
+        cell.misses.append(f"{scene.seed}: parse {parsed}")
         return
     t0 = time.perf_counter()
     result = backend.ground(frame.rgb, parsed.target)
@@ -114,12 +119,14 @@ def score_frame(
     kind = type(result).__name__
     cell.outcomes[kind] = cell.outcomes.get(kind, 0) + 1
     if not isinstance(result, Grounded):
+        cell.misses.append(f"{scene.seed}: {kind}: {getattr(result, 'reason', '')}")
         return
     assert frame.ids is not None
     target_id = frame.names.index(scene.target) + 1
     predicted = result.target.mask
     under = np.bincount(frame.ids[predicted], minlength=256)
     if int(np.argmax(under)) != target_id:
+        cell.misses.append(f"{scene.seed}: wrong object id {int(np.argmax(under))}")
         return
     cell.correct += 1
     truth = frame.ids == target_id
@@ -166,6 +173,36 @@ def occlude_target(
     return None
 
 
+def render_timings(
+    kinematics: PiperKinematics,
+    cameras: CameraSetup,
+    transform: PolicyImageTransform,
+    n: int,
+) -> dict[str, float]:
+    """Median ms to render each view of ``n`` setting-III scenes (noise off)."""
+    quiet = Renderer(kinematics, RenderOptions(noise_std=0.0))
+    wrist_t = PolicyImageTransform(cameras.wrist.width, cameras.wrist.height)
+    times: dict[str, list[float]] = {}
+    for seed in range(n):
+        scene = build_scene(Setting.III, seed, Viewpoint.TRAINING, cameras)
+        third = scene.third_person.camera(0)
+        wrist = wrist_camera(scene, kinematics.flange_pose(scene.world.arm.q))
+        views = (
+            ("third_person 1280x720", third, None),
+            ("third_person policy 224x224", third, transform),
+            ("wrist 640x480", wrist, None),
+            ("wrist policy 224x224", wrist, wrist_t),
+        )
+        for name, camera, resize in views:
+            t0 = time.perf_counter()
+            if resize is None:
+                quiet.render(scene.world, camera)
+            else:
+                render_policy_view(quiet, scene.world, camera, resize)
+            times.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
+    return {name: round(statistics.median(ts), 2) for name, ts in times.items()}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cueflow bench grounding", description=__doc__)
     parser.add_argument("--scenes", type=int, default=500, help="scenes per setting and viewpoint")
@@ -174,6 +211,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--noise", type=float, default=2.0, help="pixel noise std, uint8 levels")
     parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--render-scenes", type=int, default=50, help="scenes for render timing")
     parser.add_argument("--json", type=str, default="", help="write the summary here")
     args = parser.parse_args(argv)
 
@@ -184,6 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     k = cameras.third_person
     transform = PolicyImageTransform(k.width, k.height)
 
+    timings = render_timings(kinematics, cameras, transform, args.render_scenes)
     cells: list[CellResult] = []
     jobs = [(s, v) for s in Setting for v in Viewpoint]
     total = len(jobs) * args.scenes + len(Setting) * args.occlusion_scenes
@@ -253,9 +292,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         misses = {k: v for k, v in outcomes.items() if k != "Grounded"}
         if misses:
             print(f"  {s['setting']} {s['viewpoint']} {s['condition']}: {misses}")
+            examples = s["misses"]
+            assert isinstance(examples, list)
+            print(f"    e.g. {examples[:3]}")
+    print("render, median ms:", ", ".join(f"{k} {v}" for k, v in timings.items()))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "cells": summaries}, f, indent=2)
+            json.dump({"args": vars(args), "cells": summaries, "render_ms": timings}, f, indent=2)
     return 0
 
 

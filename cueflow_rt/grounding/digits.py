@@ -208,7 +208,15 @@ def find_tags(image: RgbImage, min_glyph_height_px: int = 6) -> list[TagReading]
         glyphs.sort(key=lambda g: g[3][0])
         xs = [g[3][0] for g in glyphs] + [g[3][0] + g[3][2] for g in glyphs]
         ys = [g[3][1] for g in glyphs] + [g[3][1] + g[3][3] for g in glyphs]
-        sx, sy, sw, sh = (int(v) for v in paper_stats[sticker, :4])
+        # The sticker is the paper around the glyphs -- but only near them: a white bag touching
+        # the sticker joins its paper component and must not become part of the tag.
+        gh = max(g[3][3] for g in glyphs)
+        gx0, gx1 = min(xs), max(xs)
+        gy0, gy1 = min(ys), max(ys)
+        reach = int(1.0 * gh) + 2
+        px, py, pw, ph = (int(v) for v in paper_stats[sticker, :4])
+        sx, sy = max(px, gx0 - reach), max(py, gy0 - reach)
+        sw, sh = min(px + pw, gx1 + reach) - sx, min(py + ph, gy1 + reach) - sy
         region = paper_labels[sy : sy + sh, sx : sx + sw] == sticker
         mask = np.zeros((h, w), dtype=np.uint8)
         # The sticker with its ink: fill the holes the glyphs leave in the paper.

@@ -401,3 +401,49 @@ class _Context:
             flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_TRANSPARENT,
         )
+
+
+class PolicyResize(Protocol):
+    """The geometry of a policy's image transform (``grounding.PolicyImageTransform`` has it)."""
+
+    @property
+    def source_width(self) -> int: ...
+    @property
+    def source_height(self) -> int: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    @property
+    def resized_size(self) -> tuple[int, int]: ...
+    @property
+    def offset(self) -> tuple[int, int]: ...
+
+
+def render_policy_view(
+    renderer: Renderer,
+    world: WorldState,
+    camera: Camera,
+    resize: PolicyResize,
+    *,
+    with_ids: bool = False,
+) -> Frame:
+    """The policy's downscaled copy of a camera, rendered directly at the resized size (scaled
+    intrinsics) and padded or cropped like the policy's transform: the same geometry as
+    transforming the full-resolution frame, at a fraction of the cost. The returned frame's
+    camera is the scaled one (before padding)."""
+    k = camera.intrinsics
+    if (k.width, k.height) != (resize.source_width, resize.source_height):
+        raise ValueError("the transform is for another camera resolution")
+    rw, rh = resize.resized_size
+    small = renderer.render(world, camera.with_resolution(rw, rh), with_ids=with_ids)
+    ox, oy = resize.offset
+    x0, y0 = max(ox, 0), max(oy, 0)
+    x1, y1 = min(ox + rw, resize.width), min(oy + rh, resize.height)
+    rgb = np.zeros((resize.height, resize.width, 3), dtype=np.uint8)
+    rgb[y0:y1, x0:x1] = small.rgb[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
+    ids = None
+    if small.ids is not None:
+        ids = np.zeros((resize.height, resize.width), dtype=np.uint8)
+        ids[y0:y1, x0:x1] = small.ids[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
+    return Frame(rgb, small.camera, ids, small.names)
