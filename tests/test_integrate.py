@@ -12,7 +12,8 @@ import torch
 from cueflow_rt import ArrayLayoutError, CueflowError, NonFiniteError, _rust
 from cueflow_rt.integrate import sample_chunk
 
-SHAPES = [(1, 50, 32), (1, 16, 7), (4, 10, 7), (3, 1, 1), (2, 8, 5), (8, 50, 14)]
+# Covers the tiled path (D <= 256), the row path for long rows (D > 256) and batches.
+SHAPES = [(1, 50, 32), (1, 16, 7), (4, 10, 7), (3, 1, 1), (2, 8, 5), (8, 50, 14), (2, 3, 300)]
 
 
 def torch_step(
