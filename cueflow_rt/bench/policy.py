@@ -1,0 +1,172 @@
+"""Benchmark: the built-in policy's chunk latency on one CPU thread, steered vs unsteered, and
+the Rust vs torch integrator inside the real sampling loop.
+
+``cueflow bench policy`` (or ``python -m cueflow_rt.bench.policy``). Untrained weights (the cost
+does not depend on their values) with a non-zero adapter head, so steering does real work. All
+variants run interleaved, one chunk each per round in a rotating order, so drift in the machine's
+load hits them alike. A chunk is ``encode_prefix`` + (adapter ``prepare``) + N flow steps; the
+``loop`` rows time the N steps alone, with the prefix and cue context prepared beforehand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+
+def _percentiles(samples_ms: list[float]) -> dict[str, float]:
+    a = np.asarray(samples_ms)
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "mean_ms": float(a.mean()),
+    }
+
+
+def run(
+    rounds: int = 300, warmup: int = 20, num_steps: int = 10, seed: int = 0
+) -> dict[str, object]:
+    import torch
+
+    from cueflow_rt.policy import BaseConfig, CueflowVLA, WordTokenizer, collate_samples
+    from cueflow_rt.policy.model import count_parameters
+    from cueflow_rt.policy.sampling import flow_times, integrate_torch
+    from cueflow_rt.policy.synthetic import SyntheticFlowDataset
+    from cueflow_rt.steer import AdapterConfig, CueAdapter, SteeredSampler
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    cfg = BaseConfig()
+    base = CueflowVLA(cfg).eval()
+    adapter = CueAdapter(AdapterConfig.for_policy(base.spec, cfg.cue_grid)).eval()
+    with torch.no_grad():
+        adapter.film.out.weight.normal_(0.0, 0.05)
+    sample = SyntheticFlowDataset(cfg, episodes=1, frames_per_episode=1)[0]
+    batch = collate_samples([sample])
+    obs = batch.observation(WordTokenizer(cfg.vocab, cfg.max_tokens))
+    cue = batch.cue
+    noise = torch.randn(1, cfg.horizon, cfg.action_dim)
+
+    unsteered = SteeredSampler(base, None, "rust")
+    steered_rust = SteeredSampler(base, adapter, "rust")
+    steered_torch = SteeredSampler(base, adapter, "torch")
+    unsteered_torch = SteeredSampler(base, None, "torch")
+
+    with torch.no_grad():
+        prefix = base.encode_prefix(obs)
+        context = adapter.prepare(cue, flow_times(num_steps))
+
+    def loop_only(modulate: bool) -> Callable[[], object]:
+        def field(
+            x: torch.Tensor, tau: float
+        ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+            v, feature = base.step(prefix, x, torch.full((1,), tau))
+            if not modulate:
+                return v, None, None
+            g, b = adapter.modulation(context, feature, tau)
+            return v, g, b
+
+        def go() -> object:
+            with torch.no_grad():
+                return integrate_torch(noise, num_steps, field)
+
+        return go
+
+    variants: dict[str, Callable[[], object]] = {
+        "chunk unsteered (rust)": lambda: unsteered.sample(obs, None, noise, num_steps),
+        "chunk steered (rust)": lambda: steered_rust.sample(obs, cue, noise, num_steps),
+        "chunk unsteered (torch)": lambda: unsteered_torch.sample(obs, None, noise, num_steps),
+        "chunk steered (torch)": lambda: steered_torch.sample(obs, cue, noise, num_steps),
+        "loop unsteered (torch, prefix cached)": loop_only(False),
+        "loop steered (torch, prefix+cue cached)": loop_only(True),
+    }
+    names = list(variants)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(warmup + rounds):
+        for i in range(len(names)):
+            name = names[(r + i) % len(names)]
+            t0 = time.perf_counter_ns()
+            variants[name]()
+            dt = (time.perf_counter_ns() - t0) / 1e6
+            if r >= warmup:
+                times[name].append(dt)
+    stats = {n: _percentiles(t) for n, t in times.items()}
+
+    def ratio(a: str, b: str, key: str = "p50_ms") -> float:
+        return stats[a][key] / stats[b][key]
+
+    steered_chunk = np.asarray(times["chunk steered (rust)"])
+    plain_chunk = np.asarray(times["chunk unsteered (rust)"])
+    return {
+        "config": {
+            "horizon": cfg.horizon,
+            "action_dim": cfg.action_dim,
+            "num_steps": num_steps,
+            "rounds": rounds,
+            "threads": torch.get_num_threads(),
+        },
+        "parameters": {
+            "base": count_parameters(base),
+            "expert": count_parameters(base.expert_parameters()),
+            "adapter": count_parameters(adapter),
+            "adapter_deployed": adapter.deployment_parameters(),
+        },
+        "latency": stats,
+        "ratios": {
+            "steered_over_unsteered_rust_p50": ratio(
+                "chunk steered (rust)", "chunk unsteered (rust)"
+            ),
+            "steered_over_unsteered_rust_mean": float(steered_chunk.mean() / plain_chunk.mean()),
+            "steered_over_unsteered_loop_p50": ratio(
+                "loop steered (torch, prefix+cue cached)", "loop unsteered (torch, prefix cached)"
+            ),
+            "torch_over_rust_steered_p50": ratio("chunk steered (torch)", "chunk steered (rust)"),
+            "torch_over_rust_unsteered_p50": ratio(
+                "chunk unsteered (torch)", "chunk unsteered (rust)"
+            ),
+        },
+    }
+
+
+def format_report(result: dict[str, object]) -> str:
+    latency = result["latency"]
+    ratios = result["ratios"]
+    params = result["parameters"]
+    assert isinstance(latency, dict) and isinstance(ratios, dict) and isinstance(params, dict)
+    lines = [
+        "| variant | p50 ms | p99 ms | mean ms |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, s in latency.items():
+        lines.append(f"| {name} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | {s['mean_ms']:.2f} |")
+    lines.append("")
+    lines += [f"- {k}: {v:.3f}" for k, v in ratios.items()]
+    lines.append(
+        f"- parameters: base {params['base']:,}, expert {params['expert']:,}, adapter "
+        f"{params['adapter']:,} ({100 * params['adapter'] / params['base']:.1f} % of the base; "
+        f"{params['adapter_deployed']:,} run at deployment)"
+    )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cueflow bench policy", description=__doc__)
+    parser.add_argument("--rounds", type=int, default=300, help="timed chunks per variant")
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=10, help="flow steps per chunk")
+    parser.add_argument("--json", help="also write the figures to this file")
+    args = parser.parse_args(argv)
+    result = run(args.rounds, args.warmup, args.steps)
+    print(format_report(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

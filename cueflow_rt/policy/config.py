@@ -1,0 +1,176 @@
+"""Configuration of the built-in flow-matching VLA, and JSON for frozen dataclasses.
+
+Timing (DESIGN.md §6, ref/flow_policies.md §3): actions come at the profile's action rate of
+15 Hz (66.7 ms a step). With the paper's 80 ms round trip plus up to 40 ms of sampling, a chunk
+arrives d = ceil(120 / 66.7) = 2 action steps after its observation. Real-time chunking needs
+d <= s <= H - d; ``horizon = 16`` and ``execution_horizon = 8`` give 2 <= 8 <= 14, and leave
+room for delays up to H - s = 8 steps (533 ms) before the inequality breaks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+from cueflow_rt.policy.tokenizer import DEFAULT_VOCAB
+
+ACTION_RATE_HZ = 15.0
+ROUND_TRIP_S = 0.080
+SAMPLING_BUDGET_S = 0.040
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """The built-in policy. Sizes are chosen for one CPU thread: the action expert (the part that
+    runs at every flow step) stays under about a million parameters."""
+
+    # Observation.
+    num_cameras: int = 2  # third-person, wrist
+    image_size: int = 64  # square, after PolicyImageTransform (letterbox) to the policy's view
+    cue_patch: int = 4  # the cue's patch grid is image_size / cue_patch = 16 x 16
+    state_dim: int = 7  # 6 joint positions (rad) + gripper opening (m)
+    max_tokens: int = 16
+    vocab: tuple[str, ...] = DEFAULT_VOCAB
+    # Actions: 6 joint positions + gripper, normalized with the dataset's mean and std.
+    action_dim: int = 7
+    horizon: int = 16
+    execution_horizon: int = 8
+    num_steps: int = 10
+    # Prefix encoder (the "VLM" half): conv stem per camera + a small transformer.
+    width: int = 128
+    prefix_depth: int = 2
+    prefix_heads: int = 4
+    image_channels: tuple[int, ...] = (32, 64, 128, 128)  # stride-2 convs: 64 -> 4 x 4 tokens
+    # Action expert: self-attention over the chunk, cross-attention to the cached prefix.
+    expert_depth: int = 4
+    expert_heads: int = 4
+    expert_mlp: int = 320
+    time_embed_dim: int = 64
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.cue_patch:
+            raise ValueError("image_size must be a whole number of cue patches")
+        if self.image_size % (1 << len(self.image_channels)):
+            raise ValueError("image_size must be divisible by the stem's total stride")
+        if self.width % self.expert_heads or self.width % self.prefix_heads:
+            raise ValueError("width must be divisible by the number of heads")
+        if not 0 < self.execution_horizon <= self.horizon:
+            raise ValueError("execution_horizon must be in 1..horizon")
+
+    @property
+    def cue_grid(self) -> tuple[int, int]:
+        """(rows, cols) of the patch grid the spatial cue lives on."""
+        n = self.image_size // self.cue_patch
+        return n, n
+
+    @property
+    def image_tokens_per_camera(self) -> int:
+        side = self.image_size // (1 << len(self.image_channels))
+        return side * side
+
+    @property
+    def num_visual_tokens(self) -> int:
+        return self.num_cameras * self.image_tokens_per_camera
+
+    def rtc_delay_steps(
+        self, round_trip_s: float = ROUND_TRIP_S, sampling_s: float = SAMPLING_BUDGET_S
+    ) -> int:
+        """Inference delay d in action steps for a round trip plus sampling time."""
+        return math.ceil((round_trip_s + sampling_s) * ACTION_RATE_HZ - 1e-9)
+
+    def rtc_feasible(self, delay_steps: int) -> bool:
+        """Real-time chunking's condition d <= s <= H - d."""
+        return delay_steps <= self.execution_horizon <= self.horizon - delay_steps
+
+
+def tiny_base_config(**overrides: Any) -> BaseConfig:
+    """A very small model for tests and smoke runs (seconds, not minutes)."""
+    small: dict[str, Any] = dict(
+        image_size=32,
+        cue_patch=4,
+        width=32,
+        prefix_depth=1,
+        prefix_heads=2,
+        image_channels=(8, 16, 32),
+        expert_depth=2,
+        expert_heads=2,
+        expert_mlp=64,
+        time_embed_dim=16,
+        horizon=8,
+        execution_horizon=4,
+        max_tokens=12,
+    )
+    small.update(overrides)
+    return BaseConfig(**small)
+
+
+# ---- JSON for frozen dataclasses ------------------------------------------------------------
+
+C = TypeVar("C")
+
+
+def config_to_dict(config: object) -> dict[str, Any]:
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        raise TypeError("expected a dataclass instance")
+    return {f.name: _to_json(getattr(config, f.name)) for f in dataclasses.fields(config)}
+
+
+def _to_json(value: object) -> object:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return config_to_dict(value)
+    if isinstance(value, tuple):
+        return [_to_json(v) for v in value]
+    return value
+
+
+def config_from_dict(cls: type[C], data: dict[str, Any]) -> C:
+    """Build ``cls`` from JSON data: unknown keys are an error (a typo must not pass silently),
+    missing keys take the defaults, lists become tuples, nested dataclasses are rebuilt."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls} is not a dataclass")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    kwargs = {k: _from_json(hints[k], v) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _from_json(hint: Any, value: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        return config_from_dict(typing.cast(type, hint), value)
+    if origin is tuple and isinstance(value, list):
+        args = typing.get_args(hint)
+        inner = args[0] if args else Any
+        return tuple(_from_json(inner, v) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(hint):
+            if (
+                arg is not type(None)
+                and (typing.get_origin(arg) is tuple)
+                and isinstance(value, list)
+            ):
+                return _from_json(arg, value)
+    return value
+
+
+def write_config(config: object, path: Path, kind: str) -> None:
+    payload = {"kind": kind, "format_version": 1, "config": config_to_dict(config)}
+    path.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+
+
+def read_config(cls: type[C], path: Path, kind: str) -> C:
+    payload = json.loads(path.read_text())
+    if payload.get("kind") != kind:
+        raise ValueError(f"{path} holds a {payload.get('kind')!r} config, expected {kind!r}")
+    if payload.get("format_version") != 1:
+        raise ValueError(f"{path}: unsupported format_version {payload.get('format_version')}")
+    return config_from_dict(cls, payload["config"])

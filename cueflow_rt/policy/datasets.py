@@ -1,0 +1,44 @@
+"""Resolving a ``--dataset`` argument to a Dataset without importing the simulator up front.
+
+``synthetic`` or ``synthetic:EPISODES`` builds :class:`SyntheticFlowDataset` for the model's
+config (smoke runs). ``package.module:factory`` imports the module when called and returns
+``factory(**kwargs)``, with ``kwargs`` from repeated ``--dataset-arg key=value`` (values stay
+strings; the factory parses them). The simulator's corpora plug in this way.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Sequence
+
+from torch.utils.data import Dataset
+
+from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.policy.data import FlowSample
+
+
+def parse_dataset_args(pairs: Sequence[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--dataset-arg expects key=value, got {pair!r}")
+        out[key] = value
+    return out
+
+
+def resolve_dataset(
+    spec: str, config: BaseConfig, kwargs: dict[str, str] | None = None
+) -> Dataset[FlowSample]:
+    kwargs = kwargs or {}
+    name, _, arg = spec.partition(":")
+    if name == "synthetic":
+        from cueflow_rt.policy.synthetic import SyntheticFlowDataset
+
+        episodes = int(arg) if arg else 16
+        return SyntheticFlowDataset(config, episodes=episodes, seed=int(kwargs.get("seed", 0)))
+    if not arg:
+        raise ValueError(f"dataset spec {spec!r}: expected 'synthetic[:N]' or 'module:factory'")
+    factory = getattr(importlib.import_module(name), arg)
+    dataset: Dataset[FlowSample] = factory(**kwargs)
+    return dataset

@@ -1,0 +1,127 @@
+"""The training loop shared by the base and the adapter: deterministic batches, progress bar,
+periodic checkpoints, resume after an interruption.
+
+Everything random in a step (batch order, flow time, noise, dropout) derives from the run's seed
+and the step index alone, so a run resumed from its last checkpoint continues exactly as an
+uninterrupted one would (a test checks the weights bit for bit).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from cueflow_rt.policy.checkpoint import load_train_state, save_train_state
+from cueflow_rt.policy.data import Batch, FlowSample, collate_samples
+
+StepLoss = Callable[[Batch, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    steps: int = 20_000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 500
+    grad_clip: float = 1.0
+    seed: int = 0
+    save_every: int = 1000
+
+
+def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
+    """Indices of the batch at ``step``: one seeded permutation per epoch, last partial batch
+    dropped (a dataset smaller than a batch gives its whole permutation)."""
+    per_epoch = max(1, n // batch_size)
+    epoch, i = divmod(step, per_epoch)
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    return perm[i * batch_size : (i + 1) * batch_size]
+
+
+def step_generator(seed: int, step: int, device: torch.device | str = "cpu") -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(int(np.random.default_rng([seed, step, 7]).integers(2**62)))
+    return g
+
+
+def learning_rate(cfg: LoopConfig, step: int) -> float:
+    """Linear warm-up, then cosine decay to 10 %."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def iterate_batches(
+    dataset: Dataset[FlowSample], cfg: LoopConfig, start: int
+) -> Iterator[tuple[int, Batch]]:
+    n = len(dataset)  # type: ignore[arg-type]
+    for step in range(start, cfg.steps):
+        idx = batch_indices(n, cfg.batch_size, cfg.seed, step)
+        yield step, collate_samples([dataset[int(i)] for i in idx])
+
+
+def run_loop(
+    *,
+    params: list[torch.nn.Parameter],
+    loss_fn: StepLoss,
+    dataset: Dataset[FlowSample],
+    cfg: LoopConfig,
+    out_dir: Path,
+    save: Callable[[Path], object],
+    resume: bool,
+    device: torch.device | str = "cpu",
+    desc: str = "train",
+    stop_after: int | None = None,
+) -> int:
+    """Train to ``cfg.steps`` (or stop after ``stop_after`` steps of this call, which tests use
+    to simulate an interruption); returns the step reached. The caller has loaded the weights of
+    ``out_dir`` when resuming; this loads the optimizer and step from its train state."""
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    state = load_train_state(out_dir) if resume else None
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        start = int(state["step"])
+
+    def checkpoint(step: int) -> None:
+        save(out_dir)
+        save_train_state(out_dir, {"optimizer": optimizer.state_dict(), "step": step})
+
+    done = start  # steps whose optimizer update has been applied
+    bar = tqdm(total=cfg.steps, initial=start, desc=desc, dynamic_ncols=True, mininterval=1.0)
+    last_log = 0.0
+    try:
+        for step, batch in iterate_batches(dataset, cfg, start):
+            if stop_after is not None and step - start >= stop_after:
+                break
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(cfg, step)
+            loss, metrics = loss_fn(batch.to(device), step_generator(cfg.seed, step, device))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            optimizer.step()
+            done = step + 1
+            bar.update(1)
+            if time.monotonic() - last_log > 1.0:
+                bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items()})
+                last_log = time.monotonic()
+            if done % cfg.save_every == 0:
+                checkpoint(done)
+    except KeyboardInterrupt:
+        bar.close()
+        checkpoint(done)
+        raise
+    bar.close()
+    checkpoint(done)
+    return done

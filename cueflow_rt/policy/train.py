@@ -1,0 +1,187 @@
+"""Training the built-in base by flow matching: ``train_base_main(argv)`` (``cueflow train base``).
+
+Pretraining and fine-tuning are the same loop: fine-tuning starts from ``--init`` (a pretrained
+checkpoint) and keeps its normalization unless ``--renormalize``, so both live in one action
+space. Language dropout (``--generic-prompt-prob``) replaces the instruction with the sample's
+deployment prompt (the target descriptor removed) for that fraction of samples; the feasibility
+study found it gives the base a "pick the object" prior that a cue can then disambiguate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch.utils.data import Dataset
+
+from cueflow_rt.policy.checkpoint import CONFIG, load_base, save_base
+from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
+from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
+from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
+from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
+from cueflow_rt.policy.loop import LoopConfig, run_loop
+from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.policy.tokenizer import WordTokenizer
+
+
+@dataclass(frozen=True)
+class BaseTrainConfig:
+    loop: LoopConfig = field(default_factory=lambda: LoopConfig())
+    generic_prompt_prob: float = 0.0
+
+
+def choose_instructions(
+    batch: Batch, prob: float, generator: torch.Generator, fallback: str | None = None
+) -> list[str]:
+    """Each sample's instruction, replaced with its deployment prompt with probability ``prob``
+    (samples without one keep their instruction unless a ``fallback`` is given)."""
+    if prob <= 0:
+        return list(batch.instructions)
+    draw = torch.rand(batch.size, generator=generator, device=generator.device).tolist()
+    out = []
+    for u, own, deploy in zip(draw, batch.instructions, batch.deploy_instructions, strict=True):
+        generic = deploy if deploy is not None else fallback
+        out.append(generic if (u < prob and generic is not None) else own)
+    return out
+
+
+def base_flow_loss(
+    model: CueflowVLA,
+    tokenizer: WordTokenizer,
+    batch: Batch,
+    generator: torch.Generator,
+    generic_prompt_prob: float = 0.0,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    instructions = choose_instructions(batch, generic_prompt_prob, generator)
+    prefix = model.prefix(batch.observation(tokenizer, instructions))
+    actions = model.normalize_actions(batch.actions)
+    noise = torch.randn(actions.shape, generator=generator, device=actions.device)
+    tau = sample_training_tau(batch.size, generator, actions.device)
+    velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau), tau)
+    loss = F.mse_loss(velocity, velocity_target(actions, noise))
+    return loss, {"flow": float(loss.detach())}
+
+
+def train_base(
+    dataset: Dataset[FlowSample],
+    model_config: BaseConfig,
+    train_config: BaseTrainConfig,
+    out_dir: str | Path,
+    *,
+    init: str | Path | None = None,
+    renormalize: bool = False,
+    resume: bool = True,
+    device: str = "cpu",
+    stop_after: int | None = None,
+) -> CueflowVLA:
+    """Train (or resume training) a base; the checkpoint in ``out_dir`` is kept up to date."""
+    out = Path(out_dir)
+    resuming = resume and (out / CONFIG).exists()
+    if resuming:
+        model = load_base(out, device)
+    elif init is not None:
+        model = load_base(init, device)
+        if renormalize:
+            _set_stats(model, dataset)
+    else:
+        torch.manual_seed(train_config.loop.seed)
+        model = CueflowVLA(model_config).to(device)
+        _set_stats(model, dataset)
+    model.train()
+    tokenizer = WordTokenizer(model.config.vocab, model.config.max_tokens)
+
+    def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        return base_flow_loss(model, tokenizer, batch, g, train_config.generic_prompt_prob)
+
+    run_loop(
+        params=list(model.parameters()),
+        loss_fn=loss_fn,
+        dataset=dataset,
+        cfg=train_config.loop,
+        out_dir=out,
+        save=lambda d: save_base(d, model),
+        resume=resuming,
+        device=device,
+        desc="train base",
+        stop_after=stop_after,
+    )
+    return model.eval()
+
+
+def _set_stats(model: CueflowVLA, dataset: Dataset[FlowSample]) -> None:
+    s = compute_normalization(dataset)
+    model.set_normalization(s.action_mean, s.action_std, s.state_mean, s.state_std)
+
+
+def add_loop_arguments(parser: argparse.ArgumentParser, defaults: LoopConfig) -> None:
+    parser.add_argument("--dataset", required=True, help="'synthetic[:N]' or 'module:factory'")
+    parser.add_argument("--dataset-arg", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", required=True, type=Path, help="checkpoint directory")
+    parser.add_argument("--steps", type=int, default=defaults.steps)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--lr", type=float, default=defaults.lr)
+    parser.add_argument("--warmup-steps", type=int, default=defaults.warmup_steps)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--save-every", type=int, default=defaults.save_every)
+    parser.add_argument(
+        "--no-resume", action="store_true", help="start over even if --out has a run"
+    )
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--threads", type=int, default=0, help="torch CPU threads (0: torch's default)"
+    )
+
+
+def loop_config_from(args: argparse.Namespace, defaults: LoopConfig) -> LoopConfig:
+    return replace(
+        defaults,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_steps=args.warmup_steps,
+        seed=args.seed,
+        save_every=args.save_every,
+    )
+
+
+def train_base_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cueflow train base", description=__doc__)
+    add_loop_arguments(parser, LoopConfig())
+    parser.add_argument("--init", type=Path, help="pretrained checkpoint to fine-tune")
+    parser.add_argument("--renormalize", action="store_true")
+    parser.add_argument("--generic-prompt-prob", type=float, default=0.0)
+    parser.add_argument("--model-config", type=Path, help="JSON of BaseConfig fields to override")
+    parser.add_argument("--tiny", action="store_true", help="the tiny test model (smoke runs)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = json.loads(args.model_config.read_text()) if args.model_config else {}
+    model_config = (
+        tiny_base_config(**overrides) if args.tiny else config_from_dict(BaseConfig, overrides)
+    )
+    if args.init is not None:
+        model_config = load_base(args.init).config
+    dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
+    train_config = BaseTrainConfig(
+        loop=loop_config_from(args, LoopConfig()), generic_prompt_prob=args.generic_prompt_prob
+    )
+    try:
+        train_base(
+            dataset,
+            model_config,
+            train_config,
+            args.out,
+            init=args.init,
+            renormalize=args.renormalize,
+            resume=not args.no_resume,
+            device=args.device,
+        )
+    except KeyboardInterrupt:
+        print(f"interrupted; resume with the same command (checkpoint in {args.out})")
+        return 130
+    print(f"base checkpoint: {args.out}")
+    return 0

@@ -1,0 +1,26 @@
+"""The cue adapter that steers a frozen ``FlowPolicy`` (paper §3.3): cue encoder, projection
+heads, FiLM head, losses, steered sampling and the phase schedule of the steering strength.
+
+Imports torch; the robot side never imports this package (DESIGN.md §4, layering).
+"""
+
+from cueflow_rt.steer.adapter import CueAdapter, CueContext, load_adapter, save_adapter
+from cueflow_rt.steer.config import AdapterConfig
+from cueflow_rt.steer.objective import ContrastiveConfig, LossWeights, adapter_objective
+from cueflow_rt.steer.sampling import SteeredSampler, SteerOptions
+from cueflow_rt.steer.schedule import ConstantStrength, PhaseSchedule
+
+__all__ = [
+    "AdapterConfig",
+    "ConstantStrength",
+    "ContrastiveConfig",
+    "CueAdapter",
+    "CueContext",
+    "LossWeights",
+    "PhaseSchedule",
+    "SteerOptions",
+    "SteeredSampler",
+    "adapter_objective",
+    "load_adapter",
+    "save_adapter",
+]

@@ -1,0 +1,114 @@
+"""The cue adapter: everything that trains while the base stays frozen.
+
+Per chunk, :meth:`CueAdapter.prepare` encodes the cue once - E(h) and E(0) in one batched call
+- and the FiLM head's cue term from the residual E(h) - E(0) (the paper's deployment form).
+Per flow step, :meth:`CueAdapter.modulation` adds only the feature and time terms. The
+projection heads P_c, P_a, P_delta serve the contrastive losses in training and are unused at
+deployment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from cueflow_rt.policy.checkpoint import load_checkpoint, save_checkpoint
+from cueflow_rt.steer.config import AdapterConfig
+from cueflow_rt.steer.modules import CueEncoder, FiLMHead, ProjectionHead
+
+ADAPTER_KIND = "cueflow_adapter"
+
+
+@dataclass(frozen=True, eq=False)
+class CueContext:
+    """What one chunk's cue contributes, computed once: E(h), E(0) (both (B, cue_dim)), the FiLM
+    head's cue term (B, film_hidden), and - when the flow times are known in advance, as in
+    sampling - cue term plus time term for each of them, so a flow step adds only its feature."""
+
+    encoded: torch.Tensor
+    encoded_zero: torch.Tensor
+    cue_term: torch.Tensor
+    step_terms: dict[float, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def residual(self) -> torch.Tensor:
+        return self.encoded - self.encoded_zero
+
+
+class CueAdapter(nn.Module):
+    def __init__(self, config: AdapterConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.encoder = CueEncoder(c)
+        self.film = FiLMHead(c)
+        self.proj_cue = ProjectionHead(c.cue_dim, c.proj_hidden, c.proj_dim)  # P_c
+        self.proj_action = ProjectionHead(c.feature_dim + c.cue_dim, c.proj_hidden, c.proj_dim)
+        self.proj_residual = ProjectionHead(c.cue_dim, c.proj_hidden, c.proj_dim)  # P_delta
+
+    def prepare(self, cue: torch.Tensor, taus: Sequence[float] = ()) -> CueContext:
+        """cue (B, rows, cols) -> the chunk's cue context (autograd as the caller has it);
+        ``taus``: the flow times the chunk will be sampled at (their time terms are cached)."""
+        if tuple(cue.shape[1:]) != self.config.cue_grid:
+            raise ValueError(
+                f"cue grid {tuple(cue.shape[1:])}, adapter expects {self.config.cue_grid}"
+            )
+        b = cue.shape[0]
+        both = self.encoder(torch.cat([cue, torch.zeros_like(cue)]))
+        encoded, encoded_zero = both[:b], both[b:]
+        cue_term = self.film.cue_term(encoded - encoded_zero)
+        steps: dict[float, torch.Tensor] = {}
+        if taus:
+            times = torch.tensor(list(taus), dtype=torch.float32, device=cue.device)
+            terms = cue_term[None] + self.film.time_term(times)[:, None, :]  # (N, B, hidden)
+            steps = {float(t): term for t, term in zip(taus, terms.unbind(0), strict=True)}
+        return CueContext(encoded, encoded_zero, cue_term, steps)
+
+    def modulation(
+        self, context: CueContext, feature: torch.Tensor, tau: float | torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """gamma, beta for one flow step: (B, D) or (B, H, D) per the config's form. ``tau`` is
+        a float (one time for the batch; uses the context's cached time term when it has it)
+        or a (B,) tensor."""
+        if isinstance(tau, float):
+            step_term = context.step_terms.get(tau)
+            if step_term is None:
+                t = torch.full((feature.shape[0],), tau, device=feature.device)
+                step_term = context.cue_term + self.film.time_term(t)
+        else:
+            step_term = context.cue_term + self.film.time_term(tau)
+        modulation: tuple[torch.Tensor, torch.Tensor] = self.film(step_term, feature)
+        return modulation
+
+    # ---- contrastive representations -------------------------------------------------------
+
+    def z_cue(self, encoded: torch.Tensor) -> torch.Tensor:
+        """z_c = P_c(E(h)) for encoded cues (..., cue_dim)."""
+        return self.proj_cue(encoded)  # type: ignore[no-any-return]
+
+    def z_action(self, feature: torch.Tensor, encoded: torch.Tensor) -> torch.Tensor:
+        """z_a = P_a(a_t, E(h)); the feature is pooled over the chunk positions."""
+        return self.proj_action(torch.cat([feature.mean(dim=1), encoded], dim=-1))  # type: ignore[no-any-return]
+
+    def z_residual(self, context: CueContext) -> torch.Tensor:
+        """z_res = P_delta(E(h) - E(0))."""
+        return self.proj_residual(context.residual)  # type: ignore[no-any-return]
+
+    def deployment_parameters(self) -> int:
+        """Parameters that run at deployment (E and the FiLM head; the projections do not)."""
+        return sum(p.numel() for m in (self.encoder, self.film) for p in m.parameters())
+
+
+def save_adapter(directory: str | Path, adapter: CueAdapter) -> Path:
+    return save_checkpoint(directory, adapter, adapter.config, ADAPTER_KIND)
+
+
+def load_adapter(directory: str | Path, device: torch.device | str = "cpu") -> CueAdapter:
+    config, state = load_checkpoint(directory, AdapterConfig, ADAPTER_KIND)
+    adapter = CueAdapter(config)
+    adapter.load_state_dict(state, strict=True)
+    return adapter.to(device).eval()

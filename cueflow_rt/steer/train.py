@@ -1,0 +1,233 @@
+"""Training the cue adapter on a frozen base: ``train_adapter_main(argv)``
+(``cueflow train adapter``).
+
+The base is loaded, frozen (``requires_grad_(False)``, eval mode) and only ever called under
+no_grad; the optimizer holds the adapter's parameters alone. Switches that make the adapter
+follow the cue rather than the language (DESIGN.md, "Training the adapter so it follows the
+cue"), each measured in the ablation table:
+
+- ``generic_prompt_prob``: condition the base on the sample's deployment prompt (the
+  standardized command without the target descriptor) for this fraction of samples. Without
+  it the feasibility study's adapter stayed at 0 % on unseen targets; 0.5 is its setting.
+- ``swap_prob``: the paper's nearest-neighbour swap - sample i keeps its observation but takes
+  the cue and actions of its nearest neighbour (robot state) with a different target.
+- ``visual_mask_prob``: drop each image token of the base's prefix with this probability; the
+  cue is never masked.
+- counterfactual demonstrations come from the dataset (the simulator writes them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch.utils.data import Dataset
+
+from cueflow_rt.policy.checkpoint import CONFIG, WEIGHTS, load_base
+from cueflow_rt.policy.data import Batch, FlowSample
+from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
+from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
+from cueflow_rt.policy.loop import LoopConfig, run_loop
+from cueflow_rt.policy.protocol import FlowPolicy
+from cueflow_rt.policy.tokenizer import WordTokenizer
+from cueflow_rt.policy.train import add_loop_arguments, choose_instructions, loop_config_from
+from cueflow_rt.steer.adapter import CueAdapter, load_adapter, save_adapter
+from cueflow_rt.steer.config import AdapterConfig, ModulationForm
+from cueflow_rt.steer.losses import same_target_mask
+from cueflow_rt.steer.objective import ContrastiveConfig, LossWeights, adapter_objective
+
+BASE_REF = "base_ref.json"
+
+
+class TrainablePolicy(FlowPolicy[Any], Protocol):
+    """What adapter training needs beyond ``FlowPolicy``: the map into its action space."""
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class AdapterTrainConfig:
+    loop: LoopConfig = field(
+        default_factory=lambda: LoopConfig(steps=15_000, batch_size=64, lr=1e-3, warmup_steps=300)
+    )
+    weights: LossWeights = field(default_factory=lambda: LossWeights())
+    contrastive: ContrastiveConfig = field(default_factory=lambda: ContrastiveConfig())
+    generic_prompt_prob: float = 0.5
+    swap_prob: float = 0.0
+    visual_mask_prob: float = 0.0
+
+
+def nearest_neighbour_swap(
+    batch: Batch, prob: float, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(cue, actions, episode) with a fraction ``prob`` of samples taking those of their nearest
+    neighbour by robot state among the samples with a different target (kept when none)."""
+    cue, actions, episode = batch.cue, batch.actions, batch.episode
+    if prob <= 0 or batch.size < 2:
+        return cue, actions, episode
+    distance = torch.cdist(batch.state, batch.state)
+    same = same_target_mask(cue, episode) | torch.eye(
+        batch.size, dtype=torch.bool, device=cue.device
+    )
+    distance = distance.masked_fill(same, float("inf"))
+    nearest = distance.argmin(dim=1)
+    has_other = torch.isfinite(distance.min(dim=1).values)
+    draw = torch.rand(batch.size, generator=generator, device=generator.device).to(cue.device)
+    swap = (draw < prob) & has_other
+    source = torch.where(swap, nearest, torch.arange(batch.size, device=cue.device))
+    return cue[source], actions[source], episode[source]
+
+
+def adapter_batch_loss(
+    base: TrainablePolicy,
+    adapter: CueAdapter,
+    tokenizer: WordTokenizer,
+    batch: Batch,
+    generator: torch.Generator,
+    config: AdapterTrainConfig,
+    num_visual_tokens: int,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    instructions = choose_instructions(batch, config.generic_prompt_prob, generator)
+    cue, actions, episode = nearest_neighbour_swap(batch, config.swap_prob, generator)
+    keep = None
+    if config.visual_mask_prob > 0:
+        u = torch.rand(batch.size, num_visual_tokens, generator=generator, device=generator.device)
+        keep = (u >= config.visual_mask_prob).to(batch.state.device)
+    obs = batch.observation(tokenizer, instructions, keep)
+    with torch.no_grad():
+        prefix = base.encode_prefix(obs)
+        a = base.normalize_actions(actions)
+        noise = torch.randn(a.shape, generator=generator, device=a.device)
+        tau = sample_training_tau(batch.size, generator, a.device)
+        velocity, feature = base.step(prefix, noisy_actions(a, noise, tau), tau)
+    return adapter_objective(
+        adapter,
+        velocity=velocity,
+        feature=feature,
+        tau=tau,
+        target=velocity_target(a, noise),
+        cue=cue,
+        episode=episode,
+        weights=config.weights,
+        contrastive=config.contrastive,
+        generator=generator,
+    )
+
+
+def freeze(module: torch.nn.Module) -> None:
+    module.requires_grad_(False)
+    module.eval()
+
+
+def train_adapter(
+    dataset: Dataset[FlowSample],
+    base: TrainablePolicy,
+    tokenizer: WordTokenizer,
+    adapter_config: AdapterConfig,
+    train_config: AdapterTrainConfig,
+    out_dir: str | Path,
+    *,
+    num_visual_tokens: int,
+    resume: bool = True,
+    device: str = "cpu",
+    stop_after: int | None = None,
+) -> CueAdapter:
+    out = Path(out_dir)
+    if isinstance(base, torch.nn.Module):
+        freeze(base)
+    resuming = resume and (out / CONFIG).exists()
+    if resuming:
+        adapter = load_adapter(out, device)
+    else:
+        torch.manual_seed(train_config.loop.seed)
+        adapter = CueAdapter(adapter_config).to(device)
+    adapter.train()
+
+    def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        return adapter_batch_loss(
+            base, adapter, tokenizer, batch, g, train_config, num_visual_tokens
+        )
+
+    run_loop(
+        params=list(adapter.parameters()),
+        loss_fn=loss_fn,
+        dataset=dataset,
+        cfg=train_config.loop,
+        out_dir=out,
+        save=lambda d: save_adapter(d, adapter),
+        resume=resuming,
+        device=device,
+        desc="train adapter",
+        stop_after=stop_after,
+    )
+    return adapter.eval()
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def train_adapter_main(argv: list[str] | None = None) -> int:
+    defaults = AdapterTrainConfig()
+    parser = argparse.ArgumentParser(prog="cueflow train adapter", description=__doc__)
+    add_loop_arguments(parser, defaults.loop)
+    parser.add_argument("--base", required=True, type=Path, help="the frozen base's checkpoint")
+    parser.add_argument("--modulation", choices=["per_dim", "per_position"], default="per_dim")
+    parser.add_argument("--lambda-sp", type=float, default=defaults.weights.sp)
+    parser.add_argument("--lambda-res", type=float, default=defaults.weights.res)
+    parser.add_argument("--lambda-reg", type=float, default=defaults.weights.reg)
+    parser.add_argument("--temperature", type=float, default=defaults.contrastive.temperature)
+    parser.add_argument(
+        "--shift-negatives", type=int, default=defaults.contrastive.num_shift_negatives
+    )
+    parser.add_argument("--generic-prompt-prob", type=float, default=defaults.generic_prompt_prob)
+    parser.add_argument("--swap-prob", type=float, default=defaults.swap_prob)
+    parser.add_argument("--visual-mask-prob", type=float, default=defaults.visual_mask_prob)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = load_base(args.base, args.device)
+    bc = base.config
+    dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
+    modulation: ModulationForm = args.modulation
+    adapter_config = AdapterConfig.for_policy(base.spec, bc.cue_grid, modulation)
+    train_config = AdapterTrainConfig(
+        loop=loop_config_from(args, defaults.loop),
+        weights=LossWeights(args.lambda_sp, args.lambda_res, args.lambda_reg),
+        contrastive=replace(
+            defaults.contrastive,
+            temperature=args.temperature,
+            num_shift_negatives=args.shift_negatives,
+        ),
+        generic_prompt_prob=args.generic_prompt_prob,
+        swap_prob=args.swap_prob,
+        visual_mask_prob=args.visual_mask_prob,
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    # Which base this adapter steers: an adapter is meaningless on another base's features.
+    (args.out / BASE_REF).write_text(
+        json.dumps({"base": str(args.base), "sha256": file_sha256(args.base / WEIGHTS)}, indent=2)
+        + "\n"
+    )
+    try:
+        train_adapter(
+            dataset,
+            base,
+            WordTokenizer(bc.vocab, bc.max_tokens),
+            adapter_config,
+            train_config,
+            args.out,
+            num_visual_tokens=bc.num_visual_tokens,
+            resume=not args.no_resume,
+            device=args.device,
+        )
+    except KeyboardInterrupt:
+        print(f"interrupted; resume with the same command (checkpoint in {args.out})")
+        return 130
+    print(f"adapter checkpoint: {args.out}")
+    return 0
