@@ -53,3 +53,10 @@ def test_not_found_and_unparsable(
     assert ground_main([str(path), "put it in the box", "-o", str(tmp_path / "b.png")]) == 2
     assert "parse: failed (no_target)" in capsys.readouterr().out
     assert ground_main([str(tmp_path / "missing.png"), "the red bag"]) == 1
+
+
+def test_vlm_backend_needs_local_weights(scene_png: tuple[Path, int], tmp_path: Path) -> None:
+    path, _ = scene_png
+    assert ground_main([str(path), "the red bag", "--backend", "vlm"]) == 1
+    missing = str(tmp_path / "nothing-here")
+    assert ground_main([str(path), "the red bag", "--backend", "vlm", "--vlm", missing]) == 1

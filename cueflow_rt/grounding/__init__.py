@@ -2,10 +2,12 @@
 
 ``parse_instruction`` turns a request into a ``TargetSpec`` plus the standardized command; a
 ``GroundingBackend`` (``OfflineBackend`` from pixels; ``OracleBackend`` from the simulator, for
-training and labelled oracle rows) returns ``Grounded``, ``NotFound`` or ``Ambiguous``; ``make_cue``
-maps the mask through the policy's ``PolicyImageTransform`` onto its patch grid.
+training and labelled oracle rows; ``grounding.vlm.VlmBackend``, a VLM plus a segmenter from
+local weights) returns ``Grounded``, ``NotFound`` or ``Ambiguous``; ``make_cue`` maps the mask
+through the policy's ``PolicyImageTransform`` onto its patch grid.
 
-No torch at import time: the offline path is numpy and OpenCV only.
+No torch at import time: the offline path is numpy and OpenCV only; the VLM loaders import
+transformers when they are built.
 """
 
 from cueflow_rt.grounding.cue import (
@@ -30,6 +32,7 @@ from cueflow_rt.grounding.instruction import (
     parse_instruction,
 )
 from cueflow_rt.grounding.offline import OfflineBackend, OfflineConfig
+from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import (
     Ambiguous,
@@ -53,6 +56,7 @@ __all__ = [
     "NotFound",
     "OfflineBackend",
     "OfflineConfig",
+    "OracleBackend",
     "ParseFailure",
     "ParseFailureKind",
     "ParsedInstruction",

@@ -20,12 +20,29 @@ from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
 from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.overlay import draw_overlay
 from cueflow_rt.grounding.transform import PolicyImageTransform
-from cueflow_rt.grounding.types import Ambiguous, Grounded, NotFound
+from cueflow_rt.grounding.types import Ambiguous, Grounded, GroundingBackend, NotFound
 
 
 def _size(text: str) -> tuple[int, int]:
     w, _, h = text.lower().partition("x")
     return int(w), int(h)
+
+
+def _backend(kind: str, vlm: Path | None, sam: Path | None) -> GroundingBackend:
+    if kind == "offline":
+        return OfflineBackend()
+    if vlm is None:
+        raise ValueError("--backend vlm needs --vlm DIR (local weights; nothing is downloaded)")
+    from cueflow_rt.grounding.vlm import (  # transformers loads only on this path
+        BoxSegmenter,
+        GrabCutSegmenter,
+        Qwen3VlGenerator,
+        Sam2Segmenter,
+        VlmBackend,
+    )
+
+    segmenter: BoxSegmenter = Sam2Segmenter(sam) if sam is not None else GrabCutSegmenter()
+    return VlmBackend(Qwen3VlGenerator(vlm), segmenter)
 
 
 def ground_main(argv: Sequence[str] | None = None) -> int:
@@ -40,6 +57,9 @@ def ground_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--policy-size", default="224x224", help="policy image WxH")
     parser.add_argument("--patch", type=int, default=14, help="policy patch size, px")
     parser.add_argument("--mode", choices=("letterbox", "crop", "stretch"), default="letterbox")
+    parser.add_argument("--backend", choices=("offline", "vlm"), default="offline")
+    parser.add_argument("--vlm", type=Path, help="local Qwen3-VL-class model directory")
+    parser.add_argument("--sam", type=Path, help="local SAM 2 directory (default: GrabCut)")
     args = parser.parse_args(argv)
 
     bgr = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
@@ -67,7 +87,12 @@ def ground_main(argv: Sequence[str] | None = None) -> int:
     print(f"command: {parsed.command!r}")
     print(f"generic command: {parsed.generic_command!r}")
 
-    result = OfflineBackend().ground(image, target)
+    try:
+        backend = _backend(args.backend, args.vlm, args.sam)
+    except (ImportError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}")
+        return 1
+    result = backend.ground(image, target)
     cue = None
     match result:
         case Grounded(target=mask):
