@@ -146,22 +146,28 @@ class GrabCutSegmenter:
         h, w = image.shape[:2]
         x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
         x1, y1 = int(np.ceil(box[2])), int(np.ceil(box[3]))
-        rect = (x0, y0, max(1, x1 - x0), max(1, y1 - y0))
-        mask = np.zeros((h, w), dtype=np.uint8)
+        # GrabCut needs background around the box, not the whole frame: work on a margin of half
+        # the box on each side (much faster on a 1280x720 frame).
+        mx, my = max(8, (x1 - x0) // 2), max(8, (y1 - y0) // 2)
+        rx0, ry0 = max(0, x0 - mx), max(0, y0 - my)
+        rx1, ry1 = min(w, x1 + mx), min(h, y1 + my)
+        roi = np.ascontiguousarray(image[ry0:ry1, rx0:rx1])
+        rect = (x0 - rx0, y0 - ry0, max(1, x1 - x0), max(1, y1 - y0))
+        labels = np.zeros(roi.shape[:2], dtype=np.uint8)
         bgd = np.zeros((1, 65), dtype=np.float64)
         fgd = np.zeros((1, 65), dtype=np.float64)
         cv2.grabCut(
-            cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-            mask,
+            cv2.cvtColor(roi, cv2.COLOR_RGB2BGR),
+            labels,
             rect,
             bgd,
             fgd,
             self.iterations,
             cv2.GC_INIT_WITH_RECT,
         )
-        fg = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
-        area = max(1, rect[2] * rect[3])
-        return fg, float(fg.sum()) / area
+        mask = np.zeros((h, w), dtype=bool)
+        mask[ry0:ry1, rx0:rx1] = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+        return mask, float(mask.sum()) / max(1, rect[2] * rect[3])
 
 
 class VlmBackend:
