@@ -58,6 +58,7 @@ class EmulatorFaults:
     silent: bool = False  # send nothing at all (commands are still received and applied)
     silent_ids: frozenset[int] = frozenset()  # these feedback IDs are never sent
     feedback_delay_s: float = 0.0  # every feedback frame leaves this much later
+    ignore_limit_writes: bool = False  # 0x474 is acked but not applied (a read-back mismatch)
 
 
 @dataclass
@@ -301,7 +302,9 @@ class PiperEmulator:
         elif can_id == 0x472:
             return self._limit_replies(int(number(f, "motor")), text(f, "kind"))
         elif can_id == 0x474:
-            for j in _motors(int(number(f, "motor"))):
+            for j in (
+                _motors(int(number(f, "motor"))) if not self.faults.ignore_limit_writes else []
+            ):
                 d.set_firmware_limits(
                     j,
                     lower=optional_number(f, "min_angle_rad"),

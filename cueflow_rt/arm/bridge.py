@@ -1,0 +1,734 @@
+"""The robot bridge: drives a PiPER from action chunks at 200 Hz, safely.
+
+Lifecycle (as ros2_control's hardware components)::
+
+    UNCONFIGURED --configure()--> INACTIVE --activate()--> ACTIVE
+         ^                          |   ^                    |
+         +--------cleanup()---------+   +---deactivate()-----+
+                                    ^
+    any fault of the e-stop tier -> ESTOPPED --recover() (at rest)--+
+
+* ``configure``: feedback arriving, firmware version accepted by the profile, firmware-side
+  limits written and read back (:mod:`cueflow_rt.arm.configure`). Nothing moves.
+* ``activate``: enable as the SDK does (repeat 0x471 until all six joints report enabled),
+  enable the gripper where it is, and hold the measured pose: the first command is where the arm
+  already is (no jump).
+* ``tick`` (200 Hz, paced by ``run``): queue target -> limits and keep-out -> Ruckig -> keep-out
+  of the command -> per-tick step clamp against the latest joint feedback (the very last
+  check) -> codec -> bus. It returns what was actually sent (LeRobot's ``send_action`` style)
+  and never raises for a fault: it reacts in the profile's tiers (:mod:`cueflow_rt.arm.safety`).
+* ``disable`` and ``recover`` cut the motor power (the arm drops): allowed only at rest.
+
+The step clamp bounds every command to within ``step_clamp_joint`` of the measured joints, so
+a host that dies at any moment leaves at most one tick of motion commanded.
+
+Layering: nothing here imports torch, the policy, steering, grounding or the simulator.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from types import FrameType, TracebackType
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from cueflow_rt._rust import (
+    ArmState,
+    ChunkQueue,
+    CueflowError,
+    FirmwareVersion,
+    PushResult,
+    encode_joint_command_into,
+)
+from cueflow_rt.arm.can_bus import SendFailure, classify_send_error, open_bus
+from cueflow_rt.arm.configure import (
+    FirmwareLimitsReadBack,
+    check_firmware,
+    wait_for_feedback,
+    write_firmware_limits,
+)
+from cueflow_rt.arm.errors import (
+    BridgeError,
+    BusOffError,
+    CanSendError,
+    EnableTimeoutError,
+    FeedbackTimeoutError,
+    LifecycleError,
+    NotAtRestError,
+    SafetyStopError,
+)
+from cueflow_rt.arm.fields import text
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.arm.link import ArmLink
+from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for
+from cueflow_rt.arm.smoothing import Smoother
+from cueflow_rt.arm.tick_timing import TickTimer
+from cueflow_rt.config import ArmProfile, FaultReaction
+
+__all__ = ["ArmBridge", "BridgeState", "Motion", "TickResult"]
+
+FloatArray = npt.NDArray[np.float64]
+N_JOINTS = 6
+ESTOP_RESENDS = 20  # e-stop frames sent until the arm's status confirms it
+
+
+class BridgeState(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"  # bus up, feedback arriving, state readable; nothing commanded
+    ACTIVE = "active"  # enabled, commands flowing every tick
+    ESTOPPED = "estopped"  # damped e-stop sent; leaves only by recover() at rest
+
+
+class Motion(enum.Enum):
+    IDLE = "idle"  # not active: nothing commanded
+    TRACKING = "tracking"  # following the queue's target
+    HOLDING = "holding"  # a hold-tier fault: decelerating to, or holding, a stop (powered)
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    state: BridgeState
+    motion: Motion
+    sent: FloatArray | None  # (7,) joints rad + gripper m put on the bus this tick, or None
+    new_faults: frozenset[Fault]  # conditions that started this tick
+    faults: frozenset[Fault]  # conditions present this tick
+    step_clamped: bool  # the last check moved the command
+    queue_status: str  # the queue sample's status ("tracking", "holding", ...) or ""
+
+
+class ArmBridge:
+    """One PiPER on one bus. Use from one thread (the tick's); ``push_chunk`` may be called
+    from a producer thread."""
+
+    def __init__(
+        self,
+        profile: ArmProfile,
+        bus: can.BusABC | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        kinematics: PiperKinematics | None = None,
+        configure_timeout_s: float = 2.0,
+        enable_timeout_s: float = 3.0,
+    ) -> None:
+        self.profile = profile
+        self._owns_bus = bus is None
+        if bus is None:
+            bus = open_bus(profile.can.interface, profile.can.channel)
+        self.link = ArmLink(bus, clock=clock)
+        self.clock = clock
+        self.kinematics = kinematics or PiperKinematics(profile)
+        self.configure_timeout_s = configure_timeout_s
+        self.enable_timeout_s = enable_timeout_s
+        self.state = BridgeState.UNCONFIGURED
+        self.motion = Motion.IDLE
+        self.firmware: FirmwareVersion | None = None
+        self.firmware_limits: FirmwareLimitsReadBack | None = None
+        self.queue: ChunkQueue | None = None
+        self.smoother: Smoother | None = None
+        self.timer = TickTimer(profile.rates.command_dt)
+
+        s = profile.safety
+        self._reactions = s.fault_reactions
+        self._clamp = np.asarray(s.step_clamp_joint, dtype=np.float64)
+        self._lower = np.asarray(profile.limits.lower, dtype=np.float64)
+        self._upper = np.asarray(profile.limits.upper, dtype=np.float64)
+        self._effort = profile.gripper.effort
+        self._safe_lower = profile.limits.safe_lower
+        self._safe_upper = profile.limits.safe_upper
+        self._gripper_min = profile.gripper.width_min
+        self._gripper_max = profile.gripper.width_max
+        self._goal_step = -1  # the queue step whose action was last keep-out checked
+        self._goal_clear = True
+        # Preallocated wire buffers: 5 frames (0x151, 0x155-0x157, 0x159) of 8 bytes.
+        self._buffer = bytearray(40)
+        self._messages = [can.Message(is_extended_id=False, dlc=8) for _ in range(5)]
+
+        # Fault bookkeeping (plain state, one update per tick).
+        self.faults: frozenset[Fault] = frozenset()
+        self.fault_counts: collections.Counter[Fault] = collections.Counter()
+        self.fault_log: collections.deque[tuple[float, Fault]] = collections.deque(maxlen=1000)
+        self.stop_fault: Fault | None = None  # what e-stopped the arm
+        self.last_error: BridgeError | None = None
+        self._sticky: set[Fault] = set()  # conditions that stay until recover()
+        self._estop_deadline: float | None = None
+        self._estop_deadline_fault: Fault | None = None
+        self._estop_attempts = 0
+        self._estop_delivered = 0
+        self._estop_confirmed = False
+        self._braking = False  # the smoother is braking (stop() called, not yet resumed)
+        self._hold_requested = False  # deactivate(): brake and hold whatever the queue says
+        self._send_failures = 0  # consecutive
+        self._last_send_failed = False
+        self._status_faults: frozenset[Fault] = frozenset()
+        self._driver_faults: frozenset[Fault] = frozenset()
+        self._bus_off_frames_seen = 0
+
+        self._t_activated = 0.0
+        self._step0 = 0
+        self._last_fresh_chunk = 0.0
+        self.last_sent: FloatArray | None = None
+
+    # --- lifecycle ------------------------------------------------------------------------------
+
+    def configure(self) -> None:
+        """UNCONFIGURED -> INACTIVE: check the arm before anything can move."""
+        self._require(BridgeState.UNCONFIGURED, "configure")
+        if self.link.bus_off():
+            raise BusOffError("the CAN bus is off: bring the interface up before configuring")
+        wait_for_feedback(self.link, self.profile, self.configure_timeout_s)
+        self.firmware = check_firmware(self.link, self.profile, self.configure_timeout_s)
+        if self.profile.firmware_limits.write_at_configure:
+            self.firmware_limits = write_firmware_limits(
+                self.link, self.profile, self.configure_timeout_s
+            )
+        self.state = BridgeState.INACTIVE
+
+    def activate(self) -> None:
+        """INACTIVE -> ACTIVE: enable, then hold the measured pose."""
+        self._require(BridgeState.INACTIVE, "activate")
+        state = wait_for_feedback(self.link, self.profile, self.configure_timeout_s)
+        faults = self._arm_reported_faults(state)
+        if faults:
+            names = ", ".join(sorted(f.value for f in faults))
+            raise LifecycleError(f"the arm reports {names}: clear it (recover() at rest) first")
+        self._enable_joints()
+        q, gripper = self._measured_pose()
+        # The gripper is enabled where it is, with the profile's grip effort.
+        self.link.send_fields(
+            0x159, {"stroke_m": gripper, "effort_nm": self._effort, "enable": "enable"}
+        )
+        hold = np.array([*q, gripper], dtype=np.float64)
+        self.smoother = Smoother(self.profile, hold)
+        hold32 = hold.astype(np.float32)
+        if self.queue is None:
+            self.queue = ChunkQueue(hold32)
+        else:
+            self.queue.reset(hold32)
+        now = self.clock()
+        self._t_activated = now
+        self._step0 = self.queue.next_step
+        self._last_fresh_chunk = now
+        self._clear_faults()
+        self.last_sent = None
+        self.state = BridgeState.ACTIVE
+        self.motion = Motion.TRACKING
+
+    def deactivate(self, timeout_s: float = 3.0) -> None:
+        """ACTIVE -> INACTIVE: brake to a stop within the smoothing limits and hold it, powered
+        (the arm keeps its last target). Use ``disable()`` at rest to power down."""
+        self._require(BridgeState.ACTIVE, "deactivate")
+        assert self.smoother is not None
+        self._hold_requested = True
+        deadline = self.clock() + timeout_s
+        try:
+            for _ in self._paced():
+                self.tick()
+                if self.state is not BridgeState.ACTIVE:
+                    return  # a fault e-stopped the arm while braking
+                stopped = bool(np.all(np.abs(self.smoother.velocity) < 1e-9))
+                if stopped or self.clock() > deadline:
+                    break
+        finally:
+            self._hold_requested = False
+        self.state = BridgeState.INACTIVE
+        self.motion = Motion.IDLE
+
+    def disable(self, timeout_s: float = 1.0) -> None:
+        """Power the joints down (0x471 disable): the arm drops, so only at the rest pose."""
+        self._require(BridgeState.INACTIVE, "disable")
+        self._require_rest("disable")
+        self.link.send_fields(0x471, {"motor": 7, "action": "disable"})
+        self.link.wait(lambda s: not any(s.enabled), timeout_s)
+
+    def cleanup(self) -> None:
+        """INACTIVE -> UNCONFIGURED. Sends nothing: an enabled arm keeps holding its target."""
+        self._require(BridgeState.INACTIVE, "cleanup")
+        self.state = BridgeState.UNCONFIGURED
+
+    def estop(self) -> None:
+        """Operator e-stop (damped: the motors become dampers), from any state. Tick (or
+        ``run``) afterwards: the frame is resent until the arm's status confirms it."""
+        self.last_error = None
+        self._enter_estop(self.clock(), None)
+
+    def recover(self, timeout_s: float = 2.0) -> None:
+        """ESTOPPED (or an arm that reports an error) -> INACTIVE. An operator's call, at rest:
+        the reset (0x150 = 2) that clears the e-stop cuts the motor power and drops the arm."""
+        if self.state not in (BridgeState.ESTOPPED, BridgeState.INACTIVE):
+            raise LifecycleError(f"recover() from {self.state.value}: only when e-stopped")
+        if self.link.bus_off():
+            raise BusOffError("the CAN bus is still off: restore it before recovering")
+        wait_for_feedback(self.link, self.profile, timeout_s)
+        self._require_rest("reset")
+        self.link.send_fields(0x150, {"estop": "resume"})
+        state = self.link.wait(
+            lambda s: s.status is not None and not self._arm_reported_faults(s), timeout_s
+        )
+        if state is None:
+            raise FeedbackTimeoutError("the arm did not leave its e-stop/error state after reset")
+        self._clear_faults()
+        self.state = BridgeState.INACTIVE if self.firmware is not None else BridgeState.UNCONFIGURED
+        self.motion = Motion.IDLE
+
+    def close(self) -> None:
+        if self._owns_bus:
+            self.link.bus.shutdown()
+
+    def __enter__(self) -> ArmBridge:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            if exc is not None and self.state is BridgeState.ACTIVE:
+                self.fail_safe(Fault.USER_EXCEPTION)
+        finally:
+            self.close()
+
+    # --- chunks -------------------------------------------------------------------------------
+
+    def push_chunk(self, chunk: npt.ArrayLike, k_obs: int) -> PushResult:
+        """Hand a chunk (H, 7: joints rad + gripper m) to the queue; an accepted one is fresh."""
+        if self.queue is None:
+            raise LifecycleError("push_chunk before the first activate()")
+        result = self.queue.push(np.asarray(chunk, dtype=np.float32), k_obs)
+        if result.accepted:
+            self._last_fresh_chunk = self.clock()
+            self._goal_step = -1  # the plan changed: check the goal action again
+        return result
+
+    # --- the tick -------------------------------------------------------------------------------
+
+    def tick(self) -> TickResult:
+        """One control cycle. Never raises for a fault; see the module docstring."""
+        start = self.clock()
+        self.link.drain()
+        if self.state is BridgeState.ACTIVE:
+            result = self._tick_active(start)
+        elif self.state is BridgeState.ESTOPPED:
+            result = self._tick_estopped()
+        else:
+            result = TickResult(self.state, Motion.IDLE, None, frozenset(), frozenset(), False, "")
+        self.timer.record(start, self.clock() - start)
+        return result
+
+    def _tick_active(self, now: float) -> TickResult:
+        assert self.smoother is not None and self.queue is not None
+        s = self.profile.safety
+        conditions = set(self._sticky)
+        joints = self.link.joints()
+        if joints is None or joints[1] > s.feedback_stale_timeout_s:
+            conditions.add(Fault.FEEDBACK_STALE)
+        conditions |= self._refresh_arm_faults()
+        if now - self._last_fresh_chunk > s.command_timeout_s:
+            conditions.add(Fault.NO_FRESH_CHUNK)
+        if self.link.bus_off() or self.link.bus_off_frames > self._bus_off_frames_seen:
+            self._bus_off_frames_seen = self.link.bus_off_frames
+            self._sticky.add(Fault.BUS_OFF)
+            conditions.add(Fault.BUS_OFF)
+        if self._last_send_failed:
+            conditions.add(Fault.SEND_ERROR)
+        if self._send_failures >= s.max_consecutive_send_failures:
+            conditions.add(Fault.REPEATED_SEND_FAILURES)
+
+        t_steps = self._step0 + (now - self._t_activated) * self.profile.rates.action_hz
+        sample = self.queue.sample(t_steps)
+        goal, goal_ok = self._checked_target(sample.target, sample.next_step)
+        if not goal_ok:
+            conditions.add(Fault.TARGET_REJECTED)
+
+        new = self._update_faults(conditions, now)
+        escalate = self._escalation(conditions, now)
+        if escalate is not None:
+            self._enter_estop(now, escalate)
+            return self._result(None, new, False, sample.status)
+        if joints is None:
+            return self._result(None, new, False, sample.status)  # nothing to clamp against
+        # (A profile that maps feedback_stale to "hold" gets here with old feedback: the step
+        # clamp then uses the newest joints there are.)
+
+        if self._hold_requested or self._holds(conditions):
+            if not self._braking:
+                self.smoother.stop()
+                self._braking = True
+            self.motion = Motion.HOLDING
+        elif self._braking:
+            self.smoother.resume()
+            self._braking = False
+            self.motion = Motion.TRACKING
+        position = self.smoother.update(goal).position  # the goal is ignored while braking
+
+        # Keep-out of the command itself: Ruckig's path between two clear targets may cut a box.
+        if self.kinematics.keep_out_hits(position[:N_JOINTS]):
+            self._update_faults(conditions | {Fault.TARGET_REJECTED}, now)
+            held = self.last_sent if self.last_sent is not None else position
+            self.smoother.reset(held)  # stop dead at the boundary: safety over smoothness
+            self._braking = False
+            self.motion = Motion.HOLDING
+            position = held
+        return self._send_command(position, np.asarray(joints[0]), new, sample.status)
+
+    def _checked_target(
+        self, sampled: npt.NDArray[np.float32], next_step: int
+    ) -> tuple[FloatArray, bool]:
+        """The queue's target into the safe limits, and whether it may be followed.
+
+        Keep-out is checked on each planned action once, when it becomes the goal the
+        interpolation moves toward (15 Hz, not 200), so a refused action brakes the arm early;
+        the command itself is checked every tick after Ruckig.
+        """
+        assert self.queue is not None
+        goal = sampled.astype(np.float64)
+        if not np.all(np.isfinite(goal)):  # the queue refuses non-finite chunks; belt and braces
+            return goal, False
+        goal[:N_JOINTS] = np.clip(goal[:N_JOINTS], self._safe_lower, self._safe_upper)
+        goal[N_JOINTS] = min(max(goal[N_JOINTS], self._gripper_min), self._gripper_max)
+        if next_step != self._goal_step:
+            self._goal_step = next_step
+            plan = self.queue.leftover()
+            action = plan.actions[0] if plan.real_steps > 0 else sampled
+            q = np.clip(action[:N_JOINTS].astype(np.float64), self._safe_lower, self._safe_upper)
+            self._goal_clear = bool(np.all(np.isfinite(q))) and not self.kinematics.keep_out_hits(q)
+        return goal, self._goal_clear
+
+    def _send_command(
+        self, position: FloatArray, measured: FloatArray, new: frozenset[Fault], qstatus: str
+    ) -> TickResult:
+        """The last check (step clamp against feedback), then codec and bus."""
+        s = self.profile.safety
+        q = np.clip(position[:N_JOINTS], measured - self._clamp, measured + self._clamp)
+        gripper = float(position[N_JOINTS])
+        measured_gripper = self.link.gripper_width
+        if measured_gripper is not None:
+            gripper = min(
+                max(gripper, measured_gripper - s.step_clamp_gripper),
+                measured_gripper + s.step_clamp_gripper,
+            )
+        clamped = bool(np.any(q != position[:N_JOINTS])) or gripper != float(position[N_JOINTS])
+        # Never a frame that is not finite and inside the vendor limits (the codec checks
+        # finiteness again and raises; this check keeps it a status value).
+        if not (
+            np.all(np.isfinite(q))
+            and np.all(q >= self._lower)
+            and np.all(q <= self._upper)
+            and self.profile.gripper.width_min <= gripper <= self.profile.gripper.width_max
+        ):
+            self.faults = self.faults | {Fault.TARGET_REJECTED}
+            return self._result(None, new, clamped, qstatus)
+        try:
+            ids = encode_joint_command_into(
+                self._buffer,
+                q.tolist(),
+                gripper,
+                self._effort,
+                "enable",
+                s.speed_percent,
+            )
+        except CueflowError:
+            self.faults = self.faults | {Fault.TARGET_REJECTED}
+            return self._result(None, new, clamped, qstatus)
+        try:
+            for k, can_id in enumerate(ids):
+                msg = self._messages[k]
+                msg.arbitration_id = can_id
+                msg.data = self._buffer[8 * k : 8 * k + 8]
+                msg.timestamp = 0.0
+                self.link.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self._on_send_error(exc)
+            return self._result(None, new, clamped, qstatus)
+        self._last_send_failed = False
+        self._send_failures = 0
+        sent = np.array([*q, gripper])
+        self.last_sent = sent
+        return self._result(sent, new, clamped, qstatus)
+
+    def _on_send_error(self, exc: BaseException) -> None:
+        self._last_send_failed = True
+        self._send_failures += 1
+        if classify_send_error(exc, self.link.bus) is SendFailure.BUS_OFF:
+            self._sticky.add(Fault.BUS_OFF)
+            self.last_error = BusOffError(f"CAN bus-off while sending: {exc}")
+        else:
+            self.last_error = CanSendError(
+                f"CAN send failed ({self._send_failures} in a row): {exc}; the arm holds its "
+                "last target and the bridge retries every tick"
+            )
+
+    def _tick_estopped(self) -> TickResult:
+        # Resend the e-stop until the arm's status confirms it (a frame lost to a failing bus
+        # must not leave the arm running); after that, send nothing.
+        # A send that fails (bus-off) is retried on every tick for as long as it fails.
+        if not self._estop_confirmed:
+            status = self.link.status_bytes
+            if status is not None and status[1] == 0x01:  # 0x2A1 arm_status: emergency_stop
+                self._estop_confirmed = True
+            elif self._estop_delivered < ESTOP_RESENDS:
+                self._send_estop()
+        return self._result(None, frozenset(), False, "")
+
+    def _send_estop(self) -> None:
+        self._estop_attempts += 1
+        try:
+            self.link.send_fields(0x150, {"estop": "quick_stop"})
+        except (can.CanError, OSError):
+            return
+        self._estop_delivered += 1
+
+    def _enter_estop(self, now: float, fault: Fault | None) -> None:
+        self.state = BridgeState.ESTOPPED
+        self.motion = Motion.IDLE
+        self.stop_fault = fault
+        self._estop_attempts = 0
+        self._estop_delivered = 0
+        self._estop_confirmed = False
+        self._braking = False
+        if fault is Fault.BUS_OFF:
+            self.last_error = BusOffError(
+                "CAN bus-off: the arm was e-stopped (sent once the bus is back). Restore the bus "
+                "(restart-ms, wiring, termination), move the arm to rest, then recover()"
+            )
+        elif fault is Fault.REPEATED_SEND_FAILURES:
+            self.last_error = CanSendError(
+                f"{self._send_failures} CAN sends failed in a row: the arm was e-stopped. Check "
+                "the adapter and the bus load, move the arm to rest, then recover()"
+            )
+        elif fault is not None:
+            self.last_error = SafetyStopError(
+                f"{fault.value}: the arm was e-stopped (damped). Find the cause, move the arm to "
+                "rest, then recover()",
+                fault,
+            )
+        self._send_estop()
+
+    # --- faults -------------------------------------------------------------------------------
+
+    def _update_faults(self, conditions: set[Fault], now: float) -> frozenset[Fault]:
+        current = frozenset(conditions)
+        new = current - self.faults
+        self.faults = current
+        for fault in new:
+            self.fault_counts[fault] += 1
+            self.fault_log.append((now, fault))
+            if reaction_for(self._reactions, fault) is FaultReaction.HOLD_THEN_ESTOP:
+                deadline = now + self.profile.safety.hold_then_estop_s
+                if self._estop_deadline is None or deadline < self._estop_deadline:
+                    self._estop_deadline, self._estop_deadline_fault = deadline, fault
+        return new
+
+    def _escalation(self, conditions: set[Fault], now: float) -> Fault | None:
+        for fault in sorted(conditions, key=lambda f: f.value):
+            if reaction_for(self._reactions, fault) is FaultReaction.ESTOP:
+                return fault
+        if self._estop_deadline is not None and now >= self._estop_deadline:
+            return self._estop_deadline_fault
+        return None
+
+    def _holds(self, conditions: set[Fault]) -> bool:
+        return any(
+            reaction_for(self._reactions, f) in (FaultReaction.HOLD, FaultReaction.HOLD_THEN_ESTOP)
+            for f in conditions
+        )
+
+    def _refresh_arm_faults(self) -> frozenset[Fault]:
+        link = self.link
+        if link.status_changed and link.status_bytes is not None:
+            link.status_changed = False
+            self._status_faults = arm_status_faults(link.status_bytes)
+        if link.driver_changed:
+            link.driver_changed = False
+            found: set[Fault] = set()
+            for can_id, data in link.driver_bytes.items():
+                found |= driver_faults(data, can_id)
+            self._driver_faults = frozenset(found)
+        return self._status_faults | self._driver_faults
+
+    def _arm_reported_faults(self, state: ArmState) -> frozenset[Fault]:
+        out: set[Fault] = set()
+        if state.status is not None:
+            name = text(state.status, "arm_status")
+            if name == "collision":
+                out.add(Fault.ARM_COLLISION)
+            elif name != "normal":
+                out.add(Fault.ARM_ERROR)
+        return frozenset(out)
+
+    def _clear_faults(self) -> None:
+        self.faults = frozenset()
+        self._sticky.clear()
+        self._estop_deadline = None
+        self._estop_deadline_fault = None
+        self._send_failures = 0
+        self._last_send_failed = False
+        self._bus_off_frames_seen = self.link.bus_off_frames
+        self.stop_fault = None
+        self.last_error = None
+
+    def raise_for_fault(self) -> None:
+        """Raise the typed error of an e-stop the tick made (after it made the arm safe)."""
+        if self.state is BridgeState.ESTOPPED and self.last_error is not None:
+            raise self.last_error
+
+    # --- helpers ------------------------------------------------------------------------------
+
+    def _result(
+        self, sent: FloatArray | None, new: frozenset[Fault], clamped: bool, qstatus: str
+    ) -> TickResult:
+        return TickResult(self.state, self.motion, sent, new, self.faults, clamped, qstatus)
+
+    def _require(self, state: BridgeState, call: str) -> None:
+        if self.state is not state:
+            raise LifecycleError(f"{call}() needs the {state.value} state; the bridge is "
+                                 f"{self.state.value}")  # fmt: skip
+
+    def _require_rest(self, what: str) -> None:
+        self.link.drain()
+        joints = self.link.joints()
+        fresh = joints is not None and joints[1] <= self.profile.safety.feedback_stale_timeout_s
+        if not fresh or joints is None or not at_rest(joints[0], self.profile):
+            where = "unknown (no fresh feedback)" if not fresh or joints is None else joints[0]
+            raise NotAtRestError(
+                f"{what} drops the arm: refused away from the rest pose "
+                f"{self.profile.safety.rest_pose} (±{self.profile.safety.rest_tolerance} rad); "
+                f"the arm is at {where}"
+            )
+
+    def _enable_joints(self) -> None:
+        """Repeat 0x471 (all joints, enable) until all six report enabled, as piper-sdk does."""
+        deadline = self.clock() + self.enable_timeout_s
+        fresh = 0.1  # s; the enable bits come at 40 Hz
+        while True:
+            self.link.send_fields(0x471, {"motor": 7, "action": "enable"})
+            if self.link.wait(lambda s: _all_enabled_since(s, fresh), 0.05) is not None:
+                return
+            if self.clock() > deadline:
+                raise EnableTimeoutError(
+                    f"the joints did not all report enabled within {self.enable_timeout_s} s "
+                    f"(last: {self.link.state().enabled})"
+                )
+
+    def _measured_pose(self) -> tuple[list[float], float]:
+        joints = self.link.joints()
+        if joints is None or joints[1] > 2 * self.profile.safety.feedback_stale_timeout_s:
+            raise FeedbackTimeoutError("no fresh joint feedback to hold at activation")
+        q = joints[0]
+        if not all(
+            lo - 0.01 <= v <= hi + 0.01
+            for v, lo, hi in zip(q, self._lower, self._upper, strict=True)
+        ):
+            raise LifecycleError(f"the measured pose {q} is outside the vendor joint limits")
+        g = self.link.gripper_width or 0.0
+        grip = self.profile.gripper
+        return q, min(max(g, grip.width_min), grip.width_max)
+
+    # --- running --------------------------------------------------------------------------------
+
+    def _paced(self) -> Iterator[int]:
+        """Deadlines on the monotonic clock, one per command period; a late tick skips the
+        deadlines it missed (counted as overruns) instead of bursting to catch up."""
+        dt = self.profile.rates.command_dt
+        next_t = self.clock()
+        k = 0
+        while True:
+            now = self.clock()
+            if now < next_t:
+                time.sleep(next_t - now)
+            yield k
+            k += 1
+            next_t += dt
+            late = self.clock() - next_t
+            if late > dt:
+                skipped = int(late // dt)
+                self.timer.overruns += skipped
+                next_t += skipped * dt
+
+    def fail_safe(self, fault: Fault) -> None:
+        """Hold, then e-stop, per the fault's tier (user exception, signal): ticks until done."""
+        self._sticky.add(fault)
+        for _ in self._paced():
+            self.tick()
+            if self.state is not BridgeState.ACTIVE and self._estop_done():
+                return
+
+    def _estop_done(self) -> bool:
+        """The e-stop is confirmed, or sent (or tried, on a failing bus) ESTOP_RESENDS times."""
+        return self.state is not BridgeState.ESTOPPED or (
+            self._estop_confirmed
+            or self._estop_delivered >= ESTOP_RESENDS
+            or self._estop_attempts >= ESTOP_RESENDS
+        )
+
+    def run(
+        self,
+        seconds: float | None = None,
+        *,
+        on_tick: Callable[[TickResult], None] | None = None,
+        until: Callable[[], bool] | None = None,
+        handle_signals: bool = True,
+    ) -> None:
+        """Tick at the command rate for ``seconds`` (or until ``until()``), calling ``on_tick``
+        (user code) after each tick. An exception in ``on_tick``, SIGINT or SIGTERM holds, then
+        e-stops (``hold_then_estop``); the exception is re-raised afterwards. An e-stop for a
+        fault ends the run with its typed error (``raise_for_fault``)."""
+        self._require(BridgeState.ACTIVE, "run")
+        user_error: BaseException | None = None
+        restore = self._install_signal_handlers() if handle_signals else None
+        end = None if seconds is None else self.clock() + seconds
+        try:
+            for _ in self._paced():
+                result = self.tick()
+                if on_tick is not None and user_error is None and self.state is BridgeState.ACTIVE:
+                    try:
+                        on_tick(result)
+                    except Exception as exc:  # user code: make the arm safe, then re-raise
+                        user_error = exc
+                        self._sticky.add(Fault.USER_EXCEPTION)
+                if self.state is not BridgeState.ACTIVE:
+                    if self._estop_done():
+                        break
+                    continue
+                pending = self._estop_deadline is not None
+                if not pending and (
+                    (end is not None and self.clock() >= end) or (until is not None and until())
+                ):
+                    break
+        finally:
+            if restore is not None:
+                restore()
+        if user_error is not None:
+            raise user_error
+        if self.stop_fault is not Fault.SIGNAL:
+            self.raise_for_fault()
+
+    def _install_signal_handlers(self) -> Callable[[], None] | None:
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            self._sticky.add(Fault.SIGNAL)
+
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+        def restore() -> None:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+        return restore
+
+
+def _all_enabled_since(state: ArmState, fresh_s: float) -> bool:
+    return state.all_enabled and all(
+        age is not None and age <= fresh_s for age in state.enabled_age_s
+    )

@@ -1,0 +1,130 @@
+"""The bridge's end of the bus: receive into the arm-state aggregator, send checked frames.
+
+One thread uses it (the bridge's): every tick drains what has arrived since the last one, so
+feedback is timestamped on the bridge's own monotonic clock at the tick that sees it, and no
+reader thread competes with the tick for the GIL.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+
+import can
+
+from cueflow_rt._rust import (
+    ArmState,
+    ArmStateAggregator,
+    CueflowError,
+    Frame,
+    Protocol,
+    decode_frame,
+    encode_frame,
+)
+from cueflow_rt.arm.can_bus import CAN_ERR_BUSOFF, is_bus_off
+
+__all__ = ["ArmLink"]
+
+JOINT_IDS = (0x2A5, 0x2A6, 0x2A7)
+STATUS_ID = 0x2A1
+GRIPPER_ID = 0x2A8
+DRIVER_LOW_IDS = range(0x261, 0x267)
+
+
+class ArmLink:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        protocol: Protocol = Protocol.V2,
+        max_frames_per_drain: int = 512,
+    ) -> None:
+        self.bus = bus
+        self.clock = clock
+        self.aggregator = ArmStateAggregator(protocol)
+        self.max_frames_per_drain = max_frames_per_drain
+        # The raw bytes of the latest status and driver frames: the tick re-decodes them only
+        # when they change (almost never), instead of building a full ArmState every tick.
+        self.status_bytes: bytes | None = None
+        self.status_changed = False
+        self.driver_bytes: dict[int, bytes] = {}
+        self.driver_changed = False
+        self._gripper_bytes: bytes | None = None
+        self.gripper_width: float | None = None  # m, the newest 0x2A8 stroke
+        self.last_joint_frame_t: float | None = None  # when the newest 0x2A5-0x2A7 was drained
+        self.error_frames = 0
+        self.bus_off_frames = 0  # SocketCAN error frames with the bus-off class bit
+        self.decode_errors = 0
+
+    def drain(self) -> int:
+        """Feed every frame that has arrived (at most ``max_frames_per_drain``); return the count."""
+        now = self.clock()
+        n = 0
+        recv, feed = self.bus.recv, self.aggregator.feed
+        while n < self.max_frames_per_drain:
+            msg = recv(0.0)
+            if msg is None:
+                break
+            n += 1
+            if msg.is_error_frame:
+                self.error_frames += 1
+                if msg.arbitration_id & CAN_ERR_BUSOFF:
+                    self.bus_off_frames += 1
+                continue
+            if msg.is_extended_id or msg.is_remote_frame:
+                continue
+            can_id = msg.arbitration_id
+            data = bytes(msg.data)
+            try:
+                feed(can_id, data, now)
+            except CueflowError:
+                self.decode_errors += 1  # malformed feedback: counted, never trusted
+                continue
+            if can_id in JOINT_IDS:
+                self.last_joint_frame_t = now
+            elif can_id == STATUS_ID:
+                if data != self.status_bytes:
+                    self.status_bytes, self.status_changed = data, True
+            elif can_id == GRIPPER_ID:
+                if data != self._gripper_bytes:
+                    self._gripper_bytes = data
+                    frame = decode_frame(can_id, data)
+                    stroke = frame["stroke_m"] if isinstance(frame, Frame) else None
+                    self.gripper_width = float(stroke) if isinstance(stroke, float) else None
+            elif can_id in DRIVER_LOW_IDS and self.driver_bytes.get(can_id) != data:
+                self.driver_bytes[can_id] = data
+                self.driver_changed = True
+        return n
+
+    def joints(self) -> tuple[list[float], float] | None:
+        """The newest complete joint feedback and its age (s), or None."""
+        return self.aggregator.joints(self.clock())
+
+    def state(self) -> ArmState:
+        return self.aggregator.state(self.clock())
+
+    def bus_off(self) -> bool:
+        return is_bus_off(self.bus)
+
+    def send(self, can_id: int, data: bytes | bytearray) -> None:
+        """Send one standard-ID frame; python-can's errors propagate (the caller classifies)."""
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    def send_fields(self, can_id: int, fields: Mapping[str, object] | None = None) -> None:
+        """Encode with our codec (range-checked) and send."""
+        self.send(can_id, encode_frame(can_id, fields or {}))
+
+    def wait(
+        self, check: Callable[[ArmState], bool], timeout: float, poll: float = 0.002
+    ) -> ArmState | None:
+        """Drain until ``check(state)`` holds; the state, or None after ``timeout`` seconds."""
+        deadline = self.clock() + timeout
+        while True:
+            self.drain()
+            state = self.state()
+            if check(state):
+                return state
+            if self.clock() >= deadline:
+                return None
+            time.sleep(poll)

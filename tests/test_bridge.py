@@ -1,0 +1,352 @@
+"""The robot bridge against the emulator on a bus: lifecycle, configure checks, activation
+without a jump, the tick's pipeline. Assertions are on the frames on the bus (a recorder on the
+same bus, decoded with our codec) and on states, never on log text or wall-clock durations.
+
+The suite runs on python-can's virtual bus, and on ``vcan0`` where the kernel has one.
+Fault reactions are in test_bridge_faults.py; both use the rig defined here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import socket
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from cueflow_rt import _rust as r
+from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
+from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
+from cueflow_rt.arm.emulator import PiperEmulator
+from cueflow_rt.arm.errors import (
+    FirmwareLimitsMismatchError,
+    FirmwareMismatchError,
+    LifecycleError,
+    NotAtRestError,
+)
+from cueflow_rt.arm.fields import number, numbers, text
+from cueflow_rt.config import ArmProfile, load_arm_profile
+
+FloatArray = npt.NDArray[np.float64]
+# Codec resolution: 0.001 deg for joints, 0.001 mm for the gripper.
+JOINT_LSB = np.pi / 180_000.0
+MARKER_ID = 0x7FF  # not a PiPER frame: the arm and the bridge ignore it
+
+
+def _vcan0_reason() -> str | None:
+    if not os.path.exists("/sys/class/net/vcan0"):
+        return "no vcan0 interface (this kernel has no CAN, or vcan0 is not set up)"
+    try:
+        socket.socket(socket.PF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (OSError, AttributeError) as exc:
+        return f"SocketCAN unusable: {exc}"
+    return None
+
+
+def fast_profile(**safety: Any) -> ArmProfile:
+    """The emulated profile with short timeouts, so faults play out in a fraction of a second."""
+    base = load_arm_profile("piper_emulated")
+    defaults: dict[str, Any] = {"command_timeout_s": 0.3, "hold_then_estop_s": 0.25}
+    return dataclasses.replace(base, safety=dataclasses.replace(base.safety, **(defaults | safety)))
+
+
+@dataclass
+class Rig:
+    profile: ArmProfile
+    emulator: PiperEmulator
+    bridge: ArmBridge
+    recorder: BusRecorder
+    faulty: FaultInjectingBus  # the bridge's bus: inject send failures here
+    host: can.BusABC  # a spare end of the bus for tests that play a second host
+    _marker: int = 0
+
+    def ready(self) -> None:
+        self.bridge.configure()
+        self.bridge.activate()
+
+    def sync(self) -> None:
+        """Wait until the recorder has everything sent so far: a marker frame (an ID the arm
+        does not use) from the spare host end arrives behind it, in bus order."""
+        self._marker += 1
+        tag = self._marker.to_bytes(8, "big")
+        self.host.send(can.Message(arbitration_id=MARKER_ID, data=tag, is_extended_id=False))
+        for _ in range(2000):
+            if any(i == MARKER_ID and d == tag for _, i, d in self.recorder.frames()[-4000:]):
+                return
+            time.sleep(0.001)
+        raise AssertionError("the recorder did not see the marker frame")
+
+    def frames(self, since: float = 0.0) -> list[tuple[float, int, bytes]]:
+        self.sync()
+        return [f for f in self.recorder.frames() if f[0] >= since and f[1] != MARKER_ID]
+
+
+@pytest.fixture(params=["virtual", "vcan0"])
+def bus_kind(request: pytest.FixtureRequest) -> str:
+    kind: str = request.param
+    if kind == "vcan0" and (why := _vcan0_reason()) is not None:
+        pytest.skip(why)
+    return kind
+
+
+def make_rig(bus_kind: str, profile: ArmProfile, **emulator_kw: object) -> Rig:
+    if bus_kind == "virtual":
+        channel = f"bridge_{uuid.uuid4().hex[:10]}"
+
+        def open_end() -> can.BusABC:
+            return can.Bus(interface="virtual", channel=channel)
+    else:
+
+        def open_end() -> can.BusABC:
+            return can.Bus(interface="socketcan", channel="vcan0")
+
+    emulator = PiperEmulator(open_end(), profile, **emulator_kw)  # type: ignore[arg-type]
+    recorder = BusRecorder(open_end())
+    faulty = FaultInjectingBus(open_end())
+    bridge = ArmBridge(profile, faulty, configure_timeout_s=2.0)
+    emulator.start()
+    return Rig(profile, emulator, bridge, recorder, faulty, open_end())
+
+
+@pytest.fixture
+def rig(bus_kind: str) -> Iterator[Rig]:
+    rig = make_rig(bus_kind, fast_profile())
+    try:
+        yield rig
+    finally:
+        close_rig(rig)
+
+
+def close_rig(rig: Rig) -> None:
+    rig.emulator.stop()
+    rig.recorder.close()
+    rig.faulty.shutdown()
+    rig.host.shutdown()
+    rig.emulator.bus.shutdown()
+    assert rig.emulator.error is None
+
+
+# --- decoding what is on the bus ------------------------------------------------------------
+
+
+def decode(can_id: int, data: bytes) -> r.Frame:
+    frame = r.decode_frame(can_id, data)
+    assert isinstance(frame, r.Frame)
+    return frame
+
+
+def joint_commands(frames: list[tuple[float, int, bytes]]) -> list[tuple[float, FloatArray]]:
+    """Complete 0x155-0x157 sets, in order, with the time of their last frame."""
+    out: list[tuple[float, FloatArray]] = []
+    parts: dict[int, tuple[float, ...]] = {}
+    for t, can_id, data in frames:
+        if 0x155 <= can_id <= 0x157:
+            parts[can_id] = numbers(decode(can_id, data), "q_rad")
+            if can_id == 0x157 and len(parts) == 3:
+                out.append((t, np.array([v for i in (0x155, 0x156, 0x157) for v in parts[i]])))
+                parts = {}
+    return out
+
+
+def count(frames: list[tuple[float, int, bytes]], can_id: int, **fields: object) -> int:
+    n = 0
+    for _, i, data in frames:
+        if i == can_id:
+            f = decode(i, data)
+            if all(f[k] == v for k, v in fields.items()):
+                n += 1
+    return n
+
+
+def chunk_toward(start: FloatArray, goal: FloatArray, steps: int = 30) -> FloatArray:
+    return np.linspace(start, goal, steps).astype(np.float32)
+
+
+def state_of(bridge: ArmBridge) -> BridgeState:
+    return bridge.state  # a call, so the type checker does not keep an earlier narrowing
+
+
+def idle(bridge: ArmBridge, seconds: float) -> None:
+    """Tick (draining feedback) for a while without asserting anything about time."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        bridge.tick()
+        time.sleep(0.005)
+
+
+def measured(rig: Rig) -> FloatArray:
+    joints = rig.bridge.link.joints()
+    assert joints is not None
+    return np.asarray(joints[0])
+
+
+# --- lifecycle and configure ------------------------------------------------------------------
+
+
+def test_configure_checks_firmware_and_writes_then_reads_back_limits(rig: Rig) -> None:
+    bridge, profile = rig.bridge, rig.profile
+    bridge.configure()
+    assert bridge.state is BridgeState.INACTIVE
+    assert str(bridge.firmware) == "S-V1.6-3"
+    frames = rig.frames()
+    ids = [i for _, i, _ in frames]
+    assert 0x4AF in ids
+    writes = [decode(i, d) for _, i, d in frames if i == 0x474]
+    assert [int(number(f, "motor")) for f in writes] == [1, 2, 3, 4, 5, 6]
+    for f, lo, hi, v in zip(
+        writes,
+        profile.limits.lower,
+        profile.limits.upper,
+        profile.firmware_limits.max_speed,
+        strict=True,
+    ):
+        assert number(f, "min_angle_rad") == pytest.approx(lo, abs=1e-3)
+        assert number(f, "max_angle_rad") == pytest.approx(hi, abs=1e-3)
+        assert number(f, "max_speed_radps") == pytest.approx(v)
+    assert count(frames, 0x475, apply_acc=True) == 6
+    assert count(frames, 0x47A, levels=profile.firmware_limits.crash_protection_level) == 1
+    assert count(frames, 0x47D, max_stroke_mm=profile.gripper.max_stroke_setting_mm) == 1
+    # Read back: every query, after every write.
+    last_write = max(k for k, i in enumerate(ids) if i in (0x474, 0x475, 0x47A, 0x47D))
+    first_query = min(k for k, i in enumerate(ids) if i == 0x472)
+    assert first_query > last_write and ids.count(0x472) == 12 and ids.count(0x473) == 6
+    assert ids.count(0x47C) == 6 and 0x47B in ids and 0x47E in ids
+    assert bridge.firmware_limits is not None
+    assert bridge.firmware_limits.gripper_max_stroke_mm == 70
+    # Nothing that could move the arm.
+    assert not set(ids) & {0x150, 0x151, 0x155, 0x156, 0x157, 0x159, 0x471}
+
+
+def test_firmware_outside_the_profile_is_refused_before_anything_is_written(
+    bus_kind: str,
+) -> None:
+    rig = make_rig(bus_kind, fast_profile(), firmware="S-V1.8-8")  # the V3 MIT layout
+    try:
+        with pytest.raises(FirmwareMismatchError, match=r"S-V1\.8-8"):
+            rig.bridge.configure()
+        assert rig.bridge.state is BridgeState.UNCONFIGURED
+        with pytest.raises(LifecycleError):
+            rig.bridge.activate()
+        ids = {i for _, i, _ in rig.frames()}
+        assert 0x4AF in ids
+        assert not ids & {0x474, 0x475, 0x47A, 0x47D, 0x471, 0x151, 0x155, 0x150}
+    finally:
+        close_rig(rig)
+
+
+def test_firmware_limits_that_do_not_read_back_are_refused(rig: Rig) -> None:
+    rig.emulator.faults.ignore_limit_writes = True
+    with pytest.raises(FirmwareLimitsMismatchError, match="joint1 max speed"):
+        rig.bridge.configure()
+    assert rig.bridge.state is BridgeState.UNCONFIGURED
+    assert not {i for _, i, _ in rig.frames()} & {0x471, 0x151, 0x155}
+
+
+def test_activation_enables_then_holds_the_measured_pose(rig: Rig) -> None:
+    bridge = rig.bridge
+    bridge.configure()
+    t0 = time.monotonic()
+    bridge.activate()
+    q_act = measured(rig)
+    results = [bridge.tick() for _ in range(20)]
+    frames = rig.frames(t0)
+    ids = [i for _, i, _ in frames]
+    assert count(frames, 0x471, motor=7, action="enable") >= 1
+    assert ids.index(0x471) < ids.index(0x155)  # enabled before the first command
+    gripper_enable = next(decode(i, d) for _, i, d in frames if i == 0x159)
+    assert text(gripper_enable, "enable") == "enable"
+    commands = joint_commands(frames)
+    assert len(commands) == 20
+    for _, q in commands:  # no chunk yet: every command is the pose the arm was in
+        np.testing.assert_allclose(q, q_act, atol=0.002)
+    for res, (_, q) in zip(results, commands, strict=True):  # tick() returns what was sent
+        assert res.sent is not None and res.motion is Motion.TRACKING
+        np.testing.assert_allclose(res.sent[:6], q, atol=JOINT_LSB)
+    assert bridge.state is BridgeState.ACTIVE and not bridge.faults
+
+
+def test_enable_repeats_until_all_six_report_enabled(rig: Rig) -> None:
+    # After a reset the arm swallows the first enable request (piper_sdk#66).
+    rig.host.send(
+        can.Message(arbitration_id=0x150, data=r.encode_frame(0x150, {"estop": "resume"}),
+                    is_extended_id=False)
+    )  # fmt: skip
+    rig.bridge.configure()
+    rig.bridge.activate()
+    assert count(rig.frames(), 0x471, motor=7, action="enable") >= 2
+    state = rig.bridge.link.state()
+    assert state.all_enabled
+
+
+def test_lifecycle_order_is_enforced(rig: Rig) -> None:
+    bridge = rig.bridge
+    with pytest.raises(LifecycleError):
+        bridge.activate()
+    with pytest.raises(LifecycleError):
+        bridge.run(0.1)
+    bridge.configure()
+    with pytest.raises(LifecycleError):
+        bridge.configure()
+    res = bridge.tick()  # inactive: drains feedback, sends nothing
+    assert res.sent is None and res.state is BridgeState.INACTIVE
+    bridge.activate()
+    bridge.deactivate()
+    assert bridge.state is BridgeState.INACTIVE
+    bridge.cleanup()
+    assert state_of(bridge) is BridgeState.UNCONFIGURED
+
+
+def test_tracks_chunks_within_the_step_clamp_and_reactivates_without_a_jump(rig: Rig) -> None:
+    rig.ready()
+    bridge = rig.bridge
+    start = np.array([*measured(rig), 0.0])
+    goal = np.array([0.4, 0.7, -0.6, 0.3, -0.2, 0.5, 0.04])
+    plan = chunk_toward(start, goal, 45)  # 3 s at 15 Hz
+    k0 = bridge.queue.next_step if bridge.queue else 0
+
+    def produce(res: TickResult) -> None:  # a policy at 15 Hz: re-sends its plan, fresh stamps
+        assert bridge.queue is not None
+        k = bridge.queue.next_step
+        if k - k0 < len(plan) and res.sent is not None and bridge.timer.ticks % 13 == 0:
+            bridge.push_chunk(plan[k - k0 :], k)
+
+    bridge.run(3.5, on_tick=produce)
+    np.testing.assert_allclose(measured(rig), goal[:6], atol=0.02)
+    commands = joint_commands(rig.frames())
+    steps = np.abs(np.diff(np.array([q for _, q in commands]), axis=0))
+    assert steps.max() < 0.02  # Ruckig: 1-1.5 rad/s at most, 5-7.5 mrad per tick
+
+    bridge.deactivate()
+    q_hold = measured(rig)
+    t = time.monotonic()
+    bridge.activate()
+    for _ in range(10):
+        bridge.tick()
+    for _, q in joint_commands(rig.frames(t)):
+        np.testing.assert_allclose(q, q_hold, atol=0.003)
+
+
+def test_disable_is_refused_away_from_rest_and_allowed_at_rest(rig: Rig) -> None:
+    rig.ready()
+    bridge = rig.bridge
+    start = np.array([*measured(rig), 0.0])
+    away = np.array([0.3, 0.6, -0.5, 0.0, 0.0, 0.0, 0.0])
+    bridge.push_chunk(chunk_toward(start, away, 20), bridge.queue.next_step if bridge.queue else 0)
+    bridge.run(1.5)
+    bridge.deactivate()
+    with pytest.raises(NotAtRestError):
+        bridge.disable()
+    assert count(rig.frames(), 0x471, action="disable") == 0
+    rig.emulator.move_by_hand(rig.profile.safety.rest_pose)  # the operator folds the arm
+    idle(bridge, 0.05)  # let feedback from the new pose arrive
+    bridge.disable()
+    assert count(rig.frames(), 0x471, motor=7, action="disable") == 1
+    assert not any(bridge.link.state().enabled)
