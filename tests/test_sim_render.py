@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -181,3 +183,31 @@ def test_policy_view_matches_the_transformed_full_frame(
         assert np.mean(direct.ids == resized) > 0.97, mode
         diff = np.abs(direct.rgb.astype(int) - t.apply(full.rgb).astype(int))
         assert np.median(diff) <= 2, mode
+
+
+def test_moving_the_target_moves_its_pixels(cameras: CameraSetup, renderer: Renderer) -> None:
+    scene = build_scene(Setting.II, 8, Viewpoint.TRAINING, cameras)
+    camera = scene.third_person.camera(0)
+    before = renderer.render(scene.world, camera, with_ids=True).object_mask(scene.target)
+    bag = scene.target_bag
+    x, y = bag.pose.position[:2]
+    scene.world.move_object(scene.target, Pose.from_xyz_yaw(float(x), float(y) + 0.12, 0.0, 0.0))
+    after = renderer.render(scene.world, camera, with_ids=True).object_mask(scene.target)
+    assert after.sum() > 500 and (before & after).sum() < 0.5 * after.sum()
+    scene.world.attached_bag = scene.target
+    with pytest.raises(ValueError):
+        scene.world.move_object(scene.target, bag.pose)
+    with pytest.raises(KeyError):
+        scene.world.move_object("no such bag", bag.pose)
+
+
+def test_frames_to_video(tmp_path: Path, cameras: CameraSetup, renderer: Renderer) -> None:
+    from cueflow_rt.sim.video import write_video
+
+    scene = build_scene(Setting.I, 1, Viewpoint.MOBILE_BASE, cameras)
+    frames = [renderer.render(scene.world, scene.third_person.camera(i)).rgb for i in range(5)]
+    path = tmp_path / "clip.mp4"
+    assert write_video(path, frames) == 5
+    capture = cv2.VideoCapture(str(path))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    capture.release()

@@ -168,6 +168,21 @@ class WorldState:
                 return bag
         raise KeyError(name)
 
+    def move_object(self, name: str, pose: Pose) -> None:
+        """Put a bag or distractor somewhere else mid-episode (the paper's reactivity test moves
+        the target after its cue was grounded). A bag in the gripper cannot be moved."""
+        if name == self.attached_bag:
+            raise ValueError(f"{name} is in the gripper")
+        for bag in self.bags:
+            if bag.name == name:
+                bag.pose = pose
+                return
+        for item in self.clutter:
+            if item.name == name:
+                item.pose = pose
+                return
+        raise KeyError(name)
+
     def object_names(self) -> list[str]:
         """Names of every object that the renderer gives an id, in id order (id = index + 1)."""
         return [b.name for b in self.bags] + [c.name for c in self.clutter]
