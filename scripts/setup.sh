@@ -21,3 +21,7 @@ python -m pip install --quiet --upgrade pip
 python -m pip install --quiet "maturin>=1.8,<2"
 # Builds the extension (release) and installs the package editable with its extras.
 maturin develop --release --quiet --extras dev
+# openpi's unmodified websocket client, for the interoperability tests. Without its
+# dependencies: its numpy<2 pin is metadata only (the client runs on numpy 2), and dm-tree is
+# not used by the websocket client.
+python -m pip install --quiet --no-deps "openpi-client==0.1.2"

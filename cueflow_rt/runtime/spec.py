@@ -1,0 +1,136 @@
+"""What a server declares in its metadata: the observation it accepts and the actions it returns.
+
+Any client can build a valid observation from an :class:`ObservationSpec`; the robot bridge checks
+an :class:`ActionSpec` against its own profile before it moves (joint order, units, rates, zero
+convention). Both are frozen dataclasses that travel as plain dicts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+class ObservationError(ValueError):
+    """An observation that does not match the server's observation spec."""
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One observation entry: an array of this dtype and shape (``-1`` = any size there)."""
+
+    shape: tuple[int, ...]
+    dtype: str
+    finite: bool = True  # float arrays must hold no NaN or infinity
+
+    def check(self, key: str, value: object) -> None:
+        if not isinstance(value, np.ndarray):
+            raise ObservationError(f"{key}: expected a numpy array, got {type(value).__name__}")
+        if value.dtype != np.dtype(self.dtype):
+            raise ObservationError(f"{key}: expected dtype {self.dtype}, got {value.dtype}")
+        if len(value.shape) != len(self.shape) or any(
+            want not in (-1, got) for want, got in zip(self.shape, value.shape, strict=True)
+        ):
+            raise ObservationError(f"{key}: expected shape {self.shape}, got {value.shape}")
+        if self.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise ObservationError(f"{key}: contains NaN or infinity")
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    arrays: dict[str, FieldSpec]
+    text: tuple[str, ...] = ("prompt",)  # string entries, e.g. the instruction
+    optional: tuple[str, ...] = ()  # keys that may be absent
+
+    def check(self, obs: object) -> dict[str, Any]:
+        """The observation, validated; raises :class:`ObservationError` naming the first problem."""
+        if not isinstance(obs, dict):
+            raise ObservationError(f"an observation is a map, got {type(obs).__name__}")
+        for key, spec in self.arrays.items():
+            if key in obs:
+                spec.check(key, obs[key])
+            elif key not in self.optional:
+                raise ObservationError(f"missing {key!r}")
+        for key in self.text:
+            if key in obs and not isinstance(obs[key], str):
+                raise ObservationError(f"{key}: expected a string, got {type(obs[key]).__name__}")
+            if key not in obs and key not in self.optional:
+                raise ObservationError(f"missing {key!r}")
+        return obs
+
+    def example(self) -> dict[str, Any]:
+        """A valid observation of zeros (``-1`` dimensions become 1), for clients and tests."""
+        obs: dict[str, Any] = {
+            key: np.zeros(tuple(max(n, 1) for n in spec.shape), dtype=spec.dtype)
+            for key, spec in self.arrays.items()
+        }
+        obs.update(dict.fromkeys(self.text, ""))
+        return obs
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "arrays": {
+                k: {"shape": list(s.shape), "dtype": s.dtype, "finite": s.finite}
+                for k, s in self.arrays.items()
+            },
+            "text": list(self.text),
+            "optional": list(self.optional),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ObservationSpec:
+        arrays = {
+            k: FieldSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]), bool(v["finite"]))
+            for k, v in d["arrays"].items()
+        }
+        return cls(arrays, tuple(d["text"]), tuple(d["optional"]))
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """The meaning of the numbers in ``actions``: a bridge refuses a server whose spec differs."""
+
+    joint_names: tuple[str, ...]
+    units: tuple[str, ...]  # per action dimension, e.g. "rad" for joints, "m" for the gripper
+    action_rate_hz: float
+    horizon: int
+    zero_convention: str  # "new" (fw >= S-V1.6-3) or "old": the DH zero the policy was trained in
+    gripper_unit: str = "m_stroke"  # opening between the fingers, metres
+    normalization: str = "none"  # the server un-normalizes: actions leave it in `units`
+    trained_in: str = "sim"  # "sim" or "real": a sim checkpoint on a real arm needs an override
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def mismatches(self, expected: ActionSpec) -> list[str]:
+        """Human-readable differences that make these actions unsafe to execute as `expected`."""
+        problems = []
+        for name in ("joint_names", "units", "zero_convention", "gripper_unit", "normalization"):
+            mine, theirs = getattr(self, name), getattr(expected, name)
+            if mine != theirs:
+                problems.append(f"{name}: server sends {mine!r}, robot expects {theirs!r}")
+        if not math.isclose(self.action_rate_hz, expected.action_rate_hz, rel_tol=1e-6):
+            problems.append(
+                f"action_rate_hz: server {self.action_rate_hz}, robot {expected.action_rate_hz}"
+            )
+        return problems
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["joint_names"], d["units"] = list(self.joint_names), list(self.units)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ActionSpec:
+        return cls(
+            joint_names=tuple(d["joint_names"]),
+            units=tuple(d["units"]),
+            action_rate_hz=float(d["action_rate_hz"]),
+            horizon=int(d["horizon"]),
+            zero_convention=str(d["zero_convention"]),
+            gripper_unit=str(d["gripper_unit"]),
+            normalization=str(d["normalization"]),
+            trained_in=str(d["trained_in"]),
+            extras=dict(d.get("extras", {})),
+        )

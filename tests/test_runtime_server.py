@@ -1,0 +1,219 @@
+"""The policy server on a real loopback websocket: openpi's protocol, several clients, bad input."""
+
+from __future__ import annotations
+
+import http.client
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from cueflow_rt.runtime import wire
+from cueflow_rt.runtime.client import LinkError, PolicyClient, ServerError
+from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerConfigError, ServerThread
+from cueflow_rt.runtime.spec import ActionSpec, FieldSpec, ObservationSpec
+
+HORIZON, DIM = 16, 7
+
+
+class StateEchoPolicy:
+    """A tiny deterministic policy: the chunk holds the state, shifted by the prompt's length.
+
+    It is a real policy for the transport's purposes: each reply depends on its own request, so
+    crossed wires between clients show.
+    """
+
+    observation_spec = ObservationSpec(
+        arrays={
+            "observation/image": FieldSpec((24, 32, 3), "uint8"),
+            "observation/state": FieldSpec((DIM,), "float32"),
+        }
+    )
+    action_spec = ActionSpec(
+        joint_names=("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper"),
+        units=("rad",) * 6 + ("m",),
+        action_rate_hz=15.0,
+        horizon=HORIZON,
+        zero_convention="new",
+    )
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        self.calls += 1
+        state = obs["observation/state"] + np.float32(len(obs["prompt"]))
+        return {"actions": np.repeat(state[None, :], HORIZON, axis=0)}
+
+    def reset(self) -> None:
+        self.calls = 0
+
+
+def observation(state: float, prompt: str = "give me the red bag") -> dict[str, Any]:
+    return {
+        "observation/image": np.zeros((24, 32, 3), np.uint8),
+        "observation/state": np.full(DIM, state, np.float32),
+        "prompt": prompt,
+    }
+
+
+@pytest.fixture
+def server() -> Iterator[ServerThread]:
+    with ServerThread(PolicyServer(StateEchoPolicy(), ServerConfig(port=0))) as running:
+        yield running
+
+
+def test_wire_round_trip_and_refusals() -> None:
+    msg = {
+        "a": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "b": np.array([1, 2], np.uint8),
+        "s": np.float64(2.5),
+        "nested": {"x": [1, "two", np.int16(3)]},
+    }
+    back = wire.unpack(wire.pack(msg))
+    np.testing.assert_array_equal(back["a"], msg["a"])
+    assert back["a"].dtype == np.float32 and back["b"].dtype == np.uint8
+    assert back["s"] == 2.5  # np.float64 is a Python float: it travels as a plain double
+    assert back["nested"]["x"][2] == 3 and isinstance(back["nested"]["x"][2], np.int16)
+    with pytest.raises(wire.WireError, match="object"):
+        wire.pack({"o": np.array([object()])})
+    short = {b"__ndarray__": True, b"data": bytes(12), b"dtype": "<f4", b"shape": [4]}
+    with pytest.raises(wire.WireError, match="needs 16 bytes"):
+        wire.unpack(msgpack.packb(short))
+    with pytest.raises(wire.WireError, match="object"):
+        wire.unpack(msgpack.packb({**short, b"dtype": "|O"}))
+    with pytest.raises(wire.WireError, match="msgpack"):
+        wire.unpack(b"\xc1")
+
+
+def test_wire_matches_openpi_msgpack_numpy() -> None:
+    from openpi_client import msgpack_numpy as openpi
+
+    msg = {"actions": np.linspace(0, 1, 14, dtype=np.float32).reshape(2, 7), "k": np.int64(3)}
+    theirs = openpi.unpackb(wire.pack(msg))
+    np.testing.assert_array_equal(theirs["actions"], msg["actions"])
+    ours = wire.unpack(openpi.packb(msg))
+    np.testing.assert_array_equal(ours["actions"], msg["actions"])
+    assert ours["k"] == 3
+
+
+def test_metadata_and_actions(server: ServerThread) -> None:
+    client = PolicyClient(server.uri)
+    assert client.action_spec == StateEchoPolicy.action_spec
+    obs = client.observation_spec.example()
+    obs["prompt"] = "abc"
+    reply = client.infer(obs)
+    np.testing.assert_array_equal(reply["actions"], np.full((HORIZON, DIM), 3.0, np.float32))
+    assert reply["server_timing"]["infer_ms"] >= 0.0
+    client.close()
+
+
+# openpi's client connects without a context manager, which websockets 17 deprecates.
+@pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
+def test_unmodified_openpi_client_gets_actions(server: ServerThread) -> None:
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    client = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    meta = client.get_server_metadata()
+    assert meta["action_spec"]["horizon"] == HORIZON
+    reply = client.infer(observation(1.0, prompt="xy"))
+    np.testing.assert_array_equal(reply["actions"][0], np.full(DIM, 3.0, np.float32))
+    assert "server_timing" in reply
+
+
+def test_healthz(server: ServerThread) -> None:
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=5)
+    conn.request("GET", "/healthz")
+    assert conn.getresponse().status == 200
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda o: o.pop("observation/state"), "missing 'observation/state'"),
+        (lambda o: o.update({"observation/state": np.zeros(6, np.float32)}), "shape"),
+        (lambda o: o.update({"observation/image": np.zeros((24, 32, 3), np.float32)}), "dtype"),
+        (lambda o: o.update({"observation/state": np.full(DIM, np.nan, np.float32)}), "NaN"),
+        (lambda o: o.update({"prompt": 7}), "string"),
+    ],
+)
+def test_bad_observation_gets_an_error_and_others_are_unaffected(
+    server: ServerThread, mutate: Any, message: str
+) -> None:
+    good, bad = PolicyClient(server.uri), PolicyClient(server.uri)
+    obs = observation(0.0)
+    mutate(obs)
+    with pytest.raises(ServerError, match=message):
+        bad.infer(obs)
+    with pytest.raises(LinkError):  # the server closed the bad client's connection
+        bad.infer(observation(0.0))
+    reply = good.infer(observation(2.0, prompt=""))
+    np.testing.assert_array_equal(reply["actions"][0], np.full(DIM, 2.0, np.float32))
+    good.close()
+
+
+def test_garbage_bytes_and_text_frames_are_refused(server: ServerThread) -> None:
+    from websockets.sync.client import connect
+
+    for payload in (b"\xc1\xc1", "hello"):
+        with connect(server.uri) as ws:
+            ws.recv()  # metadata
+            ws.send(payload)
+            reply = ws.recv()
+            assert isinstance(reply, str) and "WireError" in reply
+
+
+def test_several_bridges_at_once(server: ServerThread) -> None:
+    errors: list[str] = []
+
+    def bridge(index: int) -> None:
+        client = PolicyClient(server.uri)
+        for k in range(25):
+            state = float(index * 100 + k)
+            reply = client.infer(observation(state, prompt=""))
+            if not np.all(reply["actions"] == np.float32(state)):
+                errors.append(f"bridge {index} step {k} got someone else's chunk")
+        client.close()
+
+    threads = [threading.Thread(target=bridge, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+
+
+def test_api_key_is_required_when_configured() -> None:
+    config = ServerConfig(port=0, api_key="s3cret")
+    with ServerThread(PolicyServer(StateEchoPolicy(), config)) as running:
+        with pytest.raises(LinkError, match="401"):
+            PolicyClient(running.uri, retries=0)
+        with pytest.raises(LinkError, match="401"):
+            PolicyClient(running.uri, api_key="wrong", retries=0)
+        client = PolicyClient(running.uri, api_key="s3cret")
+        assert client.infer(observation(1.0, prompt=""))["actions"].shape == (HORIZON, DIM)
+        client.close()
+
+
+def test_public_bind_without_key_is_refused() -> None:
+    for host in ("0.0.0.0", "192.0.2.10", "::"):
+        with pytest.raises(ServerConfigError, match="API key"):
+            PolicyServer(StateEchoPolicy(), ServerConfig(host=host))
+    ServerConfig(host="0.0.0.0", api_key="k").check()  # allowed with a key (not bound here)
+
+
+def test_client_count_is_bounded() -> None:
+    config = ServerConfig(port=0, max_clients=1)
+    with ServerThread(PolicyServer(StateEchoPolicy(), config)) as running:
+        first = PolicyClient(running.uri)
+        with pytest.raises(LinkError, match="503"):
+            PolicyClient(running.uri, retries=0)
+        first.close()
+
+
+def test_unreachable_server_is_a_link_error_after_bounded_retries() -> None:
+    with pytest.raises(LinkError, match="2 attempts"):
+        PolicyClient("ws://127.0.0.1:9", retries=1, backoff_s=0.01, connect_timeout_s=0.5)
