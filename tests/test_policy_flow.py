@@ -67,3 +67,31 @@ def test_euler_with_negative_dtau_takes_noise_to_actions() -> None:
         torch.from_numpy(eps), 10, lambda x, t: (torch.from_numpy(v), None, None)
     )
     np.testing.assert_allclose(out_t.numpy(), a, atol=1e-5)
+
+
+def test_a_briefly_trained_base_samples_near_its_demonstrations(tmp_path: object) -> None:
+    """End to end in the runtime's convention: train by flow matching, sample with the Rust
+    integrator from tau = 1 to 0, compare with the demonstrated chunks. A sign or time slip
+    anywhere leaves the error at or above the untrained model's."""
+    from pathlib import Path
+
+    from cueflow_rt.policy import WordTokenizer, collate_samples, sample_actions, tiny_base_config
+    from cueflow_rt.policy.loop import LoopConfig
+    from cueflow_rt.policy.synthetic import SyntheticFlowDataset
+    from cueflow_rt.policy.train import BaseTrainConfig, train_base
+
+    cfg = tiny_base_config()
+    ds = SyntheticFlowDataset(cfg, episodes=16, frames_per_episode=4)
+    batch = collate_samples([ds[i] for i in range(0, 64, 4)])
+    obs = batch.observation(WordTokenizer(cfg.vocab, cfg.max_tokens))
+
+    def sample_error(steps: int) -> float:
+        loop = LoopConfig(steps=steps, batch_size=16, lr=2e-3, warmup_steps=20, save_every=10**6)
+        model = train_base(ds, cfg, BaseTrainConfig(loop=loop), Path(str(tmp_path)) / f"s{steps}")
+        noise = torch.randn(16, cfg.horizon, 7, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            actions = sample_actions(model, model.encode_prefix(obs), noise)
+        return float((model.unnormalize_actions(actions) - batch.actions).square().mean())
+
+    untrained, trained = sample_error(1), sample_error(100)
+    assert trained < 0.5 * untrained

@@ -1,7 +1,7 @@
 """Resolving a ``--dataset`` argument to a Dataset without importing the simulator up front.
 
-``synthetic`` or ``synthetic:EPISODES`` builds :class:`SyntheticFlowDataset` for the model's
-config (smoke runs). ``package.module:factory`` imports the module when called and returns
+``synthetic[:EPISODES]`` builds :class:`SyntheticFlowDataset` for the model's config (smoke
+runs); ``synthetic-two[:EPISODES]`` the two-target set whose target only the cue tells. ``package.module:factory`` imports the module when called and returns
 ``factory(**kwargs)``, with ``kwargs`` from repeated ``--dataset-arg key=value`` (values stay
 strings; the factory parses them). The simulator's corpora plug in this way.
 """
@@ -32,11 +32,12 @@ def resolve_dataset(
 ) -> Dataset[FlowSample]:
     kwargs = kwargs or {}
     name, _, arg = spec.partition(":")
-    if name == "synthetic":
-        from cueflow_rt.policy.synthetic import SyntheticFlowDataset
+    if name in ("synthetic", "synthetic-two"):
+        from cueflow_rt.policy.synthetic import SyntheticFlowDataset, TwoTargetDataset
 
         episodes = int(arg) if arg else 16
-        return SyntheticFlowDataset(config, episodes=episodes, seed=int(kwargs.get("seed", 0)))
+        cls = SyntheticFlowDataset if name == "synthetic" else TwoTargetDataset
+        return cls(config, episodes=episodes, seed=int(kwargs.get("seed", 0)))
     if not arg:
         raise ValueError(f"dataset spec {spec!r}: expected 'synthetic[:N]' or 'module:factory'")
     factory = getattr(importlib.import_module(name), arg)
