@@ -10,6 +10,7 @@ learnable but is no stand-in for the simulator's corpora.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 from torch.utils.data import Dataset
 
 from cueflow_rt.policy.config import BaseConfig
@@ -93,11 +94,14 @@ class TwoTargetDataset(Dataset[FlowSample]):
     def __len__(self) -> int:
         return len(self.target) * self.frames
 
-    def cue_for(self, episode: int, which: int) -> np.ndarray:
+    def cue_for(self, episode: int, which: int) -> npt.NDArray[np.float32]:
         rows, cols = self.config.cue_grid
         r, c = (int(x) for x in self.positions[episode, which])
         rr, cc = np.mgrid[0:rows, 0:cols]
-        return np.exp(-((rr - r) ** 2 + (cc - c) ** 2) / 2.0).astype(np.float32)
+        cue: npt.NDArray[np.float32] = np.exp(-((rr - r) ** 2 + (cc - c) ** 2) / 2.0).astype(
+            np.float32
+        )
+        return cue
 
     def __getitem__(self, index: int) -> FlowSample:
         c = self.config
