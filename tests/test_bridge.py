@@ -89,12 +89,19 @@ class Rig:
         return [f for f in self.recorder.frames() if f[0] >= since and f[1] != MARKER_ID]
 
 
-@pytest.fixture(params=["virtual", "vcan0"])
-def bus_kind(request: pytest.FixtureRequest) -> str:
+BUS_KINDS = ["virtual", "vcan0"]
+
+
+def choose_bus(request: pytest.FixtureRequest) -> str:
     kind: str = request.param
     if kind == "vcan0" and (why := _vcan0_reason()) is not None:
         pytest.skip(why)
     return kind
+
+
+@pytest.fixture(params=BUS_KINDS)
+def bus_kind(request: pytest.FixtureRequest) -> str:
+    return choose_bus(request)
 
 
 def make_rig(bus_kind: str, profile: ArmProfile, **emulator_kw: object) -> Rig:
@@ -166,12 +173,18 @@ def count(frames: list[tuple[float, int, bytes]], can_id: int, **fields: object)
     return n
 
 
-def chunk_toward(start: FloatArray, goal: FloatArray, steps: int = 30) -> FloatArray:
-    return np.linspace(start, goal, steps).astype(np.float32)
+def chunk_toward(
+    start: npt.ArrayLike, goal: npt.ArrayLike, steps: int = 30
+) -> npt.NDArray[np.float32]:
+    return np.linspace(np.asarray(start), np.asarray(goal), steps).astype(np.float32)
 
 
 def state_of(bridge: ArmBridge) -> BridgeState:
     return bridge.state  # a call, so the type checker does not keep an earlier narrowing
+
+
+def motion_of(bridge: ArmBridge) -> Motion:
+    return bridge.motion
 
 
 def idle(bridge: ArmBridge, seconds: float) -> None:
