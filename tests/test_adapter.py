@@ -86,11 +86,39 @@ def test_cue_is_encoded_once_per_chunk_not_per_step() -> None:
     adapter.film.cue_in.register_forward_hook(lambda m, i, o: cue_term_calls.append(1))
     noise = torch.randn(3, base.spec.horizon, base.spec.action_dim)
     for integrator in ("rust", "torch"):
+        sampler = SteeredSampler(base, adapter, integrator)  # type: ignore[arg-type]
         calls.clear()
         cue_term_calls.clear()
-        SteeredSampler(base, adapter, integrator).sample(obs, batch.cue, noise, num_steps=10)  # type: ignore[arg-type]
-        assert calls == [6]  # one call over [h, 0] for the batch of 3
-        assert cue_term_calls == [1]
+        sampler.sample(obs, batch.cue, noise, num_steps=10)
+        sampler.sample(obs, batch.cue, noise, num_steps=10)
+        # E(h) once per chunk for the batch of 3; E(0), a constant of the weights, once in all
+        # (the torch round finds it cached by the rust round: same weights).
+        assert calls == ([3, 1, 3] if integrator == "rust" else [3, 3])
+        assert cue_term_calls == [1, 1]
+    # A change of the weights (an optimizer step, load_state_dict) recomputes E(0).
+    calls.clear()
+    with torch.no_grad():
+        adapter.encoder.out.bias.add_(0.1)
+    SteeredSampler(base, adapter, "rust").sample(obs, batch.cue, noise)  # type: ignore[arg-type]
+    assert calls == [3, 1]
+    # Under autograd (training) E(h) and E(0) go through the encoder together, once.
+    calls.clear()
+    adapter.prepare(batch.cue)
+    assert calls == [6]
+
+
+def test_cached_constants_equal_fresh_ones() -> None:
+    _, adapter, batch, _ = tiny()
+    perturb(adapter)
+    taus = [1.0, 0.5]
+    fresh = adapter.prepare(batch.cue, taus)
+    with torch.no_grad():
+        cached = adapter.prepare(batch.cue, taus)
+        cached_again = adapter.prepare(batch.cue, taus)
+    for t in taus:
+        torch.testing.assert_close(cached.step_terms[t], fresh.step_terms[t].detach())
+        assert torch.equal(cached.step_terms[t], cached_again.step_terms[t])
+    torch.testing.assert_close(cached.encoded_zero, fresh.encoded_zero.detach())
 
 
 def test_residual_cue_of_the_zero_cue_is_zero() -> None:

@@ -43,8 +43,12 @@ def run(
     cfg = BaseConfig()
     base = CueflowVLA(cfg).eval()
     adapter = CueAdapter(AdapterConfig.for_policy(base.spec, cfg.cue_grid)).eval()
+    per_position = CueAdapter(
+        AdapterConfig.for_policy(base.spec, cfg.cue_grid, "per_position")
+    ).eval()
     with torch.no_grad():
         adapter.film.out.weight.normal_(0.0, 0.05)
+        per_position.film.out.weight.normal_(0.0, 0.05)
     sample = SyntheticFlowDataset(cfg, episodes=1, frames_per_episode=1)[0]
     batch = collate_samples([sample])
     obs = batch.observation(WordTokenizer(cfg.vocab, cfg.max_tokens))
@@ -55,6 +59,7 @@ def run(
     steered_rust = SteeredSampler(base, adapter, "rust")
     steered_torch = SteeredSampler(base, adapter, "torch")
     unsteered_torch = SteeredSampler(base, None, "torch")
+    steered_per_position = SteeredSampler(base, per_position, "rust")
 
     with torch.no_grad():
         prefix = base.encode_prefix(obs)
@@ -79,6 +84,9 @@ def run(
     variants: dict[str, Callable[[], object]] = {
         "chunk unsteered (rust)": lambda: unsteered.sample(obs, None, noise, num_steps),
         "chunk steered (rust)": lambda: steered_rust.sample(obs, cue, noise, num_steps),
+        "chunk steered per-position (rust)": lambda: steered_per_position.sample(
+            obs, cue, noise, num_steps
+        ),
         "chunk unsteered (torch)": lambda: unsteered_torch.sample(obs, None, noise, num_steps),
         "chunk steered (torch)": lambda: steered_torch.sample(obs, cue, noise, num_steps),
         "loop unsteered (torch, prefix cached)": loop_only(False),
@@ -121,6 +129,9 @@ def run(
                 "chunk steered (rust)", "chunk unsteered (rust)"
             ),
             "steered_over_unsteered_rust_mean": float(steered_chunk.mean() / plain_chunk.mean()),
+            "per_position_over_unsteered_rust_p50": ratio(
+                "chunk steered per-position (rust)", "chunk unsteered (rust)"
+            ),
             "steered_over_unsteered_loop_p50": ratio(
                 "loop steered (torch, prefix+cue cached)", "loop unsteered (torch, prefix cached)"
             ),

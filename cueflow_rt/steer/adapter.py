@@ -49,24 +49,54 @@ class CueAdapter(nn.Module):
         self.proj_cue = ProjectionHead(c.cue_dim, c.proj_hidden, c.proj_dim)  # P_c
         self.proj_action = ProjectionHead(c.feature_dim + c.cue_dim, c.proj_hidden, c.proj_dim)
         self.proj_residual = ProjectionHead(c.cue_dim, c.proj_hidden, c.proj_dim)  # P_delta
+        self._constant_cache: dict[object, tuple[torch.Tensor, torch.Tensor | None]] = {}
+        self._parameter_list = list(self.parameters())
 
     def prepare(self, cue: torch.Tensor, taus: Sequence[float] = ()) -> CueContext:
-        """cue (B, rows, cols) -> the chunk's cue context (autograd as the caller has it);
-        ``taus``: the flow times the chunk will be sampled at (their time terms are cached)."""
+        """cue (B, rows, cols) -> the chunk's cue context; ``taus``: the flow times the chunk
+        will be sampled at (their time terms are added to the cue term here, once).
+
+        Under autograd (training) everything is computed fresh, E(h) and E(0) in one batched
+        call. Without it (sampling), E(0) and the time terms - constants of the trained
+        adapter - come from a cache keyed by every parameter's in-place version counter (and
+        the device and dtype), so an optimizer step or ``load_state_dict`` invalidates it."""
         if tuple(cue.shape[1:]) != self.config.cue_grid:
             raise ValueError(
                 f"cue grid {tuple(cue.shape[1:])}, adapter expects {self.config.cue_grid}"
             )
         b = cue.shape[0]
-        both = self.encoder(torch.cat([cue, torch.zeros_like(cue)]))
-        encoded, encoded_zero = both[:b], both[b:]
+        if torch.is_grad_enabled():
+            both = self.encoder(torch.cat([cue, torch.zeros_like(cue)]))
+            encoded, encoded_zero = both[:b], both[b:]
+            time_terms = self._time_terms(taus, cue.device) if taus else None
+        else:
+            encoded = self.encoder(cue)
+            zero, time_terms = self._constants(tuple(taus), cue.device)
+            encoded_zero = zero.expand(b, -1)
         cue_term = self.film.cue_term(encoded - encoded_zero)
         steps: dict[float, torch.Tensor] = {}
-        if taus:
-            times = torch.tensor(list(taus), dtype=torch.float32, device=cue.device)
-            terms = cue_term[None] + self.film.time_term(times)[:, None, :]  # (N, B, hidden)
+        if time_terms is not None:
+            terms = cue_term[None] + time_terms[:, None, :]  # (N, B, hidden)
             steps = {float(t): term for t, term in zip(taus, terms.unbind(0), strict=True)}
         return CueContext(encoded, encoded_zero, cue_term, steps)
+
+    def _time_terms(self, taus: Sequence[float], device: torch.device) -> torch.Tensor:
+        times = torch.tensor(list(taus), dtype=torch.float32, device=device)
+        return self.film.time_term(times)
+
+    def _constants(
+        self, taus: tuple[float, ...], device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        # Parameters are fixed at construction; updates happen in place and bump _version.
+        params = self._parameter_list
+        key = (tuple(p._version for p in params), taus, str(device), params[0].dtype)
+        cached = self._constant_cache.get(key)
+        if cached is None:
+            grid = (1, *self.config.cue_grid)
+            zero = self.encoder(torch.zeros(grid, device=device))
+            cached = (zero, self._time_terms(taus, device) if taus else None)
+            self._constant_cache = {key: cached}  # one entry: the latest weights and times
+        return cached
 
     def modulation(
         self, context: CueContext, feature: torch.Tensor, tau: float | torch.Tensor
