@@ -7,11 +7,13 @@ Imports torch; the robot side never imports this package (DESIGN.md §4, layerin
 from cueflow_rt.steer.adapter import CueAdapter, CueContext, load_adapter, save_adapter
 from cueflow_rt.steer.config import AdapterConfig
 from cueflow_rt.steer.objective import ContrastiveConfig, LossWeights, adapter_objective
+from cueflow_rt.steer.predictor import ChunkPredictor
 from cueflow_rt.steer.sampling import SteeredSampler, SteerOptions
 from cueflow_rt.steer.schedule import ConstantStrength, PhaseSchedule
 
 __all__ = [
     "AdapterConfig",
+    "ChunkPredictor",
     "ConstantStrength",
     "ContrastiveConfig",
     "CueAdapter",

@@ -1,0 +1,107 @@
+"""One observation in, one action chunk out, in the robot's units: what a policy server and the
+simulator's evaluation call.
+
+``ChunkPredictor.predict`` tokenizes the instruction, normalizes nothing by hand (the base
+holds its statistics), draws the chunk's noise from its own seeded generator, samples with or
+without the adapter and returns (H, 7) float32 in raw units (rad, m). It takes the steering
+strength per call (the runtime sets it from the rollout's phase, see ``schedule``) and an
+optional real-time-chunking mask (0 on frozen positions).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from cueflow_rt.policy.checkpoint import load_base
+from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.policy.protocol import Observation
+from cueflow_rt.policy.sampling import Integrator
+from cueflow_rt.policy.tokenizer import WordTokenizer
+from cueflow_rt.steer.adapter import CueAdapter, load_adapter
+from cueflow_rt.steer.sampling import SteeredSampler, SteerOptions
+
+ImageLayout = Literal["chw", "hwc"]
+
+
+class ChunkPredictor:
+    def __init__(
+        self,
+        base: CueflowVLA,
+        adapter: CueAdapter | None = None,
+        *,
+        integrator: Integrator | None = None,
+        num_steps: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.base = base.eval()
+        self.adapter = None if adapter is None else adapter.eval()
+        self.device = next(base.parameters()).device
+        # The Rust integrator works on host memory; on a GPU the torch loop keeps it there.
+        chosen: Integrator = integrator or ("rust" if self.device.type == "cpu" else "torch")
+        self.sampler = SteeredSampler(base, self.adapter, chosen)
+        self.tokenizer = WordTokenizer(base.config.vocab, base.config.max_tokens)
+        self.num_steps = num_steps or base.config.num_steps
+        self.seed = seed
+        self.reset()
+
+    @classmethod
+    def from_checkpoints(
+        cls,
+        base_dir: str | Path,
+        adapter_dir: str | Path | None = None,
+        *,
+        device: str = "cpu",
+        integrator: Integrator | None = None,
+        seed: int = 0,
+    ) -> ChunkPredictor:
+        adapter = None if adapter_dir is None else load_adapter(adapter_dir, device)
+        return cls(load_base(base_dir, device), adapter, integrator=integrator, seed=seed)
+
+    def reset(self) -> None:
+        """Re-seed the noise: the next chunks repeat those after construction."""
+        self._generator = torch.Generator().manual_seed(self.seed)
+
+    def predict(
+        self,
+        images: npt.ArrayLike,
+        state: npt.ArrayLike,
+        instruction: str,
+        cue: npt.ArrayLike | None = None,
+        *,
+        layout: ImageLayout = "chw",
+        strength: float | None = None,
+        rtc_mask: npt.ArrayLike | None = None,
+    ) -> npt.NDArray[np.float32]:
+        """images (cameras, 3, S, S) uint8 (or (cameras, S, S, 3) with ``layout="hwc"``), state
+        (state_dim,), the instruction, the cue (rows, cols) on the policy's patch grid (None:
+        unsteered, or the zero cue for "no target") -> (H, action_dim) float32 in raw units."""
+        c = self.base.config
+        img = torch.as_tensor(np.asarray(images, dtype=np.uint8))
+        if layout == "hwc":
+            img = img.permute(0, 3, 1, 2)
+        want = (c.num_cameras, 3, c.image_size, c.image_size)
+        if tuple(img.shape) != want:
+            raise ValueError(f"images {tuple(img.shape)} (as CHW), the policy expects {want}")
+        tokens, mask = self.tokenizer([instruction])
+        st = torch.as_tensor(np.asarray(state, dtype=np.float32))[None]
+        obs = Observation(img[None].contiguous(), st, tokens, mask).to(self.device)
+        cue_t = None
+        if self.adapter is not None:
+            if cue is None:
+                raise ValueError("a steered predictor needs a cue (the zero cue for none)")
+            cue_t = torch.as_tensor(np.asarray(cue, dtype=np.float32))[None].to(self.device)
+        noise = torch.randn(1, c.horizon, c.action_dim, generator=self._generator)
+        options = SteerOptions(
+            strength=strength,
+            mask=None if rtc_mask is None else torch.as_tensor(np.asarray(rtc_mask, np.float32)),
+        )
+        normalized = self.sampler.sample(obs, cue_t, noise.to(self.device), self.num_steps, options)
+        with torch.no_grad():
+            actions = self.base.unnormalize_actions(normalized.to(self.device))
+        out: npt.NDArray[np.float32] = actions[0].cpu().numpy().astype(np.float32)
+        return out

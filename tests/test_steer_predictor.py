@@ -1,0 +1,56 @@
+"""The chunk predictor: checkpoints in, raw-unit chunks out, seeded noise, identity adapter."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cueflow_rt.policy import CueflowVLA, save_base, tiny_base_config
+from cueflow_rt.policy.synthetic import SyntheticFlowDataset
+from cueflow_rt.steer import AdapterConfig, CueAdapter, save_adapter
+from cueflow_rt.steer.predictor import ChunkPredictor
+
+torch.set_num_threads(1)
+
+
+def test_predictor_from_checkpoints(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    cfg = tiny_base_config()
+    base = CueflowVLA(cfg)
+    base.set_normalization(
+        torch.full((7,), 0.5), torch.full((7,), 2.0), torch.zeros(7), torch.ones(7)
+    )
+    save_base(tmp_path / "base", base)
+    save_adapter(
+        tmp_path / "adapter", CueAdapter(AdapterConfig.for_policy(base.spec, cfg.cue_grid))
+    )
+    sample = SyntheticFlowDataset(cfg, episodes=1, frames_per_episode=1)[0]
+    frozen = ChunkPredictor.from_checkpoints(tmp_path / "base")
+    steered = ChunkPredictor.from_checkpoints(tmp_path / "base", tmp_path / "adapter")
+    args = (sample["images"], sample["state"], sample["instruction"])
+    a = frozen.predict(*args)
+    assert a.shape == (cfg.horizon, 7) and a.dtype == np.float32
+    # Zero-initialized adapter: the same chunk, bit for bit, whatever the strength.
+    assert np.array_equal(steered.predict(*args, sample["cue"], strength=0.5), a)
+    # Fresh noise per chunk, repeated after reset; HWC input is the same image.
+    b = frozen.predict(*args)
+    assert not np.array_equal(a, b)
+    frozen.reset()
+    hwc = np.ascontiguousarray(np.transpose(sample["images"], (0, 2, 3, 1)))
+    assert np.array_equal(frozen.predict(hwc, *args[1:], layout="hwc"), a)
+    # Raw units: the sampler's normalized chunk from the same noise, times std 2 plus mean 0.5.
+    from cueflow_rt.policy import WordTokenizer, collate_samples
+    from cueflow_rt.steer import SteeredSampler
+
+    batch = collate_samples([sample])
+    obs = batch.observation(WordTokenizer(cfg.vocab, cfg.max_tokens))
+    noise = torch.randn(1, cfg.horizon, 7, generator=torch.Generator().manual_seed(0))
+    normalized = SteeredSampler(frozen.base, None).sample(obs, None, noise)  # type: ignore[arg-type]
+    np.testing.assert_allclose(a, (normalized[0] * 2.0 + 0.5).numpy(), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="cue"):
+        steered.predict(*args)
+    with pytest.raises(ValueError, match="images"):
+        frozen.predict(sample["images"][:1], *args[1:])
