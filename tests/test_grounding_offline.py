@@ -142,3 +142,15 @@ def test_grounding_does_not_import_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_two_bags_with_one_number_are_ambiguous(cameras: CameraSetup, renderer: Renderer) -> None:
+    scene = build_scene(Setting.III, 9, Viewpoint.TRAINING, cameras)
+    value = scene.target_bag.spec.tag_value
+    assert value is not None
+    twin = BagSpec("bag_order_twin", Descriptor.TAGGED, tag_value=value)
+    # Far back on the right, its sticker facing the camera (the -x face looks towards -x).
+    scene.world.bags.append(Bag(twin, Pose.from_xyz_yaw(0.56, -0.3, 0.0, -0.3)))
+    result = OfflineBackend().ground(_render(renderer, scene).rgb, TargetSpec(tag_value=value))
+    assert isinstance(result, Ambiguous), result
+    assert len(result.candidates) == 2

@@ -49,6 +49,7 @@ class CellResult:
     condition: str  # "first frame" or an occlusion bin
     n: int = 0
     correct: int = 0
+    wrong_object: int = 0  # grounded on another object: worse than no cue
     parse_failures: int = 0
     outcomes: dict[str, int] = field(default_factory=dict)
     centroid_errors: list[float] = field(default_factory=list)
@@ -69,6 +70,7 @@ class CellResult:
             "condition": self.condition,
             "n": self.n,
             "top1_accuracy": round(self.correct / self.n, 4) if self.n else None,
+            "wrong_object": self.wrong_object,
             "parse_failures": self.parse_failures,
             "outcomes": self.outcomes,
             "median_centroid_error_patches": med(self.centroid_errors),
@@ -126,6 +128,7 @@ def score_frame(
     predicted = result.target.mask
     under = np.bincount(frame.ids[predicted], minlength=256)
     if int(np.argmax(under)) != target_id:
+        cell.wrong_object += 1
         cell.misses.append(f"{scene.seed}: wrong object id {int(np.argmax(under))}")
         return
     cell.correct += 1
@@ -273,7 +276,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     bar.close()
 
     summaries = [c.summary() for c in cells]
-    header = f"{'setting':<8}{'viewpoint':<13}{'condition':<22}{'n':>5}{'top-1':>8}{'cent.err':>10}{'peak':>7}{'IoU':>7}{'ms':>7}"
+    header = (
+        f"{'setting':<8}{'viewpoint':<13}{'condition':<22}{'n':>5}{'top-1':>8}{'cent.err':>10}"
+        f"{'peak':>7}{'IoU':>7}{'ms':>7}{'wrong':>7}"
+    )
     print(header)
     for s in summaries:
 
@@ -284,7 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{s['setting']!s:<8}{s['viewpoint']!s:<13}{s['condition']!s:<22}{s['n']!s:>5}"
             f"{fmt(s['top1_accuracy'], '.3f'):>8}{fmt(s['median_centroid_error_patches'], '.3f'):>10}"
             f"{fmt(s['cue_peak_on_target'], '.3f'):>7}{fmt(s['median_iou'], '.3f'):>7}"
-            f"{fmt(s['median_ground_ms'], '.1f'):>7}"
+            f"{fmt(s['median_ground_ms'], '.1f'):>7}{s['wrong_object']!s:>7}"
         )
     for s in summaries:
         outcomes = s["outcomes"]
