@@ -120,3 +120,21 @@ def test_entry_functions_smoke(tmp_path: Path) -> None:
     # Fine-tuning from the pretrained base keeps its config.
     assert train_base_main([*common, "--out", str(tmp_path / "ft"), "--init", str(base_dir)]) == 0
     assert load_base(tmp_path / "ft").config == load_base(base_dir).config
+
+
+def test_generic_prompt_replacement_never_silently_skips() -> None:
+    from cueflow_rt.policy import collate_samples
+    from cueflow_rt.policy.train import choose_instructions
+
+    cfg = tiny_base_config()
+    samples = [SyntheticFlowDataset(cfg, episodes=4, frames_per_episode=1)[i] for i in range(4)]
+    batch = collate_samples(samples)
+    g = torch.Generator().manual_seed(0)
+    assert choose_instructions(batch, 1.0, g) == [s["deploy_instruction"] for s in samples]
+    assert choose_instructions(batch, 0.0, g) == [s["instruction"] for s in samples]
+    for s in samples:
+        del s["deploy_instruction"]
+    bare = collate_samples(samples)
+    assert choose_instructions(bare, 1.0, g, fallback="pick up the bag") == ["pick up the bag"] * 4
+    with pytest.raises(ValueError, match="deploy_instruction"):
+        choose_instructions(bare, 1.0, g)

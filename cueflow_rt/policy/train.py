@@ -32,20 +32,32 @@ from cueflow_rt.policy.tokenizer import WordTokenizer
 class BaseTrainConfig:
     loop: LoopConfig = field(default_factory=lambda: LoopConfig())
     generic_prompt_prob: float = 0.0
+    generic_prompt: str | None = None  # for samples without a deploy_instruction
 
 
 def choose_instructions(
     batch: Batch, prob: float, generator: torch.Generator, fallback: str | None = None
 ) -> list[str]:
-    """Each sample's instruction, replaced with its deployment prompt with probability ``prob``
-    (samples without one keep their instruction unless a ``fallback`` is given)."""
+    """Each sample's instruction, replaced with its deployment prompt with probability ``prob``.
+
+    A sample drawn for replacement that has no ``deploy_instruction`` takes ``fallback``; with
+    no fallback either it is an error, not a silent no-op (the feasibility study's adapter
+    stayed at 0 % on unseen targets without this replacement)."""
     if prob <= 0:
         return list(batch.instructions)
     draw = torch.rand(batch.size, generator=generator, device=generator.device).tolist()
     out = []
     for u, own, deploy in zip(draw, batch.instructions, batch.deploy_instructions, strict=True):
+        if u >= prob:
+            out.append(own)
+            continue
         generic = deploy if deploy is not None else fallback
-        out.append(generic if (u < prob and generic is not None) else own)
+        if generic is None:
+            raise ValueError(
+                "generic-prompt replacement needs each sample's deploy_instruction "
+                "(or a fallback prompt); set the probability to 0 to train without it"
+            )
+        out.append(generic)
     return out
 
 
@@ -55,8 +67,9 @@ def base_flow_loss(
     batch: Batch,
     generator: torch.Generator,
     generic_prompt_prob: float = 0.0,
+    generic_prompt: str | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    instructions = choose_instructions(batch, generic_prompt_prob, generator)
+    instructions = choose_instructions(batch, generic_prompt_prob, generator, generic_prompt)
     prefix = model.prefix(batch.observation(tokenizer, instructions))
     actions = model.normalize_actions(batch.actions)
     noise = torch.randn(actions.shape, generator=generator, device=actions.device)
@@ -95,7 +108,14 @@ def train_base(
     tokenizer = WordTokenizer(model.config.vocab, model.config.max_tokens)
 
     def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-        return base_flow_loss(model, tokenizer, batch, g, train_config.generic_prompt_prob)
+        return base_flow_loss(
+            model,
+            tokenizer,
+            batch,
+            g,
+            train_config.generic_prompt_prob,
+            train_config.generic_prompt,
+        )
 
     run_loop(
         params=list(model.parameters()),
@@ -154,6 +174,7 @@ def train_base_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--init", type=Path, help="pretrained checkpoint to fine-tune")
     parser.add_argument("--renormalize", action="store_true")
     parser.add_argument("--generic-prompt-prob", type=float, default=0.0)
+    parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
     parser.add_argument("--model-config", type=Path, help="JSON of BaseConfig fields to override")
     parser.add_argument("--tiny", action="store_true", help="the tiny test model (smoke runs)")
     args = parser.parse_args(argv)
@@ -167,7 +188,9 @@ def train_base_main(argv: list[str] | None = None) -> int:
         model_config = load_base(args.init).config
     dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
     train_config = BaseTrainConfig(
-        loop=loop_config_from(args, LoopConfig()), generic_prompt_prob=args.generic_prompt_prob
+        loop=loop_config_from(args, LoopConfig()),
+        generic_prompt_prob=args.generic_prompt_prob,
+        generic_prompt=args.generic_prompt,
     )
     try:
         train_base(

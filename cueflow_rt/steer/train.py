@@ -58,6 +58,7 @@ class AdapterTrainConfig:
     weights: LossWeights = field(default_factory=lambda: LossWeights())
     contrastive: ContrastiveConfig = field(default_factory=lambda: ContrastiveConfig())
     generic_prompt_prob: float = 0.5
+    generic_prompt: str | None = None  # for samples without a deploy_instruction
     swap_prob: float = 0.0
     visual_mask_prob: float = 0.0
 
@@ -92,7 +93,9 @@ def adapter_batch_loss(
     config: AdapterTrainConfig,
     num_visual_tokens: int,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    instructions = choose_instructions(batch, config.generic_prompt_prob, generator)
+    instructions = choose_instructions(
+        batch, config.generic_prompt_prob, generator, config.generic_prompt
+    )
     cue, actions, episode = nearest_neighbour_swap(batch, config.swap_prob, generator)
     keep = None
     if config.visual_mask_prob > 0:
@@ -186,6 +189,7 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         "--shift-negatives", type=int, default=defaults.contrastive.num_shift_negatives
     )
     parser.add_argument("--generic-prompt-prob", type=float, default=defaults.generic_prompt_prob)
+    parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
     parser.add_argument("--swap-prob", type=float, default=defaults.swap_prob)
     parser.add_argument("--visual-mask-prob", type=float, default=defaults.visual_mask_prob)
     args = parser.parse_args(argv)
@@ -205,6 +209,7 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
             num_shift_negatives=args.shift_negatives,
         ),
         generic_prompt_prob=args.generic_prompt_prob,
+        generic_prompt=args.generic_prompt,
         swap_prob=args.swap_prob,
         visual_mask_prob=args.visual_mask_prob,
     )
