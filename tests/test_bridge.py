@@ -133,6 +133,7 @@ def rig(bus_kind: str) -> Iterator[Rig]:
 
 
 def close_rig(rig: Rig) -> None:
+    rig.bridge.close()
     rig.emulator.stop()
     rig.recorder.close()
     rig.faulty.shutdown()

@@ -1,8 +1,11 @@
 """The bridge's end of the bus: receive into the arm-state aggregator, send checked frames.
 
 One thread uses it (the bridge's): every tick drains what has arrived since the last one, so
-feedback is timestamped on the bridge's own monotonic clock at the tick that sees it, and no
-reader thread competes with the tick for the GIL.
+feedback is stamped on the bridge's monotonic clock at the tick that sees it, and no reader
+thread competes with the tick for the GIL. (A reader thread was tried: with the arm's 3,040
+frames/s it did not make the tick cheaper on a 2-core machine, it only moved the cost and added
+contention.) The price is python-can's per-frame receive cost inside the tick, about 5-15 us a
+frame depending on the interface, for ~15 feedback frames per tick.
 """
 
 from __future__ import annotations
@@ -58,44 +61,48 @@ class ArmLink:
         self.decode_errors = 0
 
     def drain(self) -> int:
-        """Feed every frame that has arrived (at most ``max_frames_per_drain``); return the count."""
+        """Feed every frame that has arrived (at most ``max_frames_per_drain``); return the
+        count."""
         now = self.clock()
         n = 0
-        recv, feed = self.bus.recv, self.aggregator.feed
         while n < self.max_frames_per_drain:
-            msg = recv(0.0)
+            msg = self.bus.recv(0.0)
             if msg is None:
                 break
             n += 1
-            if msg.is_error_frame:
-                self.error_frames += 1
-                if msg.arbitration_id & CAN_ERR_BUSOFF:
-                    self.bus_off_frames += 1
-                continue
-            if msg.is_extended_id or msg.is_remote_frame:
-                continue
-            can_id = msg.arbitration_id
-            data = bytes(msg.data)
-            try:
-                feed(can_id, data, now)
-            except CueflowError:
-                self.decode_errors += 1  # malformed feedback: counted, never trusted
-                continue
-            if can_id in JOINT_IDS:
-                self.last_joint_frame_t = now
-            elif can_id == STATUS_ID:
-                if data != self.status_bytes:
-                    self.status_bytes, self.status_changed = data, True
-            elif can_id == GRIPPER_ID:
-                if data != self._gripper_bytes:
-                    self._gripper_bytes = data
-                    frame = decode_frame(can_id, data)
-                    stroke = frame["stroke_m"] if isinstance(frame, Frame) else None
-                    self.gripper_width = float(stroke) if isinstance(stroke, float) else None
-            elif can_id in DRIVER_LOW_IDS and self.driver_bytes.get(can_id) != data:
-                self.driver_bytes[can_id] = data
-                self.driver_changed = True
+            self._take(msg, now)
         return n
+
+    def _take(self, msg: can.Message, now: float) -> None:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self.bus_off_frames += 1
+            return
+        if msg.is_extended_id or msg.is_remote_frame:
+            return
+        can_id = msg.arbitration_id
+        data = bytes(msg.data)
+        try:
+            self.aggregator.feed(can_id, data, now)
+        except CueflowError:
+            self.decode_errors += 1  # malformed feedback: counted, never trusted
+            return
+        if can_id in JOINT_IDS:
+            self.last_joint_frame_t = now
+        elif can_id == STATUS_ID:
+            if data != self.status_bytes:
+                # Bytes first, then the flag (kept in that order should a reader thread return).
+                self.status_bytes, self.status_changed = data, True
+        elif can_id == GRIPPER_ID:
+            if data != self._gripper_bytes:
+                self._gripper_bytes = data
+                frame = decode_frame(can_id, data)
+                stroke = frame["stroke_m"] if isinstance(frame, Frame) else None
+                self.gripper_width = float(stroke) if isinstance(stroke, float) else None
+        elif can_id in DRIVER_LOW_IDS and self.driver_bytes.get(can_id) != data:
+            self.driver_bytes[can_id] = data
+            self.driver_changed = True
 
     def joints(self) -> tuple[list[float], float] | None:
         """The newest complete joint feedback and its age (s), or None."""
