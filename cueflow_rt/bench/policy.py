@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 
@@ -21,6 +22,7 @@ import numpy as np
 def _percentiles(samples_ms: list[float]) -> dict[str, float]:
     a = np.asarray(samples_ms)
     return {
+        "min_ms": float(a.min()),
         "p50_ms": float(np.percentile(a, 50)),
         "p99_ms": float(np.percentile(a, 99)),
         "mean_ms": float(a.mean()),
@@ -40,6 +42,7 @@ def run(
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
+    load_before = os.getloadavg()
     cfg = BaseConfig()
     base = CueflowVLA(cfg).eval()
     adapter = CueAdapter(AdapterConfig.for_policy(base.spec, cfg.cue_grid)).eval()
@@ -103,6 +106,7 @@ def run(
             if r >= warmup:
                 times[name].append(dt)
     stats = {n: _percentiles(t) for n, t in times.items()}
+    load_after = os.getloadavg()
 
     def ratio(a: str, b: str, key: str = "p50_ms") -> float:
         return stats[a][key] / stats[b][key]
@@ -116,6 +120,10 @@ def run(
             "num_steps": num_steps,
             "rounds": rounds,
             "threads": torch.get_num_threads(),
+            "cpus": os.cpu_count(),
+            # Other processes on the machine show up in the p99; the 1-minute load says how many.
+            "load_average_1min_before": load_before[0],
+            "load_average_1min_after": load_after[0],
         },
         "parameters": {
             "base": count_parameters(base),
@@ -129,6 +137,10 @@ def run(
                 "chunk steered (rust)", "chunk unsteered (rust)"
             ),
             "steered_over_unsteered_rust_mean": float(steered_chunk.mean() / plain_chunk.mean()),
+            # The best chunk of each: the least disturbed by other processes on a shared machine.
+            "steered_over_unsteered_rust_min": ratio(
+                "chunk steered (rust)", "chunk unsteered (rust)", "min_ms"
+            ),
             "per_position_over_unsteered_rust_p50": ratio(
                 "chunk steered per-position (rust)", "chunk unsteered (rust)"
             ),
@@ -148,12 +160,21 @@ def format_report(result: dict[str, object]) -> str:
     ratios = result["ratios"]
     params = result["parameters"]
     assert isinstance(latency, dict) and isinstance(ratios, dict) and isinstance(params, dict)
+    config = result["config"]
+    assert isinstance(config, dict)
     lines = [
-        "| variant | p50 ms | p99 ms | mean ms |",
-        "|---|---:|---:|---:|",
+        f"{config['rounds']} chunks per variant, {config['num_steps']} flow steps, "
+        f"{config['threads']} torch thread; load average {config['load_average_1min_before']:.2f} "
+        f"before, {config['load_average_1min_after']:.2f} after, on {config['cpus']} CPUs",
+        "",
+        "| variant | min ms | p50 ms | p99 ms | mean ms |",
+        "|---|---:|---:|---:|---:|",
     ]
     for name, s in latency.items():
-        lines.append(f"| {name} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | {s['mean_ms']:.2f} |")
+        lines.append(
+            f"| {name} | {s['min_ms']:.2f} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | "
+            f"{s['mean_ms']:.2f} |"
+        )
     lines.append("")
     lines += [f"- {k}: {v:.3f}" for k, v in ratios.items()]
     lines.append(
