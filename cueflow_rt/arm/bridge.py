@@ -419,12 +419,8 @@ class ArmBridge:
         clamped = bool(np.any(q != position[:N_JOINTS])) or gripper != float(position[N_JOINTS])
         # Never a frame that is not finite and inside the vendor limits (the codec checks
         # finiteness again and raises; this check keeps it a status value).
-        if not (
-            np.all(np.isfinite(q))
-            and np.all(q >= self._lower)
-            and np.all(q <= self._upper)
-            and self.profile.gripper.width_min <= gripper <= self.profile.gripper.width_max
-        ):
+        inside = bool(((q >= self._lower) & (q <= self._upper)).all())  # NaN compares False
+        if not (inside and self._gripper_min <= gripper <= self._gripper_max):
             self.faults = self.faults | {Fault.TARGET_REJECTED}
             return self._result(None, new, clamped, qstatus)
         try:

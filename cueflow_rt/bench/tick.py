@@ -142,7 +142,11 @@ def _to_rest(bridge: ArmBridge, seconds: float = 6.0) -> None:
         if bridge.timer.ticks % 13 == 0:  # the rest of the plan, stamped fresh
             bridge.push_chunk(plan[min(k - k0, len(plan) - 1) :], k)
 
-    bridge.run(seconds, on_tick=on_tick)
+    def reached() -> bool:
+        joints = bridge.link.joints()
+        return joints is not None and float(np.abs(np.asarray(joints[0]) - rest[:6]).max()) < 0.01
+
+    bridge.run(seconds, on_tick=on_tick, until=reached)
 
 
 def _phase(bridge: ArmBridge, seconds: float) -> TimingSummary:
