@@ -52,16 +52,21 @@ def integrate_torch(
     dtau = torch.tensor(np.float32(-1.0 / num_steps), device=a.device)
     strength_b = _strength(b, a.device, strength)
     mask_bh = _mask(b, h, a.device, mask)
+    unit_strength = strength is None or (isinstance(strength, float) and strength == 1.0)
+    unit_scale = mask is None and step_weights is None and unit_strength
     for k, tau in enumerate(flow_times(num_steps)):
         v, gamma, beta = field(a, tau)
         if gamma is None and beta is None:
             a = a + dtau * v
             continue
+        g = torch.zeros_like(v) if gamma is None else _per_position(gamma)
+        bt = torch.zeros_like(v) if beta is None else _per_position(beta)
+        if unit_scale:  # s == 1 everywhere: 1 * x == x, so skipping it changes no bit
+            a = a + dtau * (v * (1.0 + g) + bt)
+            continue
         # s = strength * step_weight * mask, in the Rust kernel's order (x * 1 == x exactly).
         weight = 1.0 if step_weights is None else step_weights[k].to(torch.float32)
         s = ((strength_b * weight)[:, None] * mask_bh)[:, :, None]
-        g = torch.zeros_like(v) if gamma is None else _per_position(gamma)
-        bt = torch.zeros_like(v) if beta is None else _per_position(beta)
         a = a + dtau * (v * (1.0 + s * g) + s * bt)
     return a
 
