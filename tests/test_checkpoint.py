@@ -4,6 +4,7 @@ entry functions run a tiny smoke training end to end."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -138,3 +139,19 @@ def test_generic_prompt_replacement_never_silently_skips() -> None:
     assert choose_instructions(bare, 1.0, g, fallback="pick up the bag") == ["pick up the bag"] * 4
     with pytest.raises(ValueError, match="deploy_instruction"):
         choose_instructions(bare, 1.0, g)
+
+
+def test_data_loader_workers_do_not_change_the_batches() -> None:
+    from cueflow_rt.policy.loop import iterate_batches
+
+    cfg = tiny_base_config()
+    ds = SyntheticFlowDataset(cfg, episodes=6, frames_per_episode=2)
+    loop = LoopConfig(steps=7, batch_size=4, seed=3)
+    serial = list(iterate_batches(ds, loop, start=2))
+    parallel = list(iterate_batches(ds, replace(loop, num_workers=2), start=2))
+    assert [s for s, _ in serial] == [s for s, _ in parallel] == list(range(2, 7))
+    for (_, a), (_, b) in zip(serial, parallel, strict=True):
+        assert torch.equal(a.actions, b.actions) and a.instructions == b.instructions
+    # Each epoch visits every sample once (12 samples, batches of 4: 3 per epoch).
+    first_epoch = torch.cat([b.actions for _, b in list(iterate_batches(ds, loop, 0))[:3]])
+    assert len({tuple(x.flatten().tolist()) for x in first_epoch}) == 12

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
 from cueflow_rt.policy.checkpoint import load_train_state, save_train_state
@@ -35,6 +35,7 @@ class LoopConfig:
     grad_clip: float = 1.0
     seed: int = 0
     save_every: int = 1000
+    num_workers: int = 0  # DataLoader worker processes; batches are the same for any number
 
 
 def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
@@ -60,13 +61,32 @@ def learning_rate(cfg: LoopConfig, step: int) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
+class StepBatchSampler(Sampler[list[int]]):
+    """The batches of steps ``start`` .. ``cfg.steps - 1``, as :func:`batch_indices` draws them."""
+
+    def __init__(self, n: int, cfg: LoopConfig, start: int) -> None:
+        self.n, self.cfg, self.start = n, cfg, start
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start, self.cfg.steps):
+            yield batch_indices(self.n, self.cfg.batch_size, self.cfg.seed, step).tolist()
+
+    def __len__(self) -> int:
+        return max(0, self.cfg.steps - self.start)
+
+
 def iterate_batches(
     dataset: Dataset[FlowSample], cfg: LoopConfig, start: int
 ) -> Iterator[tuple[int, Batch]]:
+    """(step, batch) from ``start``; with workers, samples load in parallel, in the same order."""
     n = len(dataset)  # type: ignore[arg-type]
-    for step in range(start, cfg.steps):
-        idx = batch_indices(n, cfg.batch_size, cfg.seed, step)
-        yield step, collate_samples([dataset[int(i)] for i in idx])
+    loader: DataLoader[FlowSample] = DataLoader(
+        dataset,
+        batch_sampler=StepBatchSampler(n, cfg, start),
+        collate_fn=collate_samples,
+        num_workers=cfg.num_workers,
+    )
+    yield from enumerate(loader, start=start)
 
 
 def run_loop(

@@ -150,6 +150,7 @@ def add_loop_arguments(parser: argparse.ArgumentParser, defaults: LoopConfig) ->
     parser.add_argument(
         "--no-resume", action="store_true", help="start over even if --out has a run"
     )
+    parser.add_argument("--workers", type=int, default=defaults.num_workers, help="data loaders")
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
         "--threads", type=int, default=0, help="torch CPU threads (0: torch's default)"
@@ -165,6 +166,7 @@ def loop_config_from(args: argparse.Namespace, defaults: LoopConfig) -> LoopConf
         warmup_steps=args.warmup_steps,
         seed=args.seed,
         save_every=args.save_every,
+        num_workers=args.workers,
     )
 
 
