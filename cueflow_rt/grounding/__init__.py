@@ -6,6 +6,8 @@ training and labelled oracle rows; ``grounding.vlm.VlmBackend``, a VLM plus a se
 local weights) returns ``Grounded``, ``NotFound`` or ``Ambiguous``; ``make_cue`` maps the mask
 through the policy's ``PolicyImageTransform`` onto its patch grid.
 
+``ground_instruction`` does all of it in one call and returns ``CueReady`` or ``NoCue``.
+
 No torch at import time: the offline path is numpy and OpenCV only; the VLM loaders import
 transformers when they are built.
 """
@@ -33,6 +35,7 @@ from cueflow_rt.grounding.instruction import (
 )
 from cueflow_rt.grounding.offline import OfflineBackend, OfflineConfig
 from cueflow_rt.grounding.oracle import OracleBackend
+from cueflow_rt.grounding.system2 import CueReady, NoCue, NoCueKind, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import (
     Ambiguous,
@@ -50,9 +53,12 @@ __all__ = [
     "SHIFT_MAGNITUDES",
     "Ambiguous",
     "CueConfig",
+    "CueReady",
     "Grounded",
     "GroundingBackend",
     "GroundingResult",
+    "NoCue",
+    "NoCueKind",
     "NotFound",
     "OfflineBackend",
     "OfflineConfig",
@@ -66,6 +72,7 @@ __all__ = [
     "bbox_cue",
     "binary_cue",
     "gaussian_cue",
+    "ground_instruction",
     "make_cue",
     "parse_instruction",
     "shift_cue",
