@@ -1,8 +1,9 @@
 """The cue adapter: everything that trains while the base stays frozen.
 
-Per chunk, :meth:`CueAdapter.prepare` encodes the cue once - E(h) and E(0) in one batched call
-- and the FiLM head's cue term from the residual E(h) - E(0) (the paper's deployment form).
-Per flow step, :meth:`CueAdapter.modulation` adds only the feature and time terms. The
+Per chunk, :meth:`CueAdapter.prepare` encodes the cue once, E(h) and E(0) (in sampling E(0) is
+a cached constant of the weights), and the FiLM head's cue term from the residual E(h) - E(0)
+(the paper's deployment form) plus the time terms of the chunk's flow times. Per flow step,
+:meth:`CueAdapter.modulation` adds only the feature term. The
 projection heads P_c, P_a, P_delta serve the contrastive losses in training and are unused at
 deployment.
 """
