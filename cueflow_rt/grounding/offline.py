@@ -105,6 +105,7 @@ class OfflineBackend:
         components.sort(key=lambda m: -int(m.sum()))
         areas = [int(m.sum()) for m in components]
         total = float(sum(areas))
+        # Score: the candidate's share of all the class's pixels in view (1.0 when alone).
         candidates = [
             TargetMask.from_mask(m, a / total, descriptor)
             for m, a in zip(components, areas, strict=True)

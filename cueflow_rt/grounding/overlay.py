@@ -62,7 +62,9 @@ def draw_overlay(
                 heat = cue_in_image(transform, cue)
                 # The paper's picture: a red heatmap over the image.
                 alpha = (0.6 * np.clip(heat, 0, 1))[..., None]
-                out = (out * (1 - alpha) + np.array([255, 0, 0]) * alpha).astype(np.uint8)
+                alpha[alpha < 0.01] = 0.0  # no faint contour where the tail rounds to a level
+                blended = out * (1 - alpha) + np.array([255, 0, 0]) * alpha
+                out = np.rint(blended).astype(np.uint8)
             _tint(out, target.mask, (255, 0, 255), 0.35)
             _outline(out, target, (255, 0, 255))
             cx, cy = target.centroid
@@ -77,8 +79,10 @@ def draw_overlay(
             status = f"not found: {reason}"
     lines = [t for t in (title, status) if t]
     for i, line in enumerate(lines):
-        y = 24 + 22 * i
-        cv2.putText(out, line, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        y = 24 + 24 * i
+        # White text on a dark band (a thicker "outline" stroke would shift Hershey glyphs).
+        (tw, th), base = cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, 0.6, 1)
+        cv2.rectangle(out, (6, y - th - 5), (14 + tw, y + base + 3), (0, 0, 0), -1)
         cv2.putText(
             out, line, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA
         )
