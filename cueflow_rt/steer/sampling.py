@@ -7,7 +7,8 @@ per-step weights of :class:`SteerOptions`.
 
 ``integrator="rust"`` (the CPU path) goes through ``cueflow_rt.integrate.sample_chunk``: the
 field reads the integrator's chunk through ``torch.from_numpy`` (no copy, never written, not
-kept past the call) and returns fresh float32 arrays. ``integrator="torch"`` runs the same
+kept past the call) and returns fresh float32 arrays; the FiLM head's per-step half runs in
+numpy there (``NumpyFiLMStep``). ``integrator="torch"`` runs the same
 arithmetic as a torch loop on the tensors' device (CUDA).
 """
 
@@ -23,6 +24,7 @@ from cueflow_rt.integrate import F32Array, sample_chunk
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
+from cueflow_rt.steer.modules import NumpyFiLMStep
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,14 +110,24 @@ class SteeredSampler:
         options: SteerOptions,
     ) -> torch.Tensor:
         adapter = self.adapter
+        # The adapter's per-step half runs in numpy here (see NumpyFiLMStep: a third of the
+        # torch dispatcher's cost); the torch head remains the fallback and the reference.
+        head = (
+            None
+            if context is None or adapter is None
+            else NumpyFiLMStep(adapter.film, context.step_terms)
+        )
 
         def field(x: F32Array, tau: float) -> F32Array | tuple[F32Array, F32Array, F32Array]:
             t = torch.full((x.shape[0],), tau)
             v, feature = self.policy.step(prefix, torch.from_numpy(x), t)
-            if adapter is None or context is None:
+            if adapter is None or context is None or head is None:
                 return _f32(v)
-            gamma, beta = adapter.modulation(context, feature, tau)
-            return _f32(v), _f32(gamma), _f32(beta)  # split views: copied contiguous here
+            modulation = head(feature.detach().cpu().numpy(), tau)
+            if modulation is None:
+                gamma, beta = adapter.modulation(context, feature, tau)
+                return _f32(v), _f32(gamma), _f32(beta)
+            return _f32(v), modulation[0], modulation[1]
 
         strength = options.strength
         chunk = sample_chunk(
