@@ -364,15 +364,16 @@ class ArmBridge:
                 self.smoother.stop()
                 self._braking = True
             self.motion = Motion.HOLDING
-        elif self._braking:
-            self.smoother.resume()
-            self._braking = False
+        else:
+            if self._braking:
+                self.smoother.resume()
+                self._braking = False
             self.motion = Motion.TRACKING
         position = self.smoother.update(goal).position  # the goal is ignored while braking
 
         # Keep-out of the command itself: Ruckig's path between two clear targets may cut a box.
         if self.kinematics.keep_out_hits(position[:N_JOINTS]):
-            self._update_faults(conditions | {Fault.TARGET_REJECTED}, now)
+            new |= self._update_faults(conditions | {Fault.TARGET_REJECTED}, now)
             held = self.last_sent if self.last_sent is not None else position
             self.smoother.reset(held)  # stop dead at the boundary: safety over smoothness
             self._braking = False

@@ -34,7 +34,7 @@ import numpy as np
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
 from cueflow_rt.arm.can_bus import DEFAULT_MULTICAST_GROUP, open_bus
-from cueflow_rt.arm.errors import SafetyStopError
+from cueflow_rt.arm.errors import BridgeError, SafetyStopError
 from cueflow_rt.arm.realtime import use_fifo_scheduling
 from cueflow_rt.arm.safety import Fault
 from cueflow_rt.arm.tick_timing import TimingSummary
@@ -149,10 +149,17 @@ def _to_rest(bridge: ArmBridge, seconds: float = 6.0) -> None:
     bridge.run(seconds, on_tick=on_tick, until=reached)
 
 
-def _phase(bridge: ArmBridge, seconds: float) -> TimingSummary:
+def _phase(bridge: ArmBridge, seconds: float) -> tuple[TimingSummary, str]:
+    """Run one phase; the figures, and why it ended early ("" if it did not). An e-stop is a
+    result too: e.g. feedback going stale because the machine starved a process for 50 ms."""
     bridge.timer.clear()
-    bridge.run(seconds, on_tick=_sinusoid_policy(bridge))
-    return bridge.timer.summary()
+    start = time.monotonic()
+    try:
+        bridge.run(seconds, on_tick=_sinusoid_policy(bridge))
+    except BridgeError as exc:
+        fault = bridge.stop_fault.value if bridge.stop_fault else type(exc).__name__
+        return bridge.timer.summary(), f"e-stopped after {time.monotonic() - start:.1f} s: {fault}"
+    return bridge.timer.summary(), ""
 
 
 def _detection_trials(bridge: ArmBridge, emulator: subprocess.Popen[str], trials: int) -> dict[str, list[float]]:  # fmt: skip
@@ -227,20 +234,26 @@ def main(argv: list[str] | None = None) -> int:
         bridge.configure()
         bridge.activate()
         bridge.run(1.0, on_tick=_sinusoid_policy(bridge))  # warm-up
-        alone = _phase(bridge, args.seconds)
-        results["alone"] = asdict(alone)
-        rows = [_row("alone", alone)]
-        if not args.no_torch:
+        alone, stopped = _phase(bridge, args.seconds)
+        results["alone"] = asdict(alone) | {"stopped": stopped}
+        rows = [_row("alone", alone) + (f"  {stopped}" if stopped else "")]
+        if not args.no_torch and not stopped:
             torch_proc = _start_torch()
             if torch_proc is None:
                 rows.append("with torch: torch is not installed, phase skipped")
             else:
-                loaded = _phase(bridge, args.seconds)
-                results["with_torch"] = asdict(loaded)
-                rows.append(_row("with torch (1 thread)", loaded))
+                loaded, stopped = _phase(bridge, args.seconds)
+                results["with_torch"] = asdict(loaded) | {"stopped": stopped}
+                rows.append(
+                    _row("with torch (1 thread)", loaded) + (f"  {stopped}" if stopped else "")
+                )
                 torch_proc.kill()
                 torch_proc = None
-        detection = _detection_trials(bridge, emulator, args.trials)
+        detection: dict[str, list[float]] = {"from_signal_s": [], "from_last_joint_frame_s": []}
+        if stopped:  # the arm is not at rest, and only an operator may bring it there
+            rows.append("detection trials skipped: the arm was e-stopped away from rest")
+        else:
+            detection = _detection_trials(bridge, emulator, args.trials)
         results["detection"] = detection
         bridge.close()
     finally:
@@ -257,10 +270,11 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print(row)
     sig, last = detection["from_signal_s"], detection["from_last_joint_frame_s"]
-    print(f"silent feedback -> e-stop, {len(sig)} trials (timeout "
-          f"{profile.safety.feedback_stale_timeout_s * 1e3:.0f} ms): from the silence request "
-          f"p50 {np.median(sig) * 1e3:.1f} ms, max {max(sig) * 1e3:.1f} ms; from the last joint "
-          f"frame received p50 {np.median(last) * 1e3:.1f} ms, max {max(last) * 1e3:.1f} ms")  # fmt: skip
+    if sig and last:
+        print(f"silent feedback -> e-stop, {len(sig)} trials (timeout "
+              f"{profile.safety.feedback_stale_timeout_s * 1e3:.0f} ms): from the silence request "
+              f"p50 {np.median(sig) * 1e3:.1f} ms, max {max(sig) * 1e3:.1f} ms; from the last joint "
+              f"frame received p50 {np.median(last) * 1e3:.1f} ms, max {max(last) * 1e3:.1f} ms")  # fmt: skip
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
