@@ -109,3 +109,11 @@ def test_default_expert_fits_the_cpu_budget() -> None:
     model = CueflowVLA(BaseConfig())
     assert count_parameters(model.expert_parameters()) <= 1_000_000
     assert BaseConfig().cue_grid == (16, 16)
+
+
+def test_image_transform_puts_the_cue_on_the_policy_grid() -> None:
+    pytest.importorskip("cv2")
+    cfg = BaseConfig()
+    transform = cfg.image_transform(1280, 720)  # a ZED 2 frame
+    assert transform.grid_shape == cfg.cue_grid
+    assert (transform.width, transform.height) == (cfg.image_size, cfg.image_size)

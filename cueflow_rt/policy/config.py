@@ -16,9 +16,12 @@ import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from cueflow_rt.policy.tokenizer import DEFAULT_VOCAB
+
+if TYPE_CHECKING:
+    from cueflow_rt.grounding.transform import PolicyImageTransform
 
 ACTION_RATE_HZ = 15.0
 ROUND_TRIP_S = 0.080
@@ -68,6 +71,16 @@ class BaseConfig:
         """(rows, cols) of the patch grid the spatial cue lives on."""
         n = self.image_size // self.cue_patch
         return n, n
+
+    def image_transform(self, source_width: int, source_height: int) -> PolicyImageTransform:
+        """The camera-to-policy transform (letterbox, as openpi) whose patch grid is this
+        policy's cue grid: System 2 builds the cue through it, the policy's images come from it.
+        Imported here, not at module level: policy/ does not need OpenCV otherwise."""
+        from cueflow_rt.grounding.transform import PolicyImageTransform
+
+        return PolicyImageTransform(
+            source_width, source_height, self.image_size, self.image_size, self.cue_patch
+        )
 
     @property
     def image_tokens_per_camera(self) -> int:
