@@ -23,9 +23,9 @@ def test_trained_adapter_steers_toward_the_cued_object(tmp_path: Path) -> None:
     cfg = tiny_base_config()
     train = TwoTargetDataset(cfg, episodes=64)
     test = TwoTargetDataset(cfg, episodes=16, frames_per_episode=1, seed=99)
-    loop = LoopConfig(steps=200, batch_size=32, lr=2e-3, warmup_steps=20, save_every=10**6)
+    loop = LoopConfig(steps=150, batch_size=32, lr=2e-3, warmup_steps=20, save_every=10**6)
     base = train_base(train, cfg, BaseTrainConfig(loop=loop), tmp_path / "base")
-    adapter_loop = LoopConfig(steps=400, batch_size=16, lr=4e-3, warmup_steps=20, save_every=10**6)
+    adapter_loop = LoopConfig(steps=300, batch_size=16, lr=4e-3, warmup_steps=20, save_every=10**6)
     tok = WordTokenizer(cfg.vocab, cfg.max_tokens)
     adapter = train_adapter(
         train,
