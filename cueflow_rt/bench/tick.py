@@ -162,6 +162,45 @@ def _phase(bridge: ArmBridge, seconds: float) -> tuple[TimingSummary, str]:
     return bridge.timer.summary(), ""
 
 
+def _compute_only(ticks: int = 4000) -> TimingSummary:
+    """The tick's own computation, without bus I/O: the bridge on a virtual bus nobody else
+    listens on (after configure and activate against an in-process emulator), its joint
+    feedback fed straight into the aggregator, ticks back to back. What the tick costs when
+    receiving and sending are free; the phases above add python-can's share."""
+    import can
+
+    from cueflow_rt._rust import encode_frame
+    from cueflow_rt.arm.emulator import PiperEmulator
+
+    profile = load_arm_profile("piper_emulated")
+    channel = f"bench_tick_{os.getpid()}"
+    emulator = PiperEmulator(can.Bus(interface="virtual", channel=channel), profile)
+    with emulator:
+        bridge = ArmBridge(profile, can.Bus(interface="virtual", channel=channel))
+        bridge.configure()
+        bridge.activate()
+    emulator.bus.shutdown()
+    joints = bridge.link.joints()
+    assert joints is not None
+    q = joints[0]
+    frames = [(0x2A5 + i, encode_frame(0x2A5 + i, {"q_rad": (q[2 * i], q[2 * i + 1])}))
+              for i in range(3)]  # fmt: skip
+    feed, policy = bridge.link.aggregator.feed, _sinusoid_policy(bridge)
+    for n in range(ticks + 200):
+        if n == 200:
+            bridge.timer.clear()  # after a warm-up
+        now = time.monotonic()
+        for can_id, data in frames:
+            feed(can_id, data, now)
+        result = bridge.tick()
+        policy(result)
+    if bridge.state is not BridgeState.ACTIVE:
+        raise RuntimeError(f"the compute-only harness stopped: {bridge.stop_fault}")
+    summary = bridge.timer.summary()
+    bridge.link.bus.shutdown()
+    return summary
+
+
 def _detection_trials(bridge: ArmBridge, emulator: subprocess.Popen[str], trials: int) -> dict[str, list[float]]:  # fmt: skip
     from_signal: list[float] = []
     from_last_frame: list[float] = []
@@ -230,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         # started with an explicit reset below.
         sched = use_fifo_scheduling() if args.sched == "fifo" else "SCHED_OTHER (asked for)"
         results["scheduling"] = sched
+        compute = _compute_only()
+        results["no_bus_io"] = asdict(compute)
         bridge = ArmBridge(profile, open_bus(args.interface, args.channel))
         bridge.configure()
         bridge.activate()
@@ -269,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{'overrun':>6s} {'ticks':>7s}")  # fmt: skip
     for row in rows:
         print(row)
+    print(f"{'no bus I/O (work only)':26s} {compute.work_p50_s * 1e6:8.0f} "
+          f"{compute.work_p99_s * 1e6:8.0f}   ({compute.ticks} ticks back to back, in-process)")  # fmt: skip
     sig, last = detection["from_signal_s"], detection["from_last_joint_frame_s"]
     if sig and last:
         print(f"silent feedback -> e-stop, {len(sig)} trials (timeout "
