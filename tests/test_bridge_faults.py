@@ -221,6 +221,17 @@ def _check_step_clamp(rig: Rig) -> None:
     assert checked > 100
 
 
+def test_lost_feedback_frames_are_tolerated(rig: Rig) -> None:
+    """30 % of feedback frames lost at random: the joints still arrive well within the stale
+    timeout (a 10-tick gap has odds of 0.3^10), so the arm keeps tracking, no e-stop."""
+    bridge = rig.bridge
+    rig.emulator.faults.drop_probability = 0.3
+    bridge.run(1.0, on_tick=policy(bridge, GOAL))
+    assert bridge.state is BridgeState.ACTIVE and Fault.FEEDBACK_STALE not in bridge.faults
+    assert rig.emulator.counters.feedback_dropped > 500
+    assert count(rig.frames(), 0x150) == 0
+
+
 # --- e-stop tier ------------------------------------------------------------------------------
 
 
@@ -391,16 +402,17 @@ def test_exception_in_a_with_block_holds_then_estops(rig: Rig) -> None:
 @pytest.mark.skipif(
     threading.current_thread() is not threading.main_thread(), reason="signals need main"
 )
-def test_sigterm_holds_then_estops(rig: Rig) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_and_sigint_hold_then_estop(rig: Rig, signum: int) -> None:
     bridge = rig.bridge
     _, mark = _grip_then(rig)
-    timer = threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGTERM))
+    timer = threading.Timer(0.1, os.kill, (os.getpid(), signum))
     timer.start()
     bridge.run(5.0, on_tick=policy(bridge, GOAL))  # returns after the stop: no error
     timer.join()
     assert bridge.state is BridgeState.ESTOPPED and bridge.stop_fault is Fault.SIGNAL
     _held_then_stopped(rig, mark)
-    assert signal.getsignal(signal.SIGTERM) is not None  # the previous handler is back
+    assert signal.getsignal(signum) is not None  # the previous handler is back
 
 
 def test_recovery_is_refused_away_from_rest(rig: Rig) -> None:
