@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import gc
 import signal
 import threading
 import time
@@ -680,6 +681,12 @@ class ArmBridge:
         e-stops (``hold_then_estop``); the exception is re-raised afterwards. An e-stop for a
         fault ends the run with its typed error (``raise_for_fault``)."""
         self._require(BridgeState.ACTIVE, "run")
+        # Everything alive now (modules, the URDF model, profiles) is long-lived: collect the
+        # garbage, then move the survivors out of the collector's sight. A full collection of
+        # them takes 10-30 ms here and would land in some tick as jitter; afterwards
+        # collections scan only what the loop allocates.
+        gc.collect()
+        gc.freeze()
         user_error: BaseException | None = None
         restore = self._install_signal_handlers() if handle_signals else None
         end = None if seconds is None else self.clock() + seconds

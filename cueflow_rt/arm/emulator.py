@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
+import gc
 import random
 import signal
 import sys
@@ -409,13 +411,16 @@ def emulate_arm_main(argv: list[str] | None = None) -> int:
         timer = threading.Timer(args.seconds, stop.set)
         timer.daemon = True  # a SIGTERM before it fires must not wait for it
         timer.start()
+    gc.collect()  # set-up objects are long-lived: keep full collections out of the feedback loop
+    gc.freeze()
     print(f"emulated PiPER ({args.firmware}) on {interface}:{channel}", flush=True)
     try:
         emulator.run(stop)
     finally:
         bus.shutdown()
     c = emulator.counters
-    print(f"stopped: {c.ticks} ticks, {c.feedback_sent} frames sent, {c.host_frames} received")
+    with contextlib.suppress(BrokenPipeError):  # the parent may have gone first
+        print(f"stopped: {c.ticks} ticks, {c.feedback_sent} frames sent, {c.host_frames} received")
     return 0
 
 
