@@ -176,6 +176,24 @@ def occlude_target(
     return None
 
 
+def random_lighting(rng: np.random.Generator, noise_std: float) -> RenderOptions:
+    """Light from anywhere above the table (elevation 35-80 degrees), ambient 0.5-0.8, exposure
+    0.8-1.15: what the fixed HSV thresholds were not tuned for."""
+    azimuth = rng.uniform(-np.pi, np.pi)
+    elevation = rng.uniform(np.radians(35), np.radians(80))
+    direction = (
+        float(np.cos(elevation) * np.cos(azimuth)),
+        float(np.cos(elevation) * np.sin(azimuth)),
+        float(np.sin(elevation)),
+    )
+    return RenderOptions(
+        light_direction=direction,
+        ambient=float(rng.uniform(0.5, 0.8)),
+        gain=float(rng.uniform(0.8, 1.15)),
+        noise_std=noise_std,
+    )
+
+
 def render_timings(
     kinematics: PiperKinematics,
     cameras: CameraSetup,
@@ -212,6 +230,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--occlusion-scenes", type=int, default=100, help="occluded scenes per setting (0: skip)"
     )
+    parser.add_argument(
+        "--lighting-scenes", type=int, default=100, help="scenes per setting under random light"
+    )
     parser.add_argument("--noise", type=float, default=2.0, help="pixel noise std, uint8 levels")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--render-scenes", type=int, default=50, help="scenes for render timing")
@@ -228,7 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     timings = render_timings(kinematics, cameras, transform, args.render_scenes)
     cells: list[CellResult] = []
     jobs = [(s, v) for s in Setting for v in Viewpoint]
-    total = len(jobs) * args.scenes + len(Setting) * args.occlusion_scenes
+    total = len(jobs) * args.scenes + len(Setting) * (args.occlusion_scenes + args.lighting_scenes)
     bar = tqdm(total=total, desc="grounding", unit="scene")
     for setting, viewpoint in jobs:
         cell = CellResult(setting.value, viewpoint.value, "first frame")
@@ -273,6 +294,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             tqdm.write(
                 f"setting {setting.value}: {skipped} scenes where no arm pose hid the target"
             )
+    for setting in Setting:
+        cell = CellResult(setting.value, "training", "random lighting")
+        for i in range(args.lighting_scenes):
+            seed = 2_000_000 + args.first_seed + i
+            scene = build_scene(setting, seed, Viewpoint.TRAINING, cameras)
+            lit = Renderer(
+                kinematics, random_lighting(np.random.default_rng([seed, 7]), args.noise)
+            )
+            frame = lit.render(
+                scene.world,
+                scene.third_person.camera(0),
+                with_ids=True,
+                rng=np.random.default_rng([seed, 3]),
+            )
+            score_frame(cell, scene, frame, backend, transform)
+            bar.update()
+        cells.append(cell)
     bar.close()
 
     summaries = [c.summary() for c in cells]

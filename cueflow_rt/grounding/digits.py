@@ -38,7 +38,9 @@ _WEIGHTS = (2, 4, 6)
 _SQUASH = (1.0, 0.8, 0.6)  # vertical scale: a vertical sticker seen from above
 _SHEAR = (-0.25, 0.0, 0.25)  # horizontal shear: the same sticker seen from the side
 
-PAPER_HSV = ((0, 0, 150), (180, 45, 255))
+# Paper: unsaturated and at least moderately bright, so a sticker on a face turned from the light
+# (or under a dim lamp) still counts; ink is far darker than any paper.
+PAPER_HSV = ((0, 0, 100), (180, 45, 255))
 INK_MAX_VALUE = 90
 
 
@@ -195,6 +197,11 @@ def find_tags(image: RgbImage, min_glyph_height_px: int = 6) -> list[TagReading]
         neighbours = ink_labels[y0:y1, x0:x1][ring]
         foreign = (ring_labels == 0) & ~np.isin(neighbours, _similar_glyphs(ink_stats, i))
         if np.any(foreign) or not np.any(ring_labels):
+            continue
+        # Paper around a glyph is one evenly lit surface; a grey occluder next to white paper
+        # (the arm passes the paper test when the light is dim) is much darker than it.
+        ring_v = hsv[y0:y1, x0:x1, 2][ring].astype(np.float32)
+        if ring_v.min() < 0.75 * float(np.percentile(ring_v, 90)):
             continue
         sticker = int(np.bincount(ring_labels[ring_labels > 0]).argmax())
         if area > 0.5 * paper_stats[sticker, cv2.CC_STAT_AREA]:

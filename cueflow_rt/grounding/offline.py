@@ -51,8 +51,12 @@ class OfflineConfig:
     ambiguity_ratio: float = 0.35
     # Fragments are one object when less than this fraction of the gap between them is background.
     merge_background_fraction: float = 0.3
+    # A reading must beat every template of every other digit by a margin. Glyphs read without
+    # the sticker's outline (partly hidden stickers) are less reliable and must clear more.
     min_tag_score: float = 0.55
     min_tag_margin: float = 0.03
+    min_bare_tag_score: float = 0.75
+    min_bare_tag_margin: float = 0.05
     # Tag -> bag: how far a bag pixel's chromaticity may be from the sticker's surroundings, and
     # by what factor its brightness may differ (the bag's faces are lit differently).
     bag_chromaticity_tolerance: float = 0.04
@@ -75,7 +79,8 @@ class OfflineBackend:
         tags = [
             t
             for t in find_tags(image)
-            if t.score >= cfg.min_tag_score and t.margin >= cfg.min_tag_margin
+            if (t.rectified and t.score >= cfg.min_tag_score and t.margin >= cfg.min_tag_margin)
+            or (t.score >= cfg.min_bare_tag_score and t.margin >= cfg.min_bare_tag_margin)
         ]
         if target.tag_value is not None:
             return self._ground_tag(image, tags, target.tag_value)

@@ -51,10 +51,6 @@ _TAG_TEXTURE_PX = 64
 _SUBPIXEL_SHIFT = 4  # cv2 fixed-point vertex precision: 1/16 px
 _SCALE = float(1 << _SUBPIXEL_SHIFT)
 _LIMIT = float(1 << 20)  # px; projected vertices are clamped here before fixed-point conversion
-# Light from above and behind the third-person camera; a high ambient term keeps every visible face
-# of a bag within its colour class (no face of the white bag darker than the arm).
-_LIGHT = np.array([-0.6, 0.1, 1.0]) / np.linalg.norm([-0.6, 0.1, 1.0])
-_AMBIENT = 0.65
 
 
 class ArmModel(Protocol):
@@ -68,6 +64,12 @@ class ArmModel(Protocol):
 
 @dataclass(frozen=True)
 class RenderOptions:
+    # Light from above and behind the third-person camera; a high ambient term keeps every
+    # visible face of a bag within its colour class (no face of the white bag darker than the
+    # arm). ``gain`` scales all shading (exposure).
+    light_direction: tuple[float, float, float] = (-0.6, 0.1, 1.0)
+    ambient: float = 0.65
+    gain: float = 1.0
     arm_radius_m: float = 0.032
     table_extent: tuple[float, float, float, float] = (-0.45, 1.0, -0.8, 0.8)  # x0, x1, y0, y1
     noise_std: float = 0.0  # additive pixel noise (uint8 levels); 0 keeps frames deterministic
@@ -151,7 +153,7 @@ class Renderer:
         rgb = np.empty((k.height, k.width, 3), dtype=np.uint8)
         rgb[:] = WALL_COLOUR
         ids = np.zeros((k.height, k.width), dtype=np.uint8) if with_ids else None
-        ctx = _Context(rgb, ids, camera, self.options.antialias)
+        ctx = _Context(rgb, ids, camera, self.options)
 
         x0, x1, y0, y1 = self.options.table_extent
         table = Cuboid((x1 - x0, y1 - y0, 0.02), ((x0 + x1) / 2, (y0 + y1) / 2, -0.01))
@@ -247,12 +249,21 @@ class _Context:
         rgb: npt.NDArray[np.uint8],
         ids: npt.NDArray[np.uint8] | None,
         camera: Camera,
-        antialias: bool,
+        options: RenderOptions,
     ) -> None:
         self.rgb = rgb
         self.ids = ids
         self.camera = camera
-        self.line_type = cv2.LINE_AA if antialias else cv2.LINE_8
+        self.line_type = cv2.LINE_AA if options.antialias else cv2.LINE_8
+        light = np.asarray(options.light_direction, dtype=np.float64)
+        self.light = light / np.linalg.norm(light)
+        self.ambient = options.ambient
+        self.gain = options.gain
+
+    def shade(self, normals: Array) -> Array:
+        """Lambert shading with an ambient floor, times the exposure gain."""
+        lit = np.maximum(0.0, np.asarray(normals) @ self.light)
+        return np.asarray(self.gain * (self.ambient + (1 - self.ambient) * lit))
 
     def distance(self, point_world: Array) -> float:
         return float(np.linalg.norm(np.asarray(point_world) - self.camera.pose.position))
@@ -294,7 +305,7 @@ class _Context:
         facing = np.einsum("ij,ij->i", normals, polys_w[:, 0] - self.camera.pose.position) < 0
         if not facing.any():
             return []
-        shades = _AMBIENT + (1 - _AMBIENT) * np.maximum(0.0, normals @ _LIGHT)
+        shades = self.shade(normals)
         cam = self.camera.to_camera(verts_world)
         k = self.camera.intrinsics
         z = np.maximum(cam[:, 2], NEAR_PLANE_M)
@@ -364,9 +375,10 @@ class _Context:
         p1 = (int(pts[1, 0]), int(pts[1, 1]))
         base = np.asarray(colour, dtype=np.float64)
         # A darker rim and a lighter core read as a rounded tube.
-        cv2.line(self.rgb, p0, p1, tuple(base * 0.6), width, self.line_type, _SUBPIXEL_SHIFT)
+        rim, core_colour = tuple(base * 0.6 * self.gain), tuple(base * self.gain)
+        cv2.line(self.rgb, p0, p1, rim, width, self.line_type, _SUBPIXEL_SHIFT)
         core = max(1, int(width * 0.55))
-        cv2.line(self.rgb, p0, p1, tuple(base * 1.0), core, self.line_type, _SUBPIXEL_SHIFT)
+        cv2.line(self.rgb, p0, p1, core_colour, core, self.line_type, _SUBPIXEL_SHIFT)
         if self.ids is not None:
             cv2.line(self.ids, p0, p1, int(oid), width, cv2.LINE_8, _SUBPIXEL_SHIFT)
 
@@ -390,8 +402,8 @@ class _Context:
         src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
         dst = pix - np.array([x0, y0])
         homography = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
-        shade = _AMBIENT + (1 - _AMBIENT) * max(0.0, float(np.dot(normal_world, _LIGHT)))
-        shaded = (texture.astype(np.float32) * shade).astype(np.uint8)
+        shade = float(self.shade(normal_world))
+        shaded = np.clip(texture.astype(np.float32) * shade, 0, 255).astype(np.uint8)
         roi = self.rgb[y0:y1, x0:x1]
         cv2.warpPerspective(
             shaded,
