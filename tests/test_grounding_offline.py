@@ -154,3 +154,19 @@ def test_two_bags_with_one_number_are_ambiguous(cameras: CameraSetup, renderer: 
     result = OfflineBackend().ground(_render(renderer, scene).rgb, TargetSpec(tag_value=value))
     assert isinstance(result, Ambiguous), result
     assert len(result.candidates) == 2
+
+
+@pytest.mark.parametrize("setting", list(Setting))
+def test_grounds_under_another_light(cameras: CameraSetup, setting: Setting) -> None:
+    # Light from the right front instead of behind the camera, a little dimmer: the thresholds
+    # are not tuned to one light. (Much dimmer light does defeat them: see docs/grounding.md.)
+    dim = Renderer(
+        PiperKinematics.from_profile("piper"),
+        RenderOptions(light_direction=(0.3, -0.9, 0.6), ambient=0.6, gain=0.9, noise_std=2.0),
+    )
+    for seed in range(3):
+        scene = build_scene(setting, 300 + seed, Viewpoint.TRAINING, cameras)
+        frame = _render(dim, scene)
+        result = OfflineBackend().ground(frame.rgb, _spec(scene))
+        assert isinstance(result, Grounded), (seed, result)
+        assert _object_under(frame, result.target.mask) == scene.target
