@@ -16,6 +16,12 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     ),
     "codec": ("cueflow_rt.bench.codec", "PiPER joint-command encoding: ours vs piper-sdk"),
     "queue": ("cueflow_rt.bench.queue", "action-chunk queue push and sample costs"),
+    "tick": (
+        "cueflow_rt.bench.tick",
+        "the 200 Hz tick against the emulator, alone and beside torch",
+    ),
+    "policy": ("cueflow_rt.bench.policy", "10-step sampling latency, steered vs unsteered"),
+    "grounding": ("cueflow_rt.bench.grounding", "offline System 2 accuracy on seeded scenes"),
 }
 
 # name -> (module, function, help) for subcommands that own their argument parsing.
@@ -30,6 +36,24 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "ground_main",
         "ground an instruction on an image; write the cue overlay",
     ),
+    "emulate-arm": (
+        "cueflow_rt.arm.emulator",
+        "emulate_arm_main",
+        "run the PiPER firmware emulator on a python-can bus",
+    ),
+    "snapshot": ("cueflow_rt.sim.snapshot", "snapshot_main", "render a seeded sim scene to PNG"),
+}
+
+# Two-word commands: `cueflow train base`, `cueflow train adapter`.
+GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
+    "train": {
+        "base": ("cueflow_rt.policy.train", "train_base_main", "pretrain or fine-tune the base"),
+        "adapter": (
+            "cueflow_rt.steer.train",
+            "train_adapter_main",
+            "train the cue adapter on a frozen base",
+        ),
+    },
 }
 
 
@@ -58,10 +82,18 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("bench", help="timing benchmarks", add_help=False)
     for name, (_, _, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
+    for group, members in GROUPS.items():
+        group_parser = sub.add_parser(group, help=f"{group}: {', '.join(members)}")
+        group_sub = group_parser.add_subparsers(dest="member", required=True)
+        for name, (_, _, help_text) in members.items():
+            group_sub.add_parser(name, help=help_text, add_help=False)
     args, rest = parser.parse_known_args(argv)
     if args.command == "bench":
         return run_benchmarks(rest)
-    module, function, _ = COMMANDS[args.command]
+    if args.command in GROUPS:
+        module, function, _ = GROUPS[args.command][args.member]
+    else:
+        module, function, _ = COMMANDS[args.command]
     return _load(module, function)(rest)
 
 

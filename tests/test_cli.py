@@ -23,6 +23,19 @@ def test_every_registered_benchmark_module_exists() -> None:
         assert callable(importlib.import_module(module).main)
 
 
+def test_every_registered_command_resolves() -> None:
+    entries = list(cli.COMMANDS.values()) + [e for g in cli.GROUPS.values() for e in g.values()]
+    for module, function, _ in entries:
+        assert callable(cli._load(module, function))
+
+
+def test_two_word_commands_dispatch(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["train", "base", "--help"])
+    assert exit_info.value.code == 0
+    assert "usage" in capsys.readouterr().out
+
+
 def test_smoke_does_not_import_torch() -> None:
     """The main job before the demo is the robot side's: it must start without torch."""
     code = (
