@@ -89,17 +89,24 @@ def test_cue_is_encoded_once_per_chunk_not_per_step() -> None:
         sampler = SteeredSampler(base, adapter, integrator)  # type: ignore[arg-type]
         calls.clear()
         cue_term_calls.clear()
-        sampler.sample(obs, batch.cue, noise, num_steps=10)
-        sampler.sample(obs, batch.cue, noise, num_steps=10)
-        # E(h) once per chunk for the batch of 3; E(0), a constant of the weights, once in all
-        # (the torch round finds it cached by the rust round: same weights).
-        assert calls == ([3, 1, 3] if integrator == "rust" else [3, 3])
-        assert cue_term_calls == [1, 1]
-    # A change of the weights (an optimizer step, load_state_dict) recomputes E(0).
+        first = sampler.sample(obs, batch.cue, noise, num_steps=10)
+        # E(h) once for the batch of 3 and E(0) once (cached with the flow times; the previous
+        # round ended with N = 5): once per chunk, not per step.
+        assert calls == [3, 1]
+        assert cue_term_calls == [1]
+        # The same cue again (an episode grounded once): the context is reused.
+        again = sampler.sample(obs, batch.cue, noise, num_steps=10)
+        assert torch.equal(first, again)
+        assert calls == [3, 1] and cue_term_calls == [1]
+        # A new cue or another N is a new context.
+        sampler.sample(obs, batch.cue.flip(1), noise, num_steps=10)
+        sampler.sample(obs, batch.cue.flip(1), noise, num_steps=5)
+        assert cue_term_calls == [1, 1, 1]
+    # A change of the weights (an optimizer step, load_state_dict) recomputes E(0) and E(h).
     calls.clear()
     with torch.no_grad():
         adapter.encoder.out.bias.add_(0.1)
-    SteeredSampler(base, adapter, "rust").sample(obs, batch.cue, noise)  # type: ignore[arg-type]
+    sampler.sample(obs, batch.cue, noise)
     assert calls == [3, 1]
     # Under autograd (training) E(h) and E(0) go through the encoder together, once.
     calls.clear()

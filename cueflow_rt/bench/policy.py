@@ -4,8 +4,10 @@ the Rust vs torch integrator inside the real sampling loop.
 ``cueflow bench policy`` (or ``python -m cueflow_rt.bench.policy``). Untrained weights (the cost
 does not depend on their values) with a non-zero adapter head, so steering does real work. All
 variants run interleaved, one chunk each per round in a rotating order, so drift in the machine's
-load hits them alike. A chunk is ``encode_prefix`` + (adapter ``prepare``) + N flow steps; the
-``loop`` rows time the N steps alone, with the prefix and cue context prepared beforehand.
+load hits them alike. A chunk is ``encode_prefix`` + N flow steps, steered chunks with the same
+cue every chunk (an episode grounded once, so the sampler reuses its cue context) except in the
+"new cue each chunk" row, which pays the adapter's ``prepare`` every time; the ``loop`` rows
+time the N steps alone, with the prefix and cue context prepared beforehand.
 """
 
 from __future__ import annotations
@@ -63,6 +65,13 @@ def run(
     steered_torch = SteeredSampler(base, adapter, "torch")
     unsteered_torch = SteeredSampler(base, None, "torch")
     steered_per_position = SteeredSampler(base, per_position, "rust")
+    steered_new_cue = SteeredSampler(base, adapter, "rust")
+    cues = [cue, cue.flip(1)]  # alternated: a new cue context every chunk (the worst case)
+    calls = [0]
+
+    def new_cue_chunk() -> object:
+        calls[0] += 1
+        return steered_new_cue.sample(obs, cues[calls[0] % 2], noise, num_steps)
 
     with torch.no_grad():
         prefix = base.encode_prefix(obs)
@@ -90,6 +99,7 @@ def run(
         "chunk steered per-position (rust)": lambda: steered_per_position.sample(
             obs, cue, noise, num_steps
         ),
+        "chunk steered, new cue each chunk (rust)": new_cue_chunk,
         "chunk unsteered (torch)": lambda: unsteered_torch.sample(obs, None, noise, num_steps),
         "chunk steered (torch)": lambda: steered_torch.sample(obs, cue, noise, num_steps),
         "loop unsteered (torch, prefix cached)": loop_only(False),
@@ -140,6 +150,9 @@ def run(
             # The best chunk of each: the least disturbed by other processes on a shared machine.
             "steered_over_unsteered_rust_min": ratio(
                 "chunk steered (rust)", "chunk unsteered (rust)", "min_ms"
+            ),
+            "new_cue_each_chunk_over_unsteered_rust_p50": ratio(
+                "chunk steered, new cue each chunk (rust)", "chunk unsteered (rust)"
             ),
             "per_position_over_unsteered_rust_p50": ratio(
                 "chunk steered per-position (rust)", "chunk unsteered (rust)"

@@ -81,6 +81,11 @@ class CueAdapter(nn.Module):
             steps = {float(t): term for t, term in zip(taus, terms.unbind(0), strict=True)}
         return CueContext(encoded, encoded_zero, cue_term, steps)
 
+    def weights_version(self) -> tuple[int, ...]:
+        """Changes whenever any parameter is updated in place (optimizer step, load_state_dict):
+        the key of everything cached from the weights. Parameters are fixed at construction."""
+        return tuple(p._version for p in self._parameter_list)
+
     def _time_terms(self, taus: Sequence[float], device: torch.device) -> torch.Tensor:
         times = torch.tensor(list(taus), dtype=torch.float32, device=device)
         return self.film.time_term(times)
@@ -88,9 +93,7 @@ class CueAdapter(nn.Module):
     def _constants(
         self, taus: tuple[float, ...], device: torch.device
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        # Parameters are fixed at construction; updates happen in place and bump _version.
-        params = self._parameter_list
-        key = (tuple(p._version for p in params), taus, str(device), params[0].dtype)
+        key = (self.weights_version(), taus, str(device), self._parameter_list[0].dtype)
         cached = self._constant_cache.get(key)
         if cached is None:
             grid = (1, *self.config.cue_grid)

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-import numpy.typing as npt
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
@@ -110,42 +108,3 @@ class FiLMHead(nn.Module):
         out = F.linear(F.silu(hidden), self.out.weight, self.out.bias)
         d = self.action_dim
         return out[..., :d], out[..., d:]
-
-
-class NumpyFiLMStep:
-    """The FiLM head's per-step half in numpy, for the CPU sampling path.
-
-    Same arithmetic as :meth:`FiLMHead.forward` (SiLU written as ``x * sigmoid(x)`` with the
-    overflow-free ``sigmoid(x) = (1 + tanh(x/2)) / 2``), on zero-copy numpy views of the head's
-    weights and of one chunk's step terms. numpy's per-call cost on these tiny arrays is a
-    third of torch's dispatcher (about 11 us against 28 us per step on one thread), and the Rust
-    integrator wants numpy anyway. It agrees with the torch head to float32 rounding (a test
-    compares the two sampling paths); zero output weights still give exact zeros."""
-
-    def __init__(self, head: FiLMHead, step_terms: dict[float, torch.Tensor]) -> None:
-        self.per_position = head.per_position
-        self.action_dim = head.action_dim
-        self.w_in_t = head.feature_in.weight.detach().cpu().numpy().T
-        self.w_out_t = head.out.weight.detach().cpu().numpy().T
-        self.b_out = head.out.bias.detach().cpu().numpy()
-        self.step_terms = {t: v.detach().cpu().numpy() for t, v in step_terms.items()}
-
-    def __call__(
-        self, feature: npt.NDArray[np.float32], tau: float
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None:
-        """feature (B, H, F) -> (gamma, beta), C-contiguous float32; None for a flow time whose
-        step term was not prepared (the caller then uses the torch head)."""
-        step_term = self.step_terms.get(tau)
-        if step_term is None:
-            return None
-        if self.per_position:
-            hidden = feature @ self.w_in_t + step_term[:, None, :]
-        else:
-            hidden = feature.mean(axis=1) @ self.w_in_t + step_term
-        hidden = hidden * (0.5 * (1.0 + np.tanh(0.5 * hidden)))
-        out = hidden @ self.w_out_t + self.b_out
-        d = self.action_dim
-        return (
-            np.ascontiguousarray(out[..., :d], dtype=np.float32),
-            np.ascontiguousarray(out[..., d:], dtype=np.float32),
-        )

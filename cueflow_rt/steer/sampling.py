@@ -1,14 +1,14 @@
 """Steered sampling: the frozen policy's flow, modulated at every Euler step by the adapter.
 
-Per chunk: the policy's prefix and the adapter's cue context, once each. Per step: the policy's
+Per chunk: the policy's prefix and the adapter's cue context, once each (the context is kept
+while the cue does not change, as through an episode grounded once). Per step: the policy's
 velocity and feature, then gamma and beta from the feature, the residual cue and tau; the
 integrator applies ``A += dtau * (v * (1 + s*gamma) + s*beta)`` with the per-chunk strength and
 per-step weights of :class:`SteerOptions`.
 
 ``integrator="rust"`` (the CPU path) goes through ``cueflow_rt.integrate.sample_chunk``: the
 field reads the integrator's chunk through ``torch.from_numpy`` (no copy, never written, not
-kept past the call) and returns fresh float32 arrays; the FiLM head's per-step half runs in
-numpy there (``NumpyFiLMStep``). ``integrator="torch"`` runs the same
+kept past the call) and returns fresh float32 arrays. ``integrator="torch"`` runs the same
 arithmetic as a torch loop on the tensors' device (CUDA).
 """
 
@@ -24,7 +24,6 @@ from cueflow_rt.integrate import F32Array, sample_chunk
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
-from cueflow_rt.steer.modules import NumpyFiLMStep
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,6 +49,8 @@ class SteeredSampler:
         self.policy = policy
         self.adapter = adapter
         self.integrator = integrator
+        self._context_key: object = None
+        self._context: CueContext | None = None
 
     def sample(
         self,
@@ -67,10 +68,26 @@ class SteeredSampler:
             if self.adapter is not None:
                 if cue is None:
                     raise ValueError("a steered sampler needs a cue (use the zero cue for none)")
-                context = self.adapter.prepare(cue, flow_times(n))
+                context = self._context_for(self.adapter, cue, n)
             if self.integrator == "torch":
                 return self._sample_torch(prefix, context, noise, n, options)
             return self._sample_rust(prefix, context, noise, n, options)
+
+    def _context_for(self, adapter: CueAdapter, cue: torch.Tensor, n: int) -> CueContext:
+        """The cue context, reused while the cue, N and the adapter's weights stay the same: the
+        runtime grounds once per episode, so every chunk after the first skips ``prepare``."""
+        key = (
+            tuple(cue.shape),
+            cue.dtype,
+            str(cue.device),
+            cue.detach().cpu().numpy().tobytes(),
+            n,
+            adapter.weights_version(),
+        )
+        if self._context is None or key != self._context_key:
+            self._context = adapter.prepare(cue, flow_times(n))
+            self._context_key = key
+        return self._context
 
     def _sample_torch(
         self,
@@ -110,24 +127,14 @@ class SteeredSampler:
         options: SteerOptions,
     ) -> torch.Tensor:
         adapter = self.adapter
-        # The adapter's per-step half runs in numpy here (see NumpyFiLMStep: a third of the
-        # torch dispatcher's cost); the torch head remains the fallback and the reference.
-        head = (
-            None
-            if context is None or adapter is None
-            else NumpyFiLMStep(adapter.film, context.step_terms)
-        )
 
         def field(x: F32Array, tau: float) -> F32Array | tuple[F32Array, F32Array, F32Array]:
             t = torch.full((x.shape[0],), tau)
             v, feature = self.policy.step(prefix, torch.from_numpy(x), t)
-            if adapter is None or context is None or head is None:
+            if adapter is None or context is None:
                 return _f32(v)
-            modulation = head(feature.detach().cpu().numpy(), tau)
-            if modulation is None:
-                gamma, beta = adapter.modulation(context, feature, tau)
-                return _f32(v), _f32(gamma), _f32(beta)
-            return _f32(v), modulation[0], modulation[1]
+            gamma, beta = adapter.modulation(context, feature, tau)
+            return _f32(v), _f32(gamma), _f32(beta)  # split views: copied contiguous here
 
         strength = options.strength
         chunk = sample_chunk(
