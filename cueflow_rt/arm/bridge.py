@@ -709,6 +709,7 @@ class ArmBridge:
                 ):
                     break
         finally:
+            gc.unfreeze()  # back to normal collection (and a clean interpreter exit)
             if restore is not None:
                 restore()
         if user_error is not None:

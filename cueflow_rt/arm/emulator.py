@@ -42,6 +42,7 @@ from cueflow_rt.arm.emulator_dynamics import N_JOINTS, DynamicsParams, PiperDyna
 from cueflow_rt.arm.emulator_frames import FeedbackExtras, feedback_frames, firmware_reply
 from cueflow_rt.arm.fields import number, numbers, optional_number, text
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.arm.realtime import lock_memory
 from cueflow_rt.config import ArmProfile, load_arm_profile
 
 __all__ = ["EmulatorCounters", "EmulatorFaults", "PiperEmulator", "emulate_arm_main"]
@@ -388,6 +389,9 @@ def emulate_arm_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--firmware", default=DEFAULT_FIRMWARE, help="version the arm reports")
     parser.add_argument("--seconds", type=float, default=0.0, help="stop after this (0: never)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the frame-drop injector")
+    parser.add_argument(
+        "--lock-memory", action="store_true", help="mlockall, so no page is reclaimed mid-tick"
+    )
     args = parser.parse_args(argv)
 
     profile = load_arm_profile(args.profile)
@@ -411,6 +415,8 @@ def emulate_arm_main(argv: list[str] | None = None) -> int:
         timer = threading.Timer(args.seconds, stop.set)
         timer.daemon = True  # a SIGTERM before it fires must not wait for it
         timer.start()
+    if args.lock_memory:
+        print(lock_memory(), file=sys.stderr)
     gc.collect()  # set-up objects are long-lived: keep full collections out of the feedback loop
     gc.freeze()
     print(f"emulated PiPER ({args.firmware}) on {interface}:{channel}", flush=True)

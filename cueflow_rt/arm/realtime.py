@@ -10,9 +10,11 @@ and this says why it is not real-time.
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 
-__all__ = ["use_fifo_scheduling"]
+__all__ = ["lock_memory", "use_fifo_scheduling"]
 
 
 def use_fifo_scheduling(priority: int = 50) -> str:
@@ -26,3 +28,16 @@ def use_fifo_scheduling(priority: int = 50) -> str:
     except OSError as exc:
         return f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
     return f"SCHED_FIFO priority {priority}"
+
+
+def lock_memory() -> str:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): no page of this process is reclaimed and faulted
+    back in mid-tick (ros2_control's ``lock_memory``); return what happened."""
+    if sys.platform != "linux":
+        return "memory not locked (Linux only)"
+    libc = ctypes.CDLL(None, use_errno=True)
+    mcl_current, mcl_future = 1, 2
+    if libc.mlockall(mcl_current | mcl_future) != 0:
+        err = ctypes.get_errno()
+        return f"memory not locked ({os.strerror(err)}: needs CAP_IPC_LOCK or a memlock limit)"
+    return "memory locked"

@@ -48,10 +48,6 @@ def reaction_for(reactions: FaultReactions, fault: Fault) -> FaultReaction:
     return reaction
 
 
-# 0x2A1 arm_status values that are not faults of ours to react to.
-_NORMAL = frozenset({"normal"})
-
-
 def arm_status_faults(data: bytes) -> frozenset[Fault]:
     """Faults in an 0x2A1 frame: the arm status byte and the error-code bits."""
     try:
@@ -65,7 +61,7 @@ def arm_status_faults(data: bytes) -> frozenset[Fault]:
         out.add(Fault.ARM_COLLISION)
     elif status == "target_over_limit":
         out.add(Fault.TARGET_REJECTED)  # the arm refused our target and keeps its previous one
-    elif status not in _NORMAL:
+    elif status != "normal":
         out.add(Fault.ARM_ERROR)  # e-stop pressed elsewhere, comm error, over-temperature, ...
     if int(number(frame, "err_code")) & 0x3F:  # bits 0-5: joint 1-6 communication errors
         out.add(Fault.ARM_ERROR)
@@ -87,7 +83,6 @@ def driver_faults(data: bytes, can_id: int) -> frozenset[Fault]:
         out.add(Fault.ARM_ERROR)
     if f["motor_over_temp"] is True or f["driver_over_temp"] is True:
         out.add(Fault.ARM_ERROR)
-    _ = number(frame, "voltage_v")  # a decodable frame always has it: guards a layout change
     return frozenset(out)
 
 

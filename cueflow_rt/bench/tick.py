@@ -35,7 +35,7 @@ import numpy as np
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
 from cueflow_rt.arm.can_bus import DEFAULT_MULTICAST_GROUP, open_bus
 from cueflow_rt.arm.errors import BridgeError, SafetyStopError
-from cueflow_rt.arm.realtime import use_fifo_scheduling
+from cueflow_rt.arm.realtime import lock_memory, use_fifo_scheduling
 from cueflow_rt.arm.safety import Fault
 from cueflow_rt.arm.tick_timing import TimingSummary
 from cueflow_rt.config import load_arm_profile
@@ -79,7 +79,7 @@ def _start_emulator(
     cmd = [sys.executable, "-m", "cueflow_rt.arm.emulator", "--interface", interface,
            "--channel", channel, "--seconds", str(seconds)]  # fmt: skip
     if fifo and shutil.which("chrt") is not None:
-        cmd = ["chrt", "-f", "40", *cmd]
+        cmd = ["chrt", "-f", "40", *cmd, "--lock-memory"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
@@ -268,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         # a FIFO policy is not inherited by processes spawned before the switch, and torch is
         # started with an explicit reset below.
         sched = use_fifo_scheduling() if args.sched == "fifo" else "SCHED_OTHER (asked for)"
+        if args.sched == "fifo":
+            sched += f", {lock_memory()}"
         results["scheduling"] = sched
         compute = _compute_only()
         results["no_bus_io"] = asdict(compute)
