@@ -681,11 +681,11 @@ class ArmBridge:
         e-stops (``hold_then_estop``); the exception is re-raised afterwards. An e-stop for a
         fault ends the run with its typed error (``raise_for_fault``)."""
         self._require(BridgeState.ACTIVE, "run")
-        # Everything alive now (modules, the URDF model, profiles) is long-lived: collect the
-        # garbage, then move the survivors out of the collector's sight. A full collection of
-        # them takes 10-30 ms here and would land in some tick as jitter; afterwards
-        # collections scan only what the loop allocates.
-        gc.collect()
+        # Everything alive now (modules, the URDF model, profiles) is long-lived: move it out of
+        # the collector's sight while the loop runs. A full collection of it takes 10-30 ms
+        # here and would land in some tick as jitter; frozen, collections scan only what the
+        # loop allocates. (No gc.collect() first: with the GIL held for that long, other
+        # threads, an in-process emulator among them, would stall.) Unfrozen when run() ends.
         gc.freeze()
         user_error: BaseException | None = None
         restore = self._install_signal_handlers() if handle_signals else None
