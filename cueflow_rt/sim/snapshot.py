@@ -1,5 +1,5 @@
 """Render a seeded scene to PNG for people to look at:
-``python -m cueflow_rt.sim.snapshot --setting III --seed 3 -o scene.png``."""
+``cueflow snapshot --setting III --seed 3 -o scene.png``."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def save_png(path: str | Path, rgb: npt.NDArray[np.uint8]) -> None:
 
 
 def snapshot_main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cueflow_rt.sim.snapshot")
+    parser = argparse.ArgumentParser(prog="cueflow snapshot", description="Render a seeded scene.")
     parser.add_argument("--setting", choices=[s.value for s in Setting], default="III")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--viewpoint", choices=[v.value for v in Viewpoint], default="training")
