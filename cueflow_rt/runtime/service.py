@@ -1,0 +1,127 @@
+"""The workstation's policy: System 2 once per task, then steered chunks at the action rate.
+
+A task is named by ``task/id``. The first observation of a task (or one asking to re-ground)
+carries ``task/first_frame``, the third-person camera's full-resolution frame; System 2 grounds
+the raw instruction (``prompt``) in it once, as in the paper, and keeps the cue and the
+standardized prompt for the task. Every observation after that only needs the policy's images
+and state. ``task/done`` switches the cue to the zero cue (the paper's termination signal).
+
+Replies carry ``actions`` (H, 7) in raw units, the ``cue`` in use (for the bridge to show) and a
+``grounding`` status. An instruction that grounds to nothing, or to several bags, gets no
+actions (an empty (0, 7) chunk) and the typed reason, never an invented cue: the bridge holds and
+asks again.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from cueflow_rt.grounding.system2 import CueReady, NoCue, ground_instruction
+from cueflow_rt.grounding.types import GroundingBackend
+from cueflow_rt.runtime.spec import ActionSpec, FieldSpec, ObservationError, ObservationSpec
+from cueflow_rt.steer.predictor import ChunkPredictor
+
+JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
+
+
+@dataclass
+class _Task:
+    prompt: str  # what the base is conditioned on
+    cue: npt.NDArray[np.float32]  # (rows, cols) on the policy's grid
+    label: str
+    done: bool = False
+
+
+class CueSteeredPolicy:
+    """A :class:`~cueflow_rt.runtime.policy.Policy` over a :class:`ChunkPredictor` and System 2."""
+
+    def __init__(
+        self,
+        predictor: ChunkPredictor,
+        backend: GroundingBackend,
+        *,
+        action_rate_hz: float = 15.0,  # the rate the checkpoint's demonstrations were recorded at
+        zero_convention: str = "new",
+        trained_in: str = "sim",
+        max_tasks: int = 64,
+    ) -> None:
+        self.predictor = predictor
+        self.backend = backend
+        self._config = predictor.base.config
+        self._tasks: OrderedDict[str, _Task] = OrderedDict()  # bounded: oldest tasks forgotten
+        self._max_tasks = max_tasks
+        side, cameras = self._config.image_size, self._config.num_cameras
+        self.observation_spec = ObservationSpec(
+            arrays={
+                "observation/images": FieldSpec((cameras, side, side, 3), "uint8"),
+                "observation/state": FieldSpec((self._config.state_dim,), "float32"),
+                "task/first_frame": FieldSpec((-1, -1, 3), "uint8"),
+            },
+            text=("prompt", "task/id"),
+            optional=("task/first_frame",),
+        )
+        self.action_spec = ActionSpec(
+            joint_names=JOINT_NAMES,
+            units=("rad",) * 6 + ("m",),
+            action_rate_hz=action_rate_hz,
+            horizon=int(self._config.horizon),
+            zero_convention=zero_convention,
+            trained_in=trained_in,
+            extras={
+                "image_size": side,
+                "cameras": cameras,
+                "cue_grid": list(self._config.cue_grid),
+            },
+        )
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        task_id = str(obs["task/id"])
+        if "task/first_frame" in obs:
+            grounding = self._ground(task_id, obs["task/first_frame"], str(obs["prompt"]))
+            if grounding is not None:
+                return grounding
+        task = self._tasks.get(task_id)
+        if task is None:
+            raise ObservationError(f"task {task_id!r} has no grounding yet: send task/first_frame")
+        if bool(obs.get("task/done", False)):
+            task.done = True
+        cue = np.zeros_like(task.cue) if task.done else task.cue
+        # Arrays off the wire are read-only views of the message; torch wants its own memory.
+        images, state = np.array(obs["observation/images"]), np.array(obs["observation/state"])
+        actions = self.predictor.predict(images, state, task.prompt, cue, layout="hwc")
+        return {
+            "actions": actions,
+            "cue": cue,
+            "grounding": {"status": "ready", "prompt": task.prompt, "label": task.label},
+        }
+
+    def _ground(
+        self, task_id: str, frame: npt.NDArray[np.uint8], instruction: str
+    ) -> dict[str, Any] | None:
+        """Ground a task; returns a reply when there is nothing to act on, else None."""
+        transform = self._config.image_transform(frame.shape[1], frame.shape[0])
+        result = ground_instruction(
+            np.ascontiguousarray(frame), instruction, self.backend, transform
+        )
+        if isinstance(result, NoCue):
+            self._tasks.pop(task_id, None)
+            return {
+                "actions": np.zeros((0, len(JOINT_NAMES)), np.float32),
+                "grounding": {"status": result.kind.value, "reason": result.reason},
+            }
+        assert isinstance(result, CueReady)
+        cue = np.asarray(result.cue, dtype=np.float32)
+        self._tasks[task_id] = _Task(result.prompt, cue, result.grounded.target.label)
+        self._tasks.move_to_end(task_id)
+        while len(self._tasks) > self._max_tasks:
+            self._tasks.popitem(last=False)
+        return None
+
+    def reset(self) -> None:
+        self._tasks.clear()
+        self.predictor.reset()
