@@ -42,6 +42,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "run the PiPER firmware emulator on a python-can bus",
     ),
     "snapshot": ("cueflow_rt.sim.snapshot", "snapshot_main", "render a seeded sim scene to PNG"),
+    "serve": (
+        "cueflow_rt.runtime.serve",
+        "serve_main",
+        "serve the steered policy over openpi's websocket protocol",
+    ),
 }
 
 # Two-word commands: `cueflow train base`, `cueflow train adapter`.

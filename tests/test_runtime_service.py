@@ -120,3 +120,49 @@ def test_tasks_are_bounded(server: ServerThread, scene_frame: tuple[Any, np.ndar
     client.infer(request(frame, instruction, "c", first=False))
     with pytest.raises(ServerError, match="no grounding yet"):
         client.infer(request(frame, instruction, "a", first=False))
+
+
+def test_serve_command_serves_saved_checkpoints(tmp_path: Any) -> None:
+    """`cueflow serve` in its own process, on checkpoints saved here; a client gets a chunk."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from cueflow_rt.policy.checkpoint import save_base
+
+    torch.manual_seed(1)
+    save_base(tmp_path / "base", CueflowVLA(BaseConfig()))
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cueflow_rt.cli",
+            "serve",
+            "--base",
+            str(tmp_path / "base"),
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        client = None
+        for _ in range(100):  # the server imports torch first: wait for it, bounded
+            try:
+                client = PolicyClient(f"ws://127.0.0.1:{port}", retries=0, connect_timeout_s=1)
+                break
+            except Exception:
+                time.sleep(0.2)
+        assert client is not None, "the server did not come up"
+        frame = np.zeros((720, 1280, 3), np.uint8)
+        reply = client.infer(request(frame, "give me the red bag", "t", first=True))
+        assert reply["grounding"]["status"] == "not_found"  # an empty table: nothing to ground
+        client.close()
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
