@@ -27,6 +27,7 @@ from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
 from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.errors import (
+    BusOffError,
     FirmwareLimitsMismatchError,
     FirmwareMismatchError,
     LifecycleError,
@@ -380,3 +381,26 @@ def test_robot_side_imports_no_workstation_modules() -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_configure_refuses_a_bus_that_is_off(rig: Rig) -> None:
+    rig.faulty.bus_off()
+    with pytest.raises(BusOffError):
+        rig.bridge.configure()
+    assert state_of(rig.bridge) is BridgeState.UNCONFIGURED
+    assert rig.faulty.sent == 0
+
+
+def test_an_arm_stopped_elsewhere_must_be_recovered_at_rest_before_activation(rig: Rig) -> None:
+    bridge = rig.bridge
+    bridge.configure()
+    estop = r.encode_frame(0x150, {"estop": "quick_stop"})  # someone else's e-stop button
+    rig.host.send(can.Message(arbitration_id=0x150, data=estop, is_extended_id=False))
+    idle(bridge, 0.05)
+    with pytest.raises(LifecycleError, match="arm_error"):
+        bridge.activate()
+    assert count(rig.frames(), 0x471) == 0  # nothing enabled
+    bridge.recover()  # the folded arm is at rest: the reset may drop it
+    assert count(rig.frames(), 0x150, estop="resume") == 1
+    bridge.activate()
+    assert state_of(bridge) is BridgeState.ACTIVE
