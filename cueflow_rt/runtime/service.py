@@ -23,10 +23,14 @@ import numpy.typing as npt
 
 from cueflow_rt.grounding.system2 import CueReady, NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
-from cueflow_rt.runtime.spec import ActionSpec, FieldSpec, ObservationError, ObservationSpec
+from cueflow_rt.runtime.spec import (
+    PIPER_JOINT_NAMES,
+    ActionSpec,
+    FieldSpec,
+    ObservationError,
+    ObservationSpec,
+)
 from cueflow_rt.steer.predictor import ChunkPredictor
-
-JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
 
 
 @dataclass
@@ -66,7 +70,7 @@ class CueSteeredPolicy:
             optional=("task/first_frame",),
         )
         self.action_spec = ActionSpec(
-            joint_names=JOINT_NAMES,
+            joint_names=PIPER_JOINT_NAMES,
             units=("rad",) * 6 + ("m",),
             action_rate_hz=action_rate_hz,
             horizon=int(self._config.horizon),
@@ -111,7 +115,7 @@ class CueSteeredPolicy:
         if isinstance(result, NoCue):
             self._tasks.pop(task_id, None)
             return {
-                "actions": np.zeros((0, len(JOINT_NAMES)), np.float32),
+                "actions": np.zeros((0, len(PIPER_JOINT_NAMES)), np.float32),
                 "grounding": {"status": result.kind.value, "reason": result.reason},
             }
         assert isinstance(result, CueReady)

@@ -13,6 +13,9 @@ from typing import Any
 
 import numpy as np
 
+# The PiPER action layout every cueflow checkpoint uses: 6 joint positions, then the gripper.
+PIPER_JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
+
 
 class ObservationError(ValueError):
     """An observation that does not match the server's observation spec."""
