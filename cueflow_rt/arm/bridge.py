@@ -30,12 +30,10 @@ from __future__ import annotations
 import collections
 import enum
 import gc
-import signal
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from types import FrameType, TracebackType
+from types import TracebackType
 
 import can
 import numpy as np
@@ -69,6 +67,7 @@ from cueflow_rt.arm.errors import (
 from cueflow_rt.arm.fields import text
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.arm.link import ArmLink
+from cueflow_rt.arm.pacing import deadlines, install_stop_signals
 from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for
 from cueflow_rt.arm.smoothing import Smoother
 from cueflow_rt.arm.tick_timing import TickTimer
@@ -634,23 +633,13 @@ class ArmBridge:
     # --- running --------------------------------------------------------------------------------
 
     def _paced(self) -> Iterator[int]:
-        """Deadlines on the monotonic clock, one per command period; a late tick skips the
-        deadlines it missed (counted as overruns) instead of bursting to catch up."""
-        dt = self.profile.rates.command_dt
-        next_t = self.clock()
-        k = 0
-        while True:
-            now = self.clock()
-            if now < next_t:
-                time.sleep(next_t - now)
-            yield k
-            k += 1
-            next_t += dt
-            late = self.clock() - next_t
-            if late > dt:
-                skipped = int(late // dt)
-                self.timer.overruns += skipped
-                next_t += skipped * dt
+        return deadlines(self.clock, self.profile.rates.command_dt, self._count_overruns)
+
+    def _count_overruns(self, skipped: int) -> None:
+        self.timer.overruns += skipped
+
+    def _on_signal(self, signum: int) -> None:
+        self._sticky.add(Fault.SIGNAL)  # the next tick holds, then e-stops
 
     def fail_safe(self, fault: Fault) -> None:
         """Hold, then e-stop, per the fault's tier (user exception, signal): ticks until done."""
@@ -688,7 +677,7 @@ class ArmBridge:
         # threads, an in-process emulator among them, would stall.) Unfrozen when run() ends.
         gc.freeze()
         user_error: BaseException | None = None
-        restore = self._install_signal_handlers() if handle_signals else None
+        restore = install_stop_signals(self._on_signal) if handle_signals else None
         end = None if seconds is None else self.clock() + seconds
         try:
             for _ in self._paced():
@@ -716,21 +705,6 @@ class ArmBridge:
             raise user_error
         if self.stop_fault is not Fault.SIGNAL:
             self.raise_for_fault()
-
-    def _install_signal_handlers(self) -> Callable[[], None] | None:
-        if threading.current_thread() is not threading.main_thread():
-            return None
-
-        def on_signal(signum: int, frame: FrameType | None) -> None:
-            self._sticky.add(Fault.SIGNAL)
-
-        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-        def restore() -> None:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-
-        return restore
 
 
 def _all_enabled_since(state: ArmState, fresh_s: float) -> bool:
