@@ -12,7 +12,10 @@ __all__ = ["deadlines", "install_stop_signals"]
 
 
 def deadlines(
-    clock: Callable[[], float], period_s: float, on_overrun: Callable[[int], None]
+    clock: Callable[[], float],
+    period_s: float,
+    on_overrun: Callable[[int], None],
+    sleep: Callable[[float], None] = time.sleep,
 ) -> Iterator[int]:
     """Yield once per period, on deadlines ``t0 + k * period``. A late iteration skips the
     deadlines it missed (reported to ``on_overrun`` with their count) instead of bursting
@@ -22,7 +25,7 @@ def deadlines(
     while True:
         now = clock()
         if now < next_t:
-            time.sleep(next_t - now)
+            sleep(next_t - now)
         yield k
         k += 1
         next_t += period_s
