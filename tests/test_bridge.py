@@ -404,3 +404,20 @@ def test_an_arm_stopped_elsewhere_must_be_recovered_at_rest_before_activation(ri
     assert count(rig.frames(), 0x150, estop="resume") == 1
     bridge.activate()
     assert state_of(bridge) is BridgeState.ACTIVE
+
+
+def test_a_bridge_that_opens_its_bus_reads_only_what_it_needs() -> None:
+    base = fast_profile()
+    channel = f"bridge_own_{uuid.uuid4().hex[:10]}"
+    profile = dataclasses.replace(base, can=dataclasses.replace(base.can, channel=channel))
+    emulator = PiperEmulator(can.Bus(interface="virtual", channel=channel), profile)
+    with emulator, ArmBridge(profile) as bridge:  # the profile's interface and channel
+        bridge.configure()
+        bridge.activate()
+        bridge.run(0.2)
+        state = bridge.link.state()
+        assert state.joints_rad is not None and state.all_enabled
+        assert state.end_pose is None  # 0x2A2-0x2A4 are filtered out
+        assert all(h is None for h in state.driver_high)  # and 0x251-0x256
+        assert bridge.state is BridgeState.ACTIVE
+    emulator.bus.shutdown()

@@ -66,7 +66,7 @@ from cueflow_rt.arm.errors import (
 )
 from cueflow_rt.arm.fields import text
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.arm.link import ArmLink
+from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.arm.pacing import deadlines, install_stop_signals
 from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for
 from cueflow_rt.arm.smoothing import Smoother
@@ -120,8 +120,10 @@ class ArmBridge:
     ) -> None:
         self.profile = profile
         self._owns_bus = bus is None
-        if bus is None:
-            bus = open_bus(profile.can.interface, profile.can.channel)
+        if bus is None:  # opened here: only the frames the bridge reads (kernel-side on SocketCAN)
+            bus = open_bus(
+                profile.can.interface, profile.can.channel, can_filters=BRIDGE_FEEDBACK_FILTERS
+            )
         self.link = ArmLink(bus, clock=clock)
         self.clock = clock
         self.kinematics = kinematics or PiperKinematics(profile)

@@ -26,12 +26,21 @@ from cueflow_rt._rust import (
 )
 from cueflow_rt.arm.can_bus import CAN_ERR_BUSOFF, is_bus_off
 
-__all__ = ["ArmLink"]
+__all__ = ["BRIDGE_FEEDBACK_FILTERS", "ArmLink"]
 
 JOINT_IDS = (0x2A5, 0x2A6, 0x2A7)
 STATUS_ID = 0x2A1
 GRIPPER_ID = 0x2A8
 DRIVER_LOW_IDS = range(0x261, 0x267)
+# What the bridge reads: status, joints, gripper, the drivers' enable and fault bits, and the
+# configuration replies. Passed as python-can ``can_filters``, SocketCAN applies them in the
+# kernel, so the 9 frames per tick it does not need (end pose 0x2A2-0x2A4, high-speed driver
+# 0x251-0x256) never reach Python; other interfaces filter in python-can, after receiving.
+_BRIDGE_IDS = (STATUS_ID, *JOINT_IDS, GRIPPER_ID, *DRIVER_LOW_IDS,
+               0x473, 0x476, 0x47B, 0x47C, 0x47E, 0x4AF)  # fmt: skip
+BRIDGE_FEEDBACK_FILTERS = [
+    {"can_id": can_id, "can_mask": 0x7FF, "extended": False} for can_id in _BRIDGE_IDS
+]
 
 
 class ArmLink:
