@@ -1,0 +1,265 @@
+"""Demonstrations on disk, and a torch ``Dataset`` of ``FlowSample`` over them.
+
+Layout (``docs/datasets.md``): LeRobot v3.0's metadata files and column names, with one
+compressed numpy archive per episode in place of the shared Parquet/MP4 shards (pyarrow and a
+video encoder are not dependencies of this project; numpy can write and read this alone)::
+
+    meta/info.json        codebase_version, fps, features, totals, splits, data_path, ...
+    meta/stats.json       {feature: {min, max, mean, std, count, q01, q10, q50, q90, q99}}
+    meta/tasks.jsonl      {"task_index", "task"} per line
+    meta/episodes.jsonl   {"episode_index", "tasks", "length", "dataset_from_index", ...}
+    data/chunk-000/episode_000000.npz
+        observation.images   (T, cameras, 3, S, S) uint8
+        observation.state    (T, 7) float32
+        action               (T, 7) float32
+        timestamp, frame_index, index, task_index
+        target_mask_packed   the first frame's ground-truth mask, np.packbits, + target_mask_shape
+        cue                  (rows, cols) float32, grounded once from the first frame
+"""
+
+from __future__ import annotations
+
+import json
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from torch.utils.data import Dataset
+
+from cueflow_rt.policy.data import FlowSample
+from cueflow_rt.sim.record import CAMERAS, Demonstration
+
+CODEBASE_VERSION = "cueflow-npz-1 (lerobot v3.0 metadata)"
+DATA_PATH = "data/chunk-{chunk_index:03d}/episode_{episode_index:06d}.npz"
+CHUNKS_SIZE = 1000
+QUANTILES = (1, 10, 50, 90, 99)
+
+
+def _stats(values: npt.NDArray[np.float32]) -> dict[str, list[float]]:
+    v = values.astype(np.float64)
+    out = {
+        "min": v.min(0).tolist(),
+        "max": v.max(0).tolist(),
+        "mean": v.mean(0).tolist(),
+        "std": v.std(0).tolist(),
+        "count": [int(v.shape[0])],
+    }
+    for q in QUANTILES:
+        out[f"q{q:02d}"] = np.percentile(v, q, axis=0).tolist()
+    return out
+
+
+class DatasetWriter:
+    """Appends episodes; ``close()`` writes the metadata (a dataset without it is incomplete)."""
+
+    def __init__(self, root: Path, *, fps: float, corpus: str, extra: dict[str, Any] | None = None):
+        self.root = Path(root)
+        if (self.root / "meta" / "info.json").exists():
+            raise FileExistsError(f"{self.root} already holds a dataset")
+        self.fps = fps
+        self.corpus = corpus
+        self.extra = dict(extra or {})
+        self.episodes: list[dict[str, Any]] = []
+        self.tasks: dict[str, int] = {}
+        self._frames = 0
+        self._states: list[npt.NDArray[np.float32]] = []
+        self._actions: list[npt.NDArray[np.float32]] = []
+        self._shape: tuple[int, ...] | None = None
+        self._cue_shape: tuple[int, ...] | None = None
+
+    def add(self, demo: Demonstration) -> int:
+        index = len(self.episodes)
+        task = self.tasks.setdefault(demo.instruction, len(self.tasks))
+        n = demo.length
+        if self._shape is None:
+            self._shape, self._cue_shape = demo.images.shape[1:], demo.cue.shape
+        elif demo.images.shape[1:] != self._shape or demo.cue.shape != self._cue_shape:
+            raise ValueError("every episode of a dataset has the same image and cue shapes")
+        path = self.root / DATA_PATH.format(chunk_index=index // CHUNKS_SIZE, episode_index=index)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        frames = np.arange(n, dtype=np.int64)
+        arrays: dict[str, npt.NDArray[Any]] = {
+            "observation.images": demo.images,
+            "observation.state": demo.state,
+            "action": demo.action,
+            "timestamp": (frames / self.fps).astype(np.float32),
+            "frame_index": frames,
+            "index": frames + self._frames,
+            "task_index": np.full(n, task, dtype=np.int64),
+            "target_mask_packed": np.packbits(demo.target_mask),
+            "target_mask_shape": np.asarray(demo.target_mask.shape, dtype=np.int64),
+            "cue": demo.cue,
+        }
+        # numpy's stub lets a ** mapping fill allow_pickle (bool); every key here is an array.
+        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+        self.episodes.append(
+            {
+                "episode_index": index,
+                "tasks": [demo.instruction],
+                "length": n,
+                "dataset_from_index": self._frames,
+                "dataset_to_index": self._frames + n,
+                "data/chunk_index": index // CHUNKS_SIZE,
+                "instruction": demo.instruction,
+                "deploy_instruction": demo.deploy_instruction,
+                "paraphrases": list(demo.paraphrases),
+                "outcome": demo.outcome.value,
+                **{k: v for k, v in demo.meta.items()},
+            }
+        )
+        self._frames += n
+        self._states.append(demo.state)
+        self._actions.append(demo.action)
+        return index
+
+    def close(self) -> None:
+        meta = self.root / "meta"
+        meta.mkdir(parents=True, exist_ok=True)
+        if not self.episodes or self._shape is None or self._cue_shape is None:
+            raise ValueError("no episodes to write")
+        with (meta / "episodes.jsonl").open("w") as f:
+            for e in self.episodes:
+                f.write(json.dumps(e) + "\n")
+        with (meta / "tasks.jsonl").open("w") as f:
+            for task, i in self.tasks.items():
+                f.write(json.dumps({"task_index": i, "task": task}) + "\n")
+        stats = {
+            "observation.state": _stats(np.concatenate(self._states)),
+            "action": _stats(np.concatenate(self._actions)),
+        }
+        (meta / "stats.json").write_text(json.dumps(stats, indent=1) + "\n")
+        cams, _, size, _ = self._shape
+        motors = [f"joint{i}" for i in range(1, 7)] + ["gripper_opening_m"]
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "corpus": self.corpus,
+            "fps": self.fps,
+            "robot_type": "agilex_piper",
+            "total_episodes": len(self.episodes),
+            "total_frames": self._frames,
+            "total_tasks": len(self.tasks),
+            "chunks_size": CHUNKS_SIZE,
+            "data_path": DATA_PATH,
+            "video_path": None,
+            "splits": {"train": f"0:{len(self.episodes)}"},
+            "cameras": list(CAMERAS[:cams]),
+            "image_size": size,
+            "features": {
+                "observation.images": {
+                    "dtype": "uint8",
+                    "shape": list(self._shape),
+                    "names": ["camera", "channels", "height", "width"],
+                },
+                "observation.state": {"dtype": "float32", "shape": [7], "names": motors},
+                "action": {"dtype": "float32", "shape": [7], "names": motors},
+                "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+                "index": {"dtype": "int64", "shape": [1], "names": None},
+                "task_index": {"dtype": "int64", "shape": [1], "names": None},
+                "cue": {"dtype": "float32", "shape": list(self._cue_shape), "names": None},
+                "target_mask": {"dtype": "bool", "shape": "first frame, full resolution"},
+            },
+            **self.extra,
+        }
+        (meta / "info.json").write_text(json.dumps(info, indent=1) + "\n")
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    info: dict[str, Any] = json.loads((Path(root) / "meta" / "info.json").read_text())
+    return info
+
+
+def read_episodes(root: Path) -> list[dict[str, Any]]:
+    lines = (Path(root) / "meta" / "episodes.jsonl").read_text().splitlines()
+    return [json.loads(line) for line in lines if line.strip()]
+
+
+def load_episode(root: Path, index: int) -> dict[str, npt.NDArray[Any]]:
+    path = Path(root) / DATA_PATH.format(chunk_index=index // CHUNKS_SIZE, episode_index=index)
+    with np.load(path) as data:
+        out = {k: data[k] for k in data.files}
+    shape = tuple(int(s) for s in out.pop("target_mask_shape"))
+    packed = out.pop("target_mask_packed")
+    out["target_mask"] = np.unpackbits(packed)[: int(np.prod(shape))].reshape(shape).astype(bool)
+    return out
+
+
+class DemoDataset(Dataset[FlowSample]):
+    """Every frame of every episode as a ``FlowSample``.
+
+    ``actions`` are the next ``horizon`` action targets from the frame, the last one repeated past
+    the episode's end (the arm holds there). ``instruction_mode``: ``"standard"`` the episode's
+    instruction; ``"paraphrase"`` one of its paraphrased prompts (Base-L), the same for a frame
+    every epoch. Episodes are loaded on demand and the last ``cache_episodes`` are kept.
+    """
+
+    def __init__(
+        self,
+        root: Path | str,
+        *,
+        horizon: int = 16,
+        instruction_mode: str = "standard",
+        cache_episodes: int = 32,
+    ) -> None:
+        self.root = Path(root)
+        self.info = read_info(self.root)
+        self.episodes = read_episodes(self.root)
+        self.horizon = horizon
+        if instruction_mode not in ("standard", "paraphrase"):
+            raise ValueError(f"instruction_mode {instruction_mode!r}: standard or paraphrase")
+        if instruction_mode == "paraphrase" and not all(e["paraphrases"] for e in self.episodes):
+            raise ValueError("this dataset has no paraphrased prompts")
+        self.instruction_mode = instruction_mode
+        self._starts = np.cumsum([0] + [int(e["length"]) for e in self.episodes])
+        self._cache: OrderedDict[int, dict[str, npt.NDArray[Any]]] = OrderedDict()
+        self._cache_size = cache_episodes
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def _episode(self, index: int) -> dict[str, npt.NDArray[Any]]:
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        data = load_episode(self.root, index)
+        self._cache[index] = data
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return data
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """(episode, frame) of sample ``i``."""
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        episode = int(np.searchsorted(self._starts, i, side="right") - 1)
+        return episode, i - int(self._starts[episode])
+
+    def __getitem__(self, i: int) -> FlowSample:
+        episode, frame = self.locate(i)
+        data = self._episode(episode)
+        meta = self.episodes[episode]
+        actions = data["action"]
+        rows = np.minimum(np.arange(frame, frame + self.horizon), len(actions) - 1)
+        instruction = str(meta["instruction"])
+        if self.instruction_mode == "paraphrase":
+            pool = meta["paraphrases"]
+            instruction = str(pool[(episode * 7919 + frame) % len(pool)])
+        return FlowSample(
+            images=data["observation.images"][frame],
+            state=data["observation.state"][frame],
+            instruction=instruction,
+            actions=actions[rows],
+            cue=data["cue"],
+            episode=episode,
+            deploy_instruction=str(meta["deploy_instruction"]),
+        )
+
+
+def load_demo_dataset(
+    root: str, horizon: str = "16", instruction_mode: str = "standard"
+) -> DemoDataset:
+    """The ``--dataset cueflow_rt.sim.dataset:load_demo_dataset`` factory (string arguments, as
+    ``--dataset-arg key=value`` passes them)."""
+    return DemoDataset(root, horizon=int(horizon), instruction_mode=instruction_mode)

@@ -1,0 +1,75 @@
+"""The pretraining corpus's objects: bags of many colours and proportions, never the fine-tuning
+black or plastic bag, never a tag.
+
+``objects.BagSpec`` takes its colour from the ``Descriptor`` enum, which only has the paper's five
+classes; ``ColouredBagSpec`` overrides the colour with its own RGB and a colour word. Its
+``descriptor`` (RED or BROWN) is only a placeholder the base class requires: the pretraining
+corpus grounds by object name, never through ``bag_matches``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cueflow_rt.sim.objects import RGB, Bag, BagSpec, Descriptor
+from cueflow_rt.sim.scene import Scene
+
+# Colour words the policy's tokenizer knows; red and brown (setting II's words) drawn twice as
+# often so the base certainly knows them. Kept away from black, the plastic bag's white, the
+# tagged bags' light blue, the arm's grey, the table's beige and the wall's olive.
+PRETRAIN_COLOURS: dict[str, RGB] = {
+    "red": (196, 28, 32),
+    "brown": (122, 74, 38),
+    "green": (40, 150, 60),
+    "orange": (232, 122, 20),
+    "yellow": (222, 200, 40),
+    "purple": (120, 60, 160),
+    "pink": (232, 120, 172),
+    "blue": (40, 70, 200),
+    "cyan": (40, 190, 205),
+    "maroon": (112, 22, 44),
+}
+COLOUR_WEIGHTS: dict[str, float] = {"red": 2.0, "brown": 2.0}
+
+
+@dataclass(frozen=True)
+class ColouredBagSpec(BagSpec):
+    rgb: RGB = (0, 0, 0)
+    colour_word: str = ""
+
+    @property
+    def colour(self) -> RGB:
+        return self.rgb
+
+
+def recolour_scene(scene: Scene, rng: np.random.Generator, jitter: int = 10) -> list[str]:
+    """Give every bag of ``scene`` its own colour (distinct words, RGB jittered), drop tags and
+    translucency; returns the colour words in bag order. Sizes and poses stay (placement stays
+    valid)."""
+    words = list(PRETRAIN_COLOURS)
+    weights = np.array([COLOUR_WEIGHTS.get(w, 1.0) for w in words])
+    chosen = rng.choice(
+        len(words), size=len(scene.world.bags), replace=False, p=weights / weights.sum()
+    )
+    out = []
+    for bag, k in zip(scene.world.bags, chosen, strict=True):
+        word = words[int(k)]
+        base = np.asarray(PRETRAIN_COLOURS[word])
+        rgb = np.clip(base + rng.integers(-jitter, jitter + 1, 3), 0, 255)
+        spec = ColouredBagSpec(
+            name=f"bag_{word}",
+            descriptor=Descriptor.BROWN if word == "brown" else Descriptor.RED,
+            size=bag.spec.size,
+            rgb=(int(rgb[0]), int(rgb[1]), int(rgb[2])),
+            colour_word=word,
+        )
+        bag.spec = replace(spec)
+        out.append(word)
+    return out
+
+
+def bag_word(bag: Bag) -> str:
+    spec = bag.spec
+    return spec.colour_word if isinstance(spec, ColouredBagSpec) else spec.descriptor.value

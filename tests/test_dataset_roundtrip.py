@@ -1,0 +1,136 @@
+"""Demonstrations written to disk and read back as the policy's FlowSamples."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.config import load_arm_profile
+from cueflow_rt.grounding.instruction import GENERIC_COMMAND
+from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.policy.data import collate_samples
+from cueflow_rt.policy.datasets import resolve_dataset
+from cueflow_rt.sim.corpora import episode_spec, generate
+from cueflow_rt.sim.dataset import DatasetWriter, DemoDataset, load_episode, read_info
+from cueflow_rt.sim.pretrain_objects import ColouredBagSpec
+from cueflow_rt.sim.record import Demonstration, Recorder
+from cueflow_rt.sim.setup import CameraSetup
+
+CONFIG = BaseConfig()
+
+
+@pytest.fixture(scope="module")
+def demos() -> dict[str, Demonstration]:
+    profile = load_arm_profile("piper")
+    kinematics = PiperKinematics(profile)
+    cameras = CameraSetup.from_profiles()
+    recorder = Recorder(kinematics, profile)
+    out = {}
+    for corpus in ("finetune", "counterfactual", "pretrain"):
+        out[corpus] = next(generate(corpus, 1, recorder, cameras, first_seed=17, progress=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def root(demos: dict[str, Demonstration], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("demos")
+    writer = DatasetWriter(path, fps=15.0, corpus="test")
+    writer.add(demos["finetune"])
+    writer.add(demos["counterfactual"])
+    writer.close()
+    return path
+
+
+def test_round_trip_keeps_every_array(root: Path, demos: dict[str, Demonstration]) -> None:
+    for index, name in enumerate(("finetune", "counterfactual")):
+        demo, data = demos[name], load_episode(root, index)
+        assert np.array_equal(data["observation.images"], demo.images)
+        assert np.array_equal(data["observation.state"], demo.state)
+        assert np.array_equal(data["action"], demo.action)
+        assert np.array_equal(data["target_mask"], demo.target_mask)
+        assert np.array_equal(data["cue"], demo.cue)
+        assert np.allclose(data["timestamp"][1], 1 / 15)
+    info = read_info(root)
+    assert info["total_episodes"] == 2
+    assert info["total_frames"] == demos["finetune"].length + demos["counterfactual"].length
+    stats = json.loads((root / "meta" / "stats.json").read_text())
+    assert len(stats["action"]["mean"]) == 7 and stats["action"]["count"] == [info["total_frames"]]
+
+
+def test_samples_match_the_policy_interface(root: Path) -> None:
+    dataset = resolve_dataset(
+        "cueflow_rt.sim.dataset:load_demo_dataset", CONFIG, {"root": str(root)}
+    )
+    assert isinstance(dataset, DemoDataset)
+    sample = dataset[3]
+    size = CONFIG.image_size
+    assert sample["images"].shape == (CONFIG.num_cameras, 3, size, size)
+    assert sample["images"].dtype == np.uint8
+    assert sample["state"].shape == (CONFIG.state_dim,)
+    assert sample["actions"].shape == (CONFIG.horizon, CONFIG.action_dim)
+    assert sample["cue"].shape == CONFIG.cue_grid and sample["cue"].dtype == np.float32
+    assert sample["deploy_instruction"] == GENERIC_COMMAND
+    batch = collate_samples([dataset[i] for i in (0, 1, len(dataset) - 1)])
+    assert batch.episode.tolist() == [0, 0, 1]
+
+
+def test_action_chunks_are_the_next_targets(root: Path) -> None:
+    dataset = DemoDataset(root, horizon=8)
+    episode = load_episode(root, 0)
+    n = len(episode["action"])
+    assert np.array_equal(dataset[2]["actions"], episode["action"][2:10])
+    last = dataset[n - 1]["actions"]  # past the end the arm holds the last target
+    assert np.array_equal(last, np.repeat(episode["action"][-1:], 8, axis=0))
+    # The state is the arm before the step; the expert's first target starts from it.
+    assert np.allclose(dataset[0]["state"], episode["observation.state"][0])
+
+
+def test_paraphrase_mode_gives_the_base_l_prompts(
+    root: Path, demos: dict[str, Demonstration]
+) -> None:
+    dataset = DemoDataset(root, instruction_mode="paraphrase")
+    seen = {dataset[i]["instruction"] for i in range(0, 60)}
+    assert seen <= set(demos["finetune"].paraphrases)
+    assert len(seen) > 1
+    named = demos["finetune"].meta["named_target"]
+    word = "black" if named == "bag_black" else "plastic"
+    assert all(word in s for s in seen)
+
+
+def _peak(cue: np.ndarray) -> tuple[int, int]:
+    r, c = np.unravel_index(int(np.argmax(cue)), cue.shape)
+    return int(r), int(c)
+
+
+def test_counterfactual_goes_to_the_cued_bag(demos: dict[str, Demonstration]) -> None:
+    cf, ft = demos["counterfactual"], demos["finetune"]
+    assert cf.meta["seed"] == ft.meta["seed"]  # the same scene
+    assert cf.instruction == ft.instruction  # naming the same bag
+    assert cf.meta["go_to"] != cf.meta["named_target"] == ft.meta["go_to"]
+    events = cf.meta["events"]
+    assert isinstance(events, list)
+    assert any(f"grasp {cf.meta['go_to']}" in e for e in events)
+    # The cue sits on the bag the expert went to, not on the one the instruction names.
+    assert _peak(cf.cue) != _peak(ft.cue)
+    assert not np.any(cf.target_mask & ft.target_mask)
+    assert cf.outcome.value == "success"
+
+
+def test_pretraining_bags_are_never_the_fine_tuning_ones(demos: dict[str, Demonstration]) -> None:
+    demo = demos["pretrain"]
+    word = demo.instruction.split()[3]
+    assert word not in ("black", "plastic")
+    assert demo.meta["go_to"] == f"bag_{word}"
+    cameras = CameraSetup.from_profiles()
+    for seed in range(30):
+        spec = episode_spec("pretrain", seed, cameras)
+        words = [b.spec.colour_word for b in spec.scene.world.bags]  # type: ignore[attr-defined]
+        assert all(isinstance(b.spec, ColouredBagSpec) for b in spec.scene.world.bags)
+        assert all(b.spec.tag_value is None for b in spec.scene.world.bags)
+        assert len(set(words)) == len(words) and not {"black", "plastic"} & set(words)
+        assert spec.go_to in [b.name for b in spec.scene.world.bags]
+        assert spec.instruction.split()[3] in words

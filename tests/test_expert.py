@@ -1,0 +1,70 @@
+"""The scripted expert delivers the bag it is sent to, in every setting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.config import ArmProfile, load_arm_profile
+from cueflow_rt.sim.expert import ScriptedExpert, grasp_rotation
+from cueflow_rt.sim.expert_eval import run_expert
+from cueflow_rt.sim.rules import GraspRules
+from cueflow_rt.sim.scene import Setting, Viewpoint
+from cueflow_rt.sim.setup import CameraSetup, build_scene
+
+
+@pytest.fixture(scope="module")
+def profile() -> ArmProfile:
+    return load_arm_profile("piper")
+
+
+@pytest.fixture(scope="module")
+def kinematics(profile: ArmProfile) -> PiperKinematics:
+    return PiperKinematics(profile)
+
+
+@pytest.fixture(scope="module")
+def cameras() -> CameraSetup:
+    return CameraSetup.from_profiles()
+
+
+@pytest.mark.parametrize("setting", list(Setting))
+def test_expert_delivers_the_target(
+    setting: Setting, kinematics: PiperKinematics, profile: ArmProfile, cameras: CameraSetup
+) -> None:
+    expert = ScriptedExpert(kinematics)
+    outcomes = []
+    for seed in range(100, 104):
+        scene = build_scene(setting, seed, Viewpoint.TRAINING, cameras)
+        outcome, steps = run_expert(scene, kinematics, profile, expert)
+        outcomes.append(outcome)
+        assert scene.target in scene.world.delivered or outcome != "success"
+        assert steps < 300
+    assert outcomes == ["success"] * 4
+
+
+def test_expert_goes_to_any_bag_it_is_sent_to(
+    kinematics: PiperKinematics, profile: ArmProfile, cameras: CameraSetup
+) -> None:
+    # Counterfactual demonstrations: the expert delivers the other bag of the scene.
+    expert = ScriptedExpert(kinematics)
+    for seed in (200, 201, 202):
+        scene = build_scene(Setting.I, seed, Viewpoint.TRAINING, cameras)
+        other = next(b.name for b in scene.world.bags if b.name != scene.target)
+        outcome, _ = run_expert(scene, kinematics, profile, expert, go_to=other)
+        assert outcome == "success"
+        assert scene.world.delivered == [other]
+
+
+def test_grasp_orientation_meets_the_jaw_rule(
+    kinematics: PiperKinematics, cameras: CameraSetup
+) -> None:
+    rules = GraspRules()
+    scene = build_scene(Setting.III, 7, Viewpoint.TRAINING, cameras)
+    for bag in scene.world.bags:
+        for pitch_deg in ScriptedExpert(kinematics).config.pitches_deg:
+            r = grasp_rotation(bag, np.zeros(2), np.radians(pitch_deg))
+            assert np.allclose(r.T @ r, np.eye(3), atol=1e-9)
+            cos = abs(float(r[:, 1] @ bag.pose.rotation[:, 0]))
+            assert np.degrees(np.arccos(min(1.0, cos))) <= rules.jaw_alignment_deg
