@@ -382,7 +382,11 @@ def emulate_arm_main(argv: list[str] | None = None) -> int:
     SIGUSR1 makes it go silent (no feedback, no replies), SIGUSR2 brings the feedback back:
     drills and benchmarks of the bridge's feedback watchdog from another process.
     """
-    parser = argparse.ArgumentParser(prog="cueflow emulate-arm", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="cueflow emulate-arm",
+        description="An emulated AgileX PiPER on a python-can bus, until SIGINT or SIGTERM "
+        "(SIGUSR1: go silent, SIGUSR2: talk again).",
+    )
     parser.add_argument("--profile", default="piper_emulated", help="arm profile name or path")
     parser.add_argument("--interface", help="python-can interface (default: the profile's)")
     parser.add_argument("--channel", help="python-can channel (default: the profile's)")
