@@ -83,6 +83,10 @@ def test_action_chunks_are_the_next_targets(root: Path) -> None:
     episode = load_episode(root, 0)
     n = len(episode["action"])
     assert np.array_equal(dataset[2]["actions"], episode["action"][2:10])
+    assert np.array_equal(dataset[2]["images"], episode["observation.images"][2])
+    second = load_episode(root, 1)
+    assert np.array_equal(dataset[n + 4]["images"], second["observation.images"][4])
+    assert np.array_equal(dataset[n + 4]["cue"], second["cue"])
     last = dataset[n - 1]["actions"]  # past the end the arm holds the last target
     assert np.array_equal(last, np.repeat(episode["action"][-1:], 8, axis=0))
     # The state is the arm before the step; the expert's first target starts from it.

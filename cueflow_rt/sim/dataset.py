@@ -20,7 +20,6 @@ video encoder are not dependencies of this project; numpy can write and read thi
 from __future__ import annotations
 
 import json
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -186,22 +185,47 @@ def load_episode(root: Path, index: int) -> dict[str, npt.NDArray[Any]]:
     return out
 
 
+IMAGE_CACHE = "cache/observation.images.u8"
+
+
+def _image_cache(root: Path, info: dict[str, Any], episodes: int) -> npt.NDArray[np.uint8]:
+    """All frames' images as one read-only memmap (frames, cameras, 3, S, S), built from the
+    episodes on first use. Random access into compressed archives costs ~6 ms an episode; a
+    training batch touches dozens of episodes, the memmap one page each."""
+    shape = (int(info["total_frames"]), *info["features"]["observation.images"]["shape"])
+    path = root / IMAGE_CACHE
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(".partial")
+        out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.uint8, shape=shape)
+        start = 0
+        for e in range(episodes):
+            arch = Path(root) / DATA_PATH.format(chunk_index=e // CHUNKS_SIZE, episode_index=e)
+            with np.load(arch) as data:
+                frames = data["observation.images"]
+            out[start : start + len(frames)] = frames
+            start += len(frames)
+        out.flush()
+        del out
+        partial.rename(path)  # only a complete cache gets the name
+    cache: npt.NDArray[np.uint8] = np.load(path, mmap_mode="r")
+    if cache.shape != shape:
+        raise ValueError(f"{path} is stale ({cache.shape}, expected {shape}); delete it")
+    return cache
+
+
 class DemoDataset(Dataset[FlowSample]):
     """Every frame of every episode as a ``FlowSample``.
 
     ``actions`` are the next ``horizon`` action targets from the frame, the last one repeated past
     the episode's end (the arm holds there). ``instruction_mode``: ``"standard"`` the episode's
     instruction; ``"paraphrase"`` one of its paraphrased prompts (Base-L), the same for a frame
-    every epoch. Episodes are loaded on demand and the last ``cache_episodes`` are kept.
+    every epoch. States, actions and cues are read into memory when the dataset opens; images
+    come from a decompressed memmap under ``cache/`` (built once, ~25 kB a frame).
     """
 
     def __init__(
-        self,
-        root: Path | str,
-        *,
-        horizon: int = 16,
-        instruction_mode: str = "standard",
-        cache_episodes: int = 32,
+        self, root: Path | str, *, horizon: int = 16, instruction_mode: str = "standard"
     ) -> None:
         self.root = Path(root)
         self.info = read_info(self.root)
@@ -213,21 +237,20 @@ class DemoDataset(Dataset[FlowSample]):
             raise ValueError("this dataset has no paraphrased prompts")
         self.instruction_mode = instruction_mode
         self._starts = np.cumsum([0] + [int(e["length"]) for e in self.episodes])
-        self._cache: OrderedDict[int, dict[str, npt.NDArray[Any]]] = OrderedDict()
-        self._cache_size = cache_episodes
+        states, actions, cues = [], [], []
+        for e in range(len(self.episodes)):
+            path = self.root / DATA_PATH.format(chunk_index=e // CHUNKS_SIZE, episode_index=e)
+            with np.load(path) as data:  # members decompress one by one: no images here
+                states.append(data["observation.state"])
+                actions.append(data["action"])
+                cues.append(data["cue"])
+        self._state = np.concatenate(states)
+        self._action = np.concatenate(actions)
+        self._cue = np.stack(cues)
+        self._images = _image_cache(self.root, self.info, len(self.episodes))
 
     def __len__(self) -> int:
         return int(self._starts[-1])
-
-    def _episode(self, index: int) -> dict[str, npt.NDArray[Any]]:
-        if index in self._cache:
-            self._cache.move_to_end(index)
-            return self._cache[index]
-        data = load_episode(self.root, index)
-        self._cache[index] = data
-        if len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
-        return data
 
     def locate(self, i: int) -> tuple[int, int]:
         """(episode, frame) of sample ``i``."""
@@ -238,20 +261,19 @@ class DemoDataset(Dataset[FlowSample]):
 
     def __getitem__(self, i: int) -> FlowSample:
         episode, frame = self.locate(i)
-        data = self._episode(episode)
         meta = self.episodes[episode]
-        actions = data["action"]
-        rows = np.minimum(np.arange(frame, frame + self.horizon), len(actions) - 1)
+        last = int(self._starts[episode + 1]) - 1
+        rows = np.minimum(np.arange(i, i + self.horizon), last)
         instruction = str(meta["instruction"])
         if self.instruction_mode == "paraphrase":
             pool = meta["paraphrases"]
             instruction = str(pool[(episode * 7919 + frame) % len(pool)])
         return FlowSample(
-            images=data["observation.images"][frame],
-            state=data["observation.state"][frame],
+            images=np.array(self._images[i]),
+            state=self._state[i].copy(),
             instruction=instruction,
-            actions=actions[rows],
-            cue=data["cue"],
+            actions=self._action[rows],
+            cue=self._cue[episode].copy(),
             episode=episode,
             deploy_instruction=str(meta["deploy_instruction"]),
         )
