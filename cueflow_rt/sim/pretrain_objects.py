@@ -18,18 +18,18 @@ from cueflow_rt.sim.scene import Scene
 
 # Colour words the policy's tokenizer knows; red and brown (setting II's words) drawn twice as
 # often so the base certainly knows them. Kept away from black, the plastic bag's white, the
-# tagged bags' light blue, the arm's grey, the table's beige and the wall's olive.
+# tagged bags' light blue, the arm's grey, the table's beige, the wall's olive, the crate's dark
+# green (hence a light yellow-green) and the clutter's blue, purple, teal and yellow (a bag and a
+# distractor box of one colour would make "the yellow bag" a question of shape, not colour).
 PRETRAIN_COLOURS: dict[str, RGB] = {
     "red": (196, 28, 32),
     "brown": (122, 74, 38),
-    "green": (40, 150, 60),
+    "green": (112, 192, 50),
     "orange": (232, 122, 20),
-    "yellow": (222, 200, 40),
-    "purple": (120, 60, 160),
-    "pink": (232, 120, 172),
-    "blue": (40, 70, 200),
-    "cyan": (40, 190, 205),
+    "pink": (236, 128, 178),
     "maroon": (112, 22, 44),
+    "magenta": (200, 40, 170),
+    "navy": (28, 32, 110),
 }
 COLOUR_WEIGHTS: dict[str, float] = {"red": 2.0, "brown": 2.0}
 
