@@ -53,9 +53,18 @@ def _vcan0_reason() -> str | None:
 
 
 def fast_profile(**safety: Any) -> ArmProfile:
-    """The emulated profile with short timeouts, so faults play out in a fraction of a second."""
+    """The emulated profile with short timeouts, so faults play out in a fraction of a second.
+
+    The feedback timeout goes the other way, 50 ms -> 250 ms: the emulator thread shares this
+    process (and a loaded CI machine) with the bridge, and a 50 ms stall of it is a real
+    stale-feedback e-stop in a test about something else. The tests of that fault use 50 ms.
+    """
     base = load_arm_profile("piper_emulated")
-    defaults: dict[str, Any] = {"command_timeout_s": 0.3, "hold_then_estop_s": 0.25}
+    defaults: dict[str, Any] = {
+        "command_timeout_s": 0.3,
+        "hold_then_estop_s": 0.25,
+        "feedback_stale_timeout_s": 0.25,
+    }
     return dataclasses.replace(base, safety=dataclasses.replace(base.safety, **(defaults | safety)))
 
 

@@ -235,8 +235,20 @@ def test_lost_feedback_frames_are_tolerated(rig: Rig) -> None:
 # --- e-stop tier ------------------------------------------------------------------------------
 
 
+@pytest.fixture
+def rig_50ms(bus_kind: str) -> Iterator[Rig]:
+    """The real feedback timeout, 50 ms."""
+    rig = make_rig(bus_kind, fast_profile(feedback_stale_timeout_s=0.05))
+    try:
+        rig.ready()
+        yield rig
+    finally:
+        close_rig(rig)
+
+
 @pytest.mark.parametrize("what", ["all", "joints_only"])
-def test_silent_feedback_estops_within_100_ms(rig: Rig, what: str) -> None:
+def test_silent_feedback_estops_within_100_ms(rig_50ms: Rig, what: str) -> None:
+    rig = rig_50ms
     bridge = rig.bridge
     bridge.run(0.3, on_tick=policy(bridge, GOAL))
     if what == "all":
