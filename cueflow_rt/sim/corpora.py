@@ -6,7 +6,7 @@
    samples, clutter; the instruction names the target's colour.
 2. ``finetune``: setting I scenes with both training bags (black, plastic) and nothing else of
    another setting; one fixed instruction per task (the standardized command), plus the paper's
-   prompts and our paraphrases for that bag (Base-L), 80 episodes as in the paper.
+   setting-I prompts for that bag (Base-L's prompts), 80 episodes as in the paper.
 3. ``counterfactual``: the fine-tuning scenes (same seeds) with the expert going to the *other*
    training bag, which the cue marks, while the instruction still names the scene's target.
 
@@ -28,10 +28,7 @@ from tqdm import tqdm
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
 from cueflow_rt.grounding.instruction import COMMAND_TEMPLATE, GENERIC_COMMAND
-from cueflow_rt.grounding.templates import (
-    PAPER_DESCRIPTOR_TEMPLATES,
-    PARAPHRASE_DESCRIPTOR_TEMPLATES,
-)
+from cueflow_rt.grounding.templates import PAPER_DESCRIPTOR_TEMPLATES
 from cueflow_rt.sim.dataset import DatasetWriter
 from cueflow_rt.sim.expert import PlanError
 from cueflow_rt.sim.pretrain_objects import recolour_scene
@@ -52,9 +49,10 @@ def command(word: str) -> str:
 
 
 def prompts_for(word: str) -> tuple[str, ...]:
-    """The paper's prompts and our paraphrases naming ``word`` (Base-L's training prompts)."""
-    pool = PAPER_DESCRIPTOR_TEMPLATES + PARAPHRASE_DESCRIPTOR_TEMPLATES
-    return tuple(t.format(d=word) for t in pool)
+    """Base-L's training prompts for ``word``: the paper's setting-I prompts ("the same
+    paraphrased prompts as in Setting I", paper §4.1). Our own paraphrases
+    (``templates.PARAPHRASE_DESCRIPTOR_TEMPLATES``) stay held out for unseen-paraphrase tests."""
+    return tuple(t.format(d=word) for t in PAPER_DESCRIPTOR_TEMPLATES)
 
 
 @dataclass(frozen=True)
