@@ -68,10 +68,17 @@ def _load(module: str, function: str) -> Callable[[list[str]], int]:
 
 
 def run_benchmarks(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="cueflow bench", description="Timing benchmarks.")
-    parser.add_argument("name", nargs="?", choices=[*BENCHMARKS, "all"], default="all")
+    # No automatic -h here: `cueflow bench tick --help` must reach the benchmark's own parser.
+    parser = argparse.ArgumentParser(
+        prog="cueflow bench", description="Timing benchmarks.", add_help=False
+    )
+    parser.add_argument("name", nargs="?", choices=[*BENCHMARKS, "all"])
     args, rest = parser.parse_known_args(argv)
-    names = list(BENCHMARKS) if args.name == "all" else [args.name]
+    if args.name is None and {"-h", "--help"} & set(rest):
+        parser.print_help()
+        print("\nbenchmarks:\n" + "\n".join(f"  {k:10} {v[1]}" for k, v in BENCHMARKS.items()))
+        return 0
+    names = list(BENCHMARKS) if args.name in (None, "all") else [args.name]
     status = 0
     for name in names:
         module, description = BENCHMARKS[name]

@@ -49,3 +49,11 @@ def test_unknown_command_is_a_usage_error() -> None:
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["no-such-command"])
     assert exit_info.value.code == 2
+
+
+def test_benchmark_help_reaches_the_benchmark(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["bench", "integrate", "--help"])
+    assert "--number" in capsys.readouterr().out  # the integrate benchmark's own option
+    assert cli.main(["bench", "--help"]) == 0
+    assert "integrate" in capsys.readouterr().out
