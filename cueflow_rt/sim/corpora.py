@@ -17,8 +17,9 @@ a scene where the expert finds no plan or fails is skipped and counted in ``info
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,6 +100,61 @@ class GenerationReport:
         return self.seconds / max(1, self.episodes)
 
 
+def record_seed(
+    corpus: str, seed: int, recorder: Recorder, cameras: CameraSetup
+) -> Demonstration | str:
+    """The demonstration of one scene, or why there is none (``no_plan``, or the outcome)."""
+    spec = episode_spec(corpus, seed, cameras)
+    try:
+        demo = recorder.record(
+            spec.scene,
+            instruction=spec.instruction,
+            deploy_instruction=GENERIC_COMMAND,
+            go_to=spec.go_to,
+            paraphrases=spec.paraphrases,
+            meta={"seed": seed, "corpus": corpus},
+        )
+    except PlanError:
+        return "no_plan"
+    return demo if demo.outcome is Outcome.SUCCESS else demo.outcome.value
+
+
+# One recorder per worker process (kinematics and renderer are not shared between processes).
+_WORKER: tuple[Recorder, CameraSetup] | None = None
+
+
+def _init_worker() -> None:
+    global _WORKER
+    profile = load_arm_profile("piper")
+    _WORKER = (Recorder(PiperKinematics(profile), profile), CameraSetup.from_profiles())
+
+
+def _worker_record(job: tuple[str, int]) -> Demonstration | str:
+    assert _WORKER is not None
+    return record_seed(job[0], job[1], *_WORKER)
+
+
+def _results(
+    corpus: str,
+    first_seed: int,
+    recorder: Recorder,
+    cameras: CameraSetup,
+    workers: int,
+) -> Generator[Demonstration | str, None, None]:
+    """Results in seed order, forever (the caller stops). With workers, seeds go out in
+    batches so no more than a batch is recorded past the last one needed."""
+    seed = first_seed
+    if workers <= 1:
+        while True:
+            yield record_seed(corpus, seed, recorder, cameras)
+            seed += 1
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+        while True:
+            batch = [(corpus, s) for s in range(seed, seed + 2 * workers)]
+            yield from pool.imap(_worker_record, batch)
+            seed += len(batch)
+
+
 def generate(
     corpus: str,
     episodes: int,
@@ -108,42 +164,44 @@ def generate(
     first_seed: int | None = None,
     report: GenerationReport | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> Iterator[Demonstration]:
-    """Successful demonstrations of ``corpus``, seed after seed, until ``episodes`` of them."""
+    """Successful demonstrations of ``corpus``, seed after seed, until ``episodes`` of them. The
+    same demonstrations in the same order for any number of ``workers``."""
     report = report or GenerationReport(corpus)
     seed = SEED_BASE[corpus] if first_seed is None else first_seed
     start = time.perf_counter()
     bar = tqdm(total=episodes, desc=corpus, unit="ep", disable=not progress)
-    while report.episodes < episodes:
-        spec = episode_spec(corpus, seed, cameras)
-        report.attempts += 1
-        try:
-            demo = recorder.record(
-                spec.scene,
-                instruction=spec.instruction,
-                deploy_instruction=GENERIC_COMMAND,
-                go_to=spec.go_to,
-                paraphrases=spec.paraphrases,
-                meta={"seed": seed, "corpus": corpus},
-            )
-        except PlanError:
-            report.no_plan += 1
-            seed += 1
-            continue
-        seed += 1
-        if demo.outcome is not Outcome.SUCCESS:
-            report.failed += 1
-            continue
-        report.episodes += 1
-        report.frames += demo.length
-        report.seconds = time.perf_counter() - start
-        bar.update(1)
-        yield demo
-    bar.close()
+    results = _results(corpus, seed, recorder, cameras, workers)
+    try:
+        for result in results:
+            report.attempts += 1
+            if isinstance(result, str):
+                if result == "no_plan":
+                    report.no_plan += 1
+                else:
+                    report.failed += 1
+                continue
+            report.episodes += 1
+            report.frames += result.length
+            report.seconds = time.perf_counter() - start
+            bar.update(1)
+            yield result
+            if report.episodes >= episodes:
+                break
+    finally:
+        results.close()  # ends the worker pool
+        bar.close()
 
 
 def write_corpus(
-    corpus: str, root: Path, episodes: int, *, first_seed: int | None = None, progress: bool = True
+    corpus: str,
+    root: Path,
+    episodes: int,
+    *,
+    first_seed: int | None = None,
+    progress: bool = True,
+    workers: int = 1,
 ) -> GenerationReport:
     profile = load_arm_profile("piper")
     kinematics = PiperKinematics(profile)
@@ -152,7 +210,14 @@ def write_corpus(
     report = GenerationReport(corpus)
     writer = DatasetWriter(root, fps=profile.rates.action_hz, corpus=corpus)
     for demo in generate(
-        corpus, episodes, recorder, cameras, first_seed=first_seed, report=report, progress=progress
+        corpus,
+        episodes,
+        recorder,
+        cameras,
+        first_seed=first_seed,
+        report=report,
+        progress=progress,
+        workers=workers,
     ):
         writer.add(demo)
     writer.extra["generation"] = {
@@ -175,13 +240,19 @@ def corpora_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=None, help="default: the issue's sizes")
     parser.add_argument("--first-seed", type=int, default=None)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--workers", type=int, default=1, help="processes (same output for any)")
     args = parser.parse_args(argv)
     names = CORPORA if args.corpus == "all" else (args.corpus,)
     for name in names:
         root = args.out / name if args.corpus == "all" else args.out
         n = args.episodes or DEFAULT_EPISODES[name]
         report = write_corpus(
-            name, root, n, first_seed=args.first_seed, progress=not args.no_progress
+            name,
+            root,
+            n,
+            first_seed=args.first_seed,
+            progress=not args.no_progress,
+            workers=args.workers,
         )
         print(
             f"{name}: {report.episodes} episodes, {report.frames} frames in {report.seconds:.1f} s "
