@@ -23,7 +23,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -81,7 +81,6 @@ class ExpertPlan:
     bag: str
     segments: list[_Segment]
     pitch_deg: float = 0.0
-    notes: dict[str, float] = field(default_factory=dict)
 
 
 def grasp_rotation(bag: Bag, base_xy: FloatArray, pitch_rad: float) -> FloatArray:
@@ -203,8 +202,8 @@ class ScriptedExpert:
                 descend = self._line(descending, above, grasp, q_above, cfg.open_width_m)
                 if descend is None:
                     continue
-                q_grasp = descend[-1][:6]
-                lift = self._line(lifting, grasp, lifted, q_grasp, cfg.closed_width_m)
+                q_handle = descend[-1][:6]  # where the descent ends (the grasp's warm start)
+                lift = self._line(lifting, grasp, lifted, q_handle, cfg.closed_width_m)
                 if lift is None:
                     continue
                 q_lift = lift[-1][:6]
@@ -215,7 +214,7 @@ class ScriptedExpert:
                 segments = [
                     _Segment(Phase.REACH, self._joint_move(q_start, q_above, cfg.open_width_m)),
                     _Segment(Phase.DESCEND, descend),
-                    self._hold(q_grasp, cfg.closed_width_m, Phase.CLOSE),
+                    self._hold(q_handle, cfg.closed_width_m, Phase.CLOSE),
                     _Segment(Phase.LIFT, lift),
                     _Segment(Phase.CARRY, self._joint_move(q_lift, q_drop, cfg.closed_width_m)),
                     self._hold(q_drop, cfg.open_width_m, Phase.RELEASE),
