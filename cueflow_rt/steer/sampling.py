@@ -24,6 +24,7 @@ from cueflow_rt.integrate import F32Array, sample_chunk
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
+from cueflow_rt.steer.rtc import RtcInputs, frozen_modulation_mask, guidance_weight, prefix_weights
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,8 +60,10 @@ class SteeredSampler:
         noise: torch.Tensor,
         num_steps: int | None = None,
         options: SteerOptions = SteerOptions(),
+        rtc: RtcInputs | None = None,
     ) -> torch.Tensor:
-        """(B, H, D) normalized actions from noise (B, H, D)."""
+        """(B, H, D) normalized actions from noise (B, H, D); with ``rtc``, inpainted onto the
+        previous chunk's leftover (see :mod:`cueflow_rt.steer.rtc`)."""
         n = num_steps or self.policy.spec.num_steps
         with torch.no_grad():
             prefix = self.policy.encode_prefix(obs)
@@ -69,6 +72,8 @@ class SteeredSampler:
                 if cue is None:
                     raise ValueError("a steered sampler needs a cue (use the zero cue for none)")
                 context = self._context_for(self.adapter, cue, n)
+            if rtc is not None:
+                return self._sample_guided(prefix, context, noise, n, options, rtc)
             if self.integrator == "torch":
                 return self._sample_torch(prefix, context, noise, n, options)
             return self._sample_rust(prefix, context, noise, n, options)
@@ -148,6 +153,59 @@ class SteeredSampler:
             else options.step_weights.cpu().numpy(),
         )
         return torch.from_numpy(chunk)
+
+    def _sample_guided(
+        self,
+        prefix: object,
+        context: CueContext | None,
+        noise: torch.Tensor,
+        n: int,
+        options: SteerOptions,
+        rtc: RtcInputs,
+    ) -> torch.Tensor:
+        """Steer, then guide: the field returns the guided velocity, integrated as plain Euler
+        (the modulation is already inside it), through either integrator."""
+        b, h, _ = noise.shape
+        device = noise.device
+        scale_mask = frozen_modulation_mask(b, h, rtc.delay_steps, options.mask).to(device)
+        strength = _per_chunk(options.strength, b).to(device)
+        weights = prefix_weights(h, rtc.delay_steps, rtc.execution_horizon).to(device)[
+            None, :, None
+        ]
+        target = rtc.leftover.to(device=device, dtype=torch.float32)
+
+        def guided(x: torch.Tensor, tau: float) -> torch.Tensor:
+            k = round((1.0 - tau) * n)
+            step_weight = 1.0 if options.step_weights is None else float(options.step_weights[k])
+            with torch.enable_grad():
+                x = x.detach().requires_grad_(True)
+                t = torch.full((b,), tau, device=device)
+                v, feature = self.policy.step(prefix, x, t)
+                if self.adapter is not None and context is not None:
+                    gamma, beta = self.adapter.modulation(context, feature, tau)
+                    if gamma.dim() == 2:
+                        gamma, beta = gamma[:, None, :], beta[:, None, :]
+                    s = (strength * step_weight)[:, None, None] * scale_mask[:, :, None]
+                    v = v * (1.0 + s * gamma) + s * beta
+                predicted = x - tau * v  # the clean chunk one Euler step from here
+                error = (target - predicted) * weights
+                (correction,) = torch.autograd.grad(predicted, x, grad_outputs=error)
+            return (v - guidance_weight(tau, rtc.max_guidance) * correction).detach()
+
+        if self.integrator == "torch":
+            return integrate_torch(noise, n, lambda x, tau: (guided(x, tau), None, None))
+        chunk = sample_chunk(
+            noise.cpu().numpy(), n, lambda x, tau: _f32(guided(torch.from_numpy(x), tau))
+        )
+        return torch.from_numpy(chunk)
+
+
+def _per_chunk(strength: float | torch.Tensor | None, batch: int) -> torch.Tensor:
+    if strength is None:
+        return torch.ones(batch)
+    if isinstance(strength, torch.Tensor):
+        return strength.to(torch.float32).expand(batch)
+    return torch.full((batch,), float(strength))
 
 
 def _f32(x: torch.Tensor) -> F32Array:
