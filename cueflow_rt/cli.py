@@ -42,6 +42,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "run the PiPER firmware emulator on a python-can bus",
     ),
     "snapshot": ("cueflow_rt.sim.snapshot", "snapshot_main", "render a seeded sim scene to PNG"),
+    "gen-data": (
+        "cueflow_rt.sim.corpora",
+        "corpora_main",
+        "generate the demonstration corpora (pretrain, finetune, counterfactual)",
+    ),
     "serve": (
         "cueflow_rt.runtime.serve",
         "serve_main",
