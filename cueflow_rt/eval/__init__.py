@@ -1,0 +1,1 @@
+"""Closed-loop evaluation in the simulator: rollouts, success rates with Wilson intervals."""

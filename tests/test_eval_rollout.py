@@ -1,0 +1,76 @@
+"""The evaluation harness: the expert succeeds through it, a policy runs through it, refusals and
+the Wilson interval."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.config import load_arm_profile
+from cueflow_rt.eval.methods import ExpertMethod, PolicyMethod
+from cueflow_rt.eval.rollout import run_episode
+from cueflow_rt.eval.stats import wilson
+from cueflow_rt.grounding import OfflineBackend
+from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.sim.record import Recorder
+from cueflow_rt.sim.rules import Outcome
+from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
+from cueflow_rt.sim.setup import CameraSetup, build_scene
+from cueflow_rt.steer import AdapterConfig, CueAdapter
+from cueflow_rt.steer.predictor import ChunkPredictor
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def recorder() -> Recorder:
+    return Recorder(PiperKinematics.from_profile("piper"), load_arm_profile("piper"))
+
+
+def scene(seed: int, setting: Setting = Setting.I) -> Scene:
+    return build_scene(setting, seed, Viewpoint.TRAINING, CameraSetup.from_profiles())
+
+
+def test_the_expert_succeeds_through_the_harness(recorder: Recorder) -> None:
+    for seed in (0, 1):
+        s = scene(seed)
+        result = run_episode(
+            s, ExpertMethod(recorder.expert), recorder, "give me the black bag", execution_horizon=1
+        )
+        assert result.success, result
+        assert 0 < result.steps < 400 and result.chunks == result.steps
+
+
+def test_an_untrained_policy_runs_to_a_decided_outcome(recorder: Recorder) -> None:
+    torch.manual_seed(0)
+    base = CueflowVLA(BaseConfig())
+    adapter = CueAdapter(AdapterConfig.for_policy(base.spec, base.config.cue_grid, "per_dim"))
+    method = PolicyMethod(ChunkPredictor(base, adapter), OfflineBackend())
+    s = scene(2, Setting.II)
+    instruction = f"give me the {s.target_bag.spec.descriptor.value} bag"
+    result = run_episode(s, method, recorder, instruction, max_steps=24)
+    assert result.refusal is None
+    assert result.outcome is not None and result.outcome is not Outcome.RUNNING
+    assert result.steps == 24 and result.chunks == 3  # 24 steps at 8 per chunk
+
+
+def test_an_ungroundable_instruction_is_refused_before_moving(recorder: Recorder) -> None:
+    torch.manual_seed(0)
+    base = CueflowVLA(BaseConfig())
+    adapter = CueAdapter(AdapterConfig.for_policy(base.spec, base.config.cue_grid, "per_dim"))
+    method = PolicyMethod(ChunkPredictor(base, adapter), OfflineBackend())
+    result = run_episode(scene(3), method, recorder, "give me the bag with order number 9")
+    assert result.outcome is None and result.steps == 0 and result.refusal
+    assert result.refusal.startswith("not_found")
+
+
+def test_wilson_interval() -> None:
+    rate = wilson(8, 10)  # textbook value: [0.490, 0.943]
+    assert (round(rate.low, 3), round(rate.high, 3)) == (0.49, 0.943)
+    zero = wilson(0, 24)
+    assert zero.low == 0.0 and 0.13 < zero.high < 0.14
+    assert wilson(24, 24).high == 1.0
+    with pytest.raises(ValueError):
+        wilson(5, 4)
