@@ -47,6 +47,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "corpora_main",
         "generate the demonstration corpora (pretrain, finetune, counterfactual)",
     ),
+    "eval": (
+        "cueflow_rt.eval.cli",
+        "eval_main",
+        "success rates per method and setting (table, JSON, bar plot)",
+    ),
     "serve": (
         "cueflow_rt.runtime.serve",
         "serve_main",

@@ -74,3 +74,37 @@ def test_wilson_interval() -> None:
     assert wilson(24, 24).high == 1.0
     with pytest.raises(ValueError):
         wilson(5, 4)
+
+
+def test_eval_command_writes_table_json_and_plot(tmp_path: object) -> None:
+    import json
+    from pathlib import Path
+
+    from cueflow_rt import cli
+    from cueflow_rt.policy.checkpoint import save_base
+
+    out = Path(str(tmp_path))
+    torch.manual_seed(0)
+    save_base(out / "base", CueflowVLA(BaseConfig()))
+    argv = [
+        "eval",
+        "--base",
+        str(out / "base"),
+        "--expert",
+        "--settings",
+        "I",
+        "III",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "16",
+        "--out",
+        str(out / "eval"),
+        "--no-progress",
+    ]
+    assert cli.main(argv) == 0
+    report = json.loads((out / "eval" / "results.json").read_text())
+    assert set(report["methods"]) == {"Base", "expert (oracle)"}
+    assert report["methods"]["Base"]["I"]["trials"] == 2
+    assert (out / "eval" / "success.png").stat().st_size > 0
+    assert "| Base |" in (out / "eval" / "table.md").read_text()
