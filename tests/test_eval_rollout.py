@@ -41,6 +41,7 @@ def test_the_expert_succeeds_through_the_harness(recorder: Recorder) -> None:
         )
         assert result.success, result
         assert 0 < result.steps < 400 and result.chunks == result.steps
+        assert result.closest_approach_m < 0.03  # within the rules' grasp radius
 
 
 def test_an_untrained_policy_runs_to_a_decided_outcome(recorder: Recorder) -> None:
@@ -54,6 +55,7 @@ def test_an_untrained_policy_runs_to_a_decided_outcome(recorder: Recorder) -> No
     assert result.refusal is None
     assert result.outcome is not None and result.outcome is not Outcome.RUNNING
     assert result.steps == 24 and result.chunks == 3  # 24 steps at 8 per chunk
+    assert 0.0 < result.closest_approach_m < 2.0
 
 
 def test_an_ungroundable_instruction_is_refused_before_moving(recorder: Recorder) -> None:
@@ -106,5 +108,6 @@ def test_eval_command_writes_table_json_and_plot(tmp_path: object) -> None:
     report = json.loads((out / "eval" / "results.json").read_text())
     assert set(report["methods"]) == {"Base", "expert (oracle)"}
     assert report["methods"]["Base"]["I"]["trials"] == 2
+    assert len(report["methods"]["expert (oracle)"]["III"]["closest_approach_m"]) == 2
     assert (out / "eval" / "success.png").stat().st_size > 0
     assert "| Base |" in (out / "eval" / "table.md").read_text()

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -166,6 +167,11 @@ def eval_main(argv: list[str] | None = None) -> int:
                 "high": r.high,
                 "outcomes": [
                     e.outcome.value if e.outcome else f"refused: {e.refusal}"
+                    for e in results[method][s]
+                ],
+                # null where the method never moved (a refusal): JSON has no infinity
+                "closest_approach_m": [
+                    None if math.isinf(e.closest_approach_m) else e.closest_approach_m
                     for e in results[method][s]
                 ],
             }

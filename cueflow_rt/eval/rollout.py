@@ -43,6 +43,9 @@ class EpisodeResult:
     steps: int
     chunks: int
     refusal: str | None = None
+    # Reaching precision (ground truth, diagnostics only): the closest the TCP came to the
+    # instructed bag's grasp point. Most failures of the feasibility study were near misses.
+    closest_approach_m: float = float("inf")
 
     @property
     def success(self) -> bool:
@@ -64,7 +67,11 @@ def run_episode(
     if refusal is not None:
         return EpisodeResult(None, 0, 0, refusal)
     world = SimWorld(scene, recorder.kinematics, recorder.profile, rules=recorder.config.rules)
-    chunks = 0
+    chunks, closest = 0, float("inf")
+
+    def result(outcome: Outcome) -> EpisodeResult:
+        return EpisodeResult(outcome, world.step_index, chunks, None, closest)
+
     while world.step_index < max_steps:
         state = world.arm_position.astype(np.float32)
         actions = method.chunk(recorder.observe(scene, world.step_index), state)
@@ -72,9 +79,18 @@ def run_episode(
             raise ValueError(f"method returned an invalid chunk of shape {actions.shape}")
         chunks += 1
         for target in actions[:execution_horizon]:
-            if world.step(target).done or world.step_index >= max_steps:
+            done = world.step(target).done
+            closest = min(closest, _distance_to_target(scene, recorder, world))
+            if done or world.step_index >= max_steps:
                 break
         if world.outcome is not Outcome.RUNNING:
-            return EpisodeResult(world.outcome, world.step_index, chunks)
+            return result(world.outcome)
     # Out of steps before the rules decided: the episode's own time budget ran out.
-    return EpisodeResult(Outcome.TIMEOUT, world.step_index, chunks)
+    return result(Outcome.TIMEOUT)
+
+
+def _distance_to_target(scene: Scene, recorder: Recorder, world: SimWorld) -> float:
+    bag = scene.target_bag
+    grasp = bag.pose.apply(bag.spec.grasp_point_local[None])[0]
+    tcp = recorder.kinematics.tcp_pose(world.world.arm.q)[:3, 3]
+    return float(np.linalg.norm(grasp - tcp))
