@@ -22,6 +22,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     ),
     "policy": ("cueflow_rt.bench.policy", "10-step sampling latency, steered vs unsteered"),
     "grounding": ("cueflow_rt.bench.grounding", "offline System 2 accuracy on seeded scenes"),
+    "e2e": (
+        "cueflow_rt.bench.e2e",
+        "observation -> chunk over the websocket at 15 Hz, injected RTT",
+    ),
 }
 
 # name -> (module, function, help) for subcommands that own their argument parsing.
