@@ -50,8 +50,8 @@ def integrate_torch(
     a = noise.to(torch.float32).clone()
     b, h, _ = a.shape
     dtau = torch.tensor(np.float32(-1.0 / num_steps), device=a.device)
-    strength_b = _strength(b, a.device, strength)
-    mask_bh = _mask(b, h, a.device, mask)
+    strength_b = per_chunk_strength(b, a.device, strength)
+    mask_bh = per_position_mask(b, h, a.device, mask)
     unit_strength = strength is None or (isinstance(strength, float) and strength == 1.0)
     unit_scale = mask is None and step_weights is None and unit_strength
     for k, tau in enumerate(flow_times(num_steps)):
@@ -71,7 +71,9 @@ def integrate_torch(
     return a
 
 
-def _strength(b: int, device: torch.device, strength: float | torch.Tensor | None) -> torch.Tensor:
+def per_chunk_strength(
+    b: int, device: torch.device, strength: float | torch.Tensor | None
+) -> torch.Tensor:
     if strength is None:
         return torch.ones(b, device=device)
     if isinstance(strength, float):
@@ -79,7 +81,9 @@ def _strength(b: int, device: torch.device, strength: float | torch.Tensor | Non
     return strength.to(device=device, dtype=torch.float32).expand(b)
 
 
-def _mask(b: int, h: int, device: torch.device, mask: torch.Tensor | None) -> torch.Tensor:
+def per_position_mask(
+    b: int, h: int, device: torch.device, mask: torch.Tensor | None
+) -> torch.Tensor:
     if mask is None:
         return torch.ones(b, h, device=device)
     return mask.to(device=device, dtype=torch.float32).expand(b, h)

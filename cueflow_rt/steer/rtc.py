@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cueflow_rt.policy.sampling import per_position_mask
+
 
 @dataclass(frozen=True, eq=False)
 class RtcInputs:
@@ -81,13 +83,9 @@ def guidance_weight(tau: float, max_guidance: float) -> float:
 
 
 def frozen_modulation_mask(
-    batch: int, horizon: int, delay: int, mask: torch.Tensor | None
+    batch: int, horizon: int, delay: int, mask: torch.Tensor | None, device: torch.device
 ) -> torch.Tensor:
     """(B, H): the caller's steering mask with the d frozen steps set to 0."""
-    out = (
-        torch.ones(batch, horizon)
-        if mask is None
-        else mask.to(torch.float32).expand(batch, horizon).clone()
-    )
+    out = per_position_mask(batch, horizon, device, mask).clone()
     out[:, :delay] = 0.0
     return out

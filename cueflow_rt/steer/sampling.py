@@ -22,7 +22,7 @@ import torch
 
 from cueflow_rt.integrate import F32Array, sample_chunk
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
-from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch
+from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch, per_chunk_strength
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
 from cueflow_rt.steer.rtc import RtcInputs, frozen_modulation_mask, guidance_weight, prefix_weights
 
@@ -167,8 +167,8 @@ class SteeredSampler:
         (the modulation is already inside it), through either integrator."""
         b, h, _ = noise.shape
         device = noise.device
-        scale_mask = frozen_modulation_mask(b, h, rtc.delay_steps, options.mask).to(device)
-        strength = _per_chunk(options.strength, b).to(device)
+        scale_mask = frozen_modulation_mask(b, h, rtc.delay_steps, options.mask, device)
+        strength = per_chunk_strength(b, device, options.strength)
         weights = prefix_weights(h, rtc.delay_steps, rtc.execution_horizon).to(device)[
             None, :, None
         ]
@@ -198,14 +198,6 @@ class SteeredSampler:
             noise.cpu().numpy(), n, lambda x, tau: _f32(guided(torch.from_numpy(x), tau))
         )
         return torch.from_numpy(chunk)
-
-
-def _per_chunk(strength: float | torch.Tensor | None, batch: int) -> torch.Tensor:
-    if strength is None:
-        return torch.ones(batch)
-    if isinstance(strength, torch.Tensor):
-        return strength.to(torch.float32).expand(batch)
-    return torch.full((batch,), float(strength))
 
 
 def _f32(x: torch.Tensor) -> F32Array:
