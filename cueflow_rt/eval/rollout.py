@@ -91,6 +91,6 @@ def run_episode(
 
 def _distance_to_target(scene: Scene, recorder: Recorder, world: SimWorld) -> float:
     bag = scene.target_bag
-    grasp = bag.pose.apply(bag.spec.grasp_point_local[None])[0]
+    grasp = bag.grasp_point
     tcp = recorder.kinematics.tcp_pose(world.world.arm.q)[:3, 3]
     return float(np.linalg.norm(grasp - tcp))

@@ -173,7 +173,7 @@ class ScriptedExpert:
     def make_plan(self, world: WorldState, bag_name: str) -> ExpertPlan:
         cfg = self.config
         bag = world.bag(bag_name)
-        grasp = bag.pose.apply(bag.spec.grasp_point_local[None])[0]
+        grasp = bag.grasp_point
         above = grasp + np.array([0.0, 0.0, cfg.approach_height_m])
         lifted = grasp + np.array([0.0, 0.0, cfg.lift_height_m])
         q_start = np.asarray(world.arm.q, dtype=np.float64)

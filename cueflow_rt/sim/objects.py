@@ -94,6 +94,12 @@ class Bag:
     def name(self) -> str:
         return self.spec.name
 
+    @property
+    def grasp_point(self) -> Array:
+        """Where the gripper closes on this bag, in the world frame."""
+        point: Array = self.pose.apply(self.spec.grasp_point_local[None])[0]
+        return point
+
 
 @dataclass(frozen=True)
 class Clutter:

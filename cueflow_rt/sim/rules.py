@@ -76,7 +76,7 @@ class EpisodeJudge:
     def _bag_in_jaws(self, world: WorldState, tcp: Pose) -> Bag | None:
         best: tuple[float, Bag] | None = None
         for bag in world.bags:
-            grasp = bag.pose.apply(bag.spec.grasp_point_local[None])[0]
+            grasp = bag.grasp_point
             distance = float(np.linalg.norm(grasp - tcp.position))
             if distance > self.rules.grasp_radius_m:
                 continue
