@@ -68,3 +68,15 @@ def test_grasp_orientation_meets_the_jaw_rule(
             assert np.allclose(r.T @ r, np.eye(3), atol=1e-9)
             cos = abs(float(r[:, 1] @ bag.pose.rotation[:, 0]))
             assert np.degrees(np.arccos(min(1.0, cos))) <= rules.jaw_alignment_deg
+
+
+@pytest.mark.parametrize("setting", [Setting.I, Setting.III])
+def test_every_waiting_pose_is_one_the_arm_profile_accepts(
+    setting: Setting, kinematics: PiperKinematics, cameras: CameraSetup
+) -> None:
+    """The bridge refuses to move an arm that starts outside its joint margins or inside a
+    keep-out box, so every jittered start pose of the sim must be legal for the profile."""
+    for seed in range(150):
+        q = build_scene(setting, seed, Viewpoint.TRAINING, cameras).world.arm.q
+        assert kinematics.limits.within(q), (seed, q)
+        assert not kinematics.keep_out_hits(q), (seed, q, kinematics.keep_out_hits(q))
