@@ -138,3 +138,17 @@ def test_pretraining_bags_are_never_the_fine_tuning_ones(demos: dict[str, Demons
         assert len(set(words)) == len(words) and not {"black", "plastic"} & set(words)
         assert spec.go_to in [b.name for b in spec.scene.world.bags]
         assert spec.instruction.split()[3] in words
+
+
+def test_joined_corpora_keep_their_episodes_apart(root: Path) -> None:
+    joined = resolve_dataset(
+        "cueflow_rt.sim.dataset:load_demo_datasets", CONFIG, {"roots": f"{root},{root}"}
+    )
+    single = DemoDataset(root)
+    assert len(joined) == 2 * len(single)  # type: ignore[arg-type]
+    first, second = joined[0], joined[len(single)]
+    np.testing.assert_array_equal(first["images"], second["images"])
+    assert first["episode"] == 0
+    assert second["episode"] == len(single.episodes)  # offset: a different episode id
+    with pytest.raises(IndexError):
+        joined[2 * len(single)]

@@ -285,3 +285,37 @@ def load_demo_dataset(
     """The ``--dataset cueflow_rt.sim.dataset:load_demo_dataset`` factory (string arguments, as
     ``--dataset-arg key=value`` passes them)."""
     return DemoDataset(root, horizon=int(horizon), instruction_mode=instruction_mode)
+
+
+class JoinedDemoDataset(Dataset[FlowSample]):
+    """Several corpora read as one (adapter training: the fine-tuning set and its
+    counterfactuals). Episode ids are offset per corpus, so two corpora's episode 0 stay
+    distinct episodes for the in-batch negative masking."""
+
+    def __init__(self, parts: list[DemoDataset]) -> None:
+        if not parts:
+            raise ValueError("JoinedDemoDataset needs at least one corpus")
+        self.parts = parts
+        self._starts = np.cumsum([0] + [len(p) for p in parts])
+        self._episode_offsets = np.cumsum([0] + [len(p.episodes) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getitem__(self, i: int) -> FlowSample:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        k = int(np.searchsorted(self._starts, i, side="right") - 1)
+        sample = self.parts[k][i - int(self._starts[k])]
+        sample["episode"] = int(self._episode_offsets[k]) + int(sample["episode"])
+        return sample
+
+
+def load_demo_datasets(
+    roots: str, horizon: str = "16", instruction_mode: str = "standard"
+) -> JoinedDemoDataset:
+    """``--dataset cueflow_rt.sim.dataset:load_demo_datasets --dataset-arg roots=A,B``."""
+    paths = [r for r in roots.split(",") if r]
+    return JoinedDemoDataset(
+        [DemoDataset(p, horizon=int(horizon), instruction_mode=instruction_mode) for p in paths]
+    )
