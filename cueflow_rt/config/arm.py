@@ -126,6 +126,22 @@ class GripperSpec:
 
 
 @dataclass(frozen=True)
+class StagingSettings:
+    """Mobile-base staging (``[staging]``): grasp detection from 0x2A8 and the scripted move to
+    the holding pose. The width band's edges are :class:`GripperSpec`'s ``empty_close_width``
+    and ``grasp_width_below``."""
+
+    feedback_max_age_s: float  # older gripper feedback is ignored
+    width_hysteresis: float  # m, released only this far outside the width band
+    grasp_effort_on: float  # N·m, |effort| at least this to count as squeezing
+    grasp_effort_off: float  # N·m, |effort| below this: no longer squeezing
+    samples_on: int  # consecutive fresh frames that confirm a grasp
+    samples_off: int  # consecutive fresh frames that confirm its loss
+    stow_speed_scale: float  # fraction of the smoothing limits for the scripted move
+    holding_tolerance: float  # rad per joint: arrived at the holding pose
+
+
+@dataclass(frozen=True)
 class KinematicsSpec:
     urdf_new_zero: Path
     urdf_old_zero: Path
@@ -216,6 +232,7 @@ class ArmProfile:
     limits: JointLimits
     gripper: GripperSpec
     safety: SafetySettings
+    staging: StagingSettings
 
     @property
     def urdf_path(self) -> Path:
@@ -236,6 +253,7 @@ def load_arm_profile(name_or_path: str | os.PathLike[str]) -> ArmProfile:
     firmware_limits = _parse_firmware_limits(root.table("firmware_limits"), limits)
     gripper = _parse_gripper(root.table("gripper"))
     safety = _parse_safety(root.table("safety"), limits, gripper, rates)
+    staging = _parse_staging(root.table("staging"), gripper)
     root.done()
     return ArmProfile(
         name,
@@ -249,6 +267,7 @@ def load_arm_profile(name_or_path: str | os.PathLike[str]) -> ArmProfile:
         limits,
         gripper,
         safety,
+        staging,
     )
 
 
@@ -375,6 +394,27 @@ def _parse_gripper(t: Table) -> GripperSpec:
         raise t.error("effort", f"above effort_max {out.effort_max}")
     if not out.empty_close_width < out.grasp_width_below <= out.width_max:
         raise t.error("grasp_width_below", "expected empty_close_width < it <= width_max")
+    t.done()
+    return out
+
+
+def _parse_staging(t: Table, gripper: GripperSpec) -> StagingSettings:
+    out = StagingSettings(
+        feedback_max_age_s=t.number("feedback_max_age_s", positive=True),
+        width_hysteresis=t.number("width_hysteresis", lo=0.0),
+        grasp_effort_on=t.number("grasp_effort_on", positive=True, hi=5.0),
+        grasp_effort_off=t.number("grasp_effort_off", lo=0.0, hi=5.0),
+        samples_on=t.integer("samples_on", 1, 1000),
+        samples_off=t.integer("samples_off", 1, 1000),
+        stow_speed_scale=t.number("stow_speed_scale", positive=True, hi=1.0),
+        holding_tolerance=t.number("holding_tolerance", positive=True),
+    )
+    if not gripper.empty_close_width + out.width_hysteresis < gripper.grasp_width_below:
+        raise t.error("width_hysteresis", "leaves no width band above [gripper] empty_close_width")
+    if out.grasp_effort_off >= out.grasp_effort_on:
+        raise t.error("grasp_effort_off", "must be below grasp_effort_on (hysteresis)")
+    if out.grasp_effort_on > gripper.effort:
+        raise t.error("grasp_effort_on", f"above the grip effort {gripper.effort}: never reached")
     t.done()
     return out
 
