@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -37,7 +39,14 @@ from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.templates import prompt_for
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import Grounded
-from cueflow_rt.sim.render import Frame, Renderer, RenderOptions, render_policy_view
+from cueflow_rt.sim.render import (
+    ARM_ID,
+    TAG_SIZE_M,
+    Frame,
+    Renderer,
+    RenderOptions,
+    render_policy_view,
+)
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint, wrist_camera
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 
@@ -56,6 +65,11 @@ class CellResult:
     ious: list[float] = field(default_factory=list)
     peak_hits: int = 0
     times_ms: list[float] = field(default_factory=list)
+    # Setting III: frames where the target's printed digits are wholly in view (no other
+    # object in front of the sticker's inner part), and how many of those were grounded.
+    tag_visible_n: int = 0
+    tag_visible_correct: int = 0
+    tag_hidden_by_arm: int = 0  # frames where the arm covers part of the target's digits
     misses: list[str] = field(
         default_factory=list
     )  # "seed: what happened", for a person to look at
@@ -82,6 +96,13 @@ class CellResult:
             "cue_peak_on_target": round(self.peak_hits / self.n, 4) if self.n else None,
             "median_iou": med(self.ious),
             "median_ground_ms": med(self.times_ms),
+            "tag_visible_n": self.tag_visible_n,
+            "tag_visible_top1": (
+                round(self.tag_visible_correct / self.tag_visible_n, 4)
+                if self.tag_visible_n
+                else None
+            ),
+            "tag_hidden_by_arm": self.tag_hidden_by_arm,
             "misses": self.misses[:20],
         }
 
@@ -100,6 +121,33 @@ def instruction_for(scene: Scene) -> str:
     return prompt_for(scene.setting, value, scene.seed // 2, paraphrase=scene.seed % 2 == 1)
 
 
+def tag_occlusion(scene: Scene, frame: Frame) -> tuple[float, float] | None:
+    """For a tagged target: the fractions of its sticker's inner part (where the digits are
+    printed) covered by the arm and by anything else, from the id buffer; None for an untagged
+    target or a sticker turned away from the camera."""
+    bag = scene.target_bag
+    if bag.spec.tag_value is None or frame.ids is None:
+        return None
+    d, _, h = bag.spec.size
+    s, zc, x = 0.6 * TAG_SIZE_M / 2, 0.55 * h, -d / 2 - 1e-3
+    local = np.array([[x, s, zc + s], [x, -s, zc + s], [x, -s, zc - s], [x, s, zc - s]])
+    corners = bag.pose.apply(local)
+    normal = bag.pose.rotation @ np.array([-1.0, 0.0, 0.0])
+    if float(normal @ (frame.camera.pose.position - corners.mean(axis=0))) <= 0:
+        return None
+    pixels, depth = frame.camera.project(corners)
+    if np.any(depth <= 0):
+        return None
+    quad = np.zeros(frame.ids.shape, dtype=np.uint8)
+    cv2.fillConvexPoly(quad, np.round(pixels).astype(np.int32), 1)
+    seen = frame.ids[quad > 0]
+    if seen.size == 0:
+        return None
+    target_id = frame.names.index(scene.target) + 1
+    by_arm = float(np.mean(seen == ARM_ID))
+    return by_arm, float(np.mean(seen != target_id)) - by_arm
+
+
 def score_frame(
     cell: CellResult,
     scene: Scene,
@@ -115,13 +163,26 @@ def score_frame(
         cell.outcomes["parse_failure"] = cell.outcomes.get("parse_failure", 0) + 1
         cell.misses.append(f"{scene.seed}: parse {parsed}")
         return
+    hidden = tag_occlusion(scene, frame)
+    visible = hidden is not None and hidden[0] + hidden[1] < 0.01
+    if visible:
+        cell.tag_visible_n += 1
+    if hidden is not None and hidden[0] >= 0.01:
+        cell.tag_hidden_by_arm += 1
+    note = (
+        f" (digits {hidden[0]:.0%} hidden by the arm, {hidden[1]:.0%} by other objects)"
+        if hidden is not None and not visible
+        else " (digits in view)"
+        if visible
+        else ""
+    )
     t0 = time.perf_counter()
     result = backend.ground(frame.rgb, parsed.target)
     cell.times_ms.append((time.perf_counter() - t0) * 1e3)
     kind = type(result).__name__
     cell.outcomes[kind] = cell.outcomes.get(kind, 0) + 1
     if not isinstance(result, Grounded):
-        cell.misses.append(f"{scene.seed}: {kind}: {getattr(result, 'reason', '')}")
+        cell.misses.append(f"{scene.seed}: {kind}: {getattr(result, 'reason', '')}{note}")
         return
     assert frame.ids is not None
     target_id = frame.names.index(scene.target) + 1
@@ -129,9 +190,11 @@ def score_frame(
     under = np.bincount(frame.ids[predicted], minlength=256)
     if int(np.argmax(under)) != target_id:
         cell.wrong_object += 1
-        cell.misses.append(f"{scene.seed}: wrong object id {int(np.argmax(under))}")
+        cell.misses.append(f"{scene.seed}: wrong object id {int(np.argmax(under))}{note}")
         return
     cell.correct += 1
+    if visible:
+        cell.tag_visible_correct += 1
     truth = frame.ids == target_id
     cell.ious.append(float((predicted & truth).sum() / (predicted | truth).sum()))
     ys, xs = np.nonzero(truth)
@@ -224,6 +287,156 @@ def render_timings(
     return {name: round(statistics.median(ts), 2) for name, ts in times.items()}
 
 
+@dataclass(frozen=True)
+class Job:
+    """One slice of one cell: ``kind`` is "first" (one viewpoint), "occlusion" or "lighting"."""
+
+    kind: str
+    setting: Setting
+    viewpoint: Viewpoint
+    seeds: tuple[int, ...]
+
+
+@dataclass
+class _Worker:
+    cameras: CameraSetup
+    kinematics: PiperKinematics
+    renderer: Renderer
+    backend: OfflineBackend
+    transform: PolicyImageTransform
+    noise: float
+    miss_dir: Path | None
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(noise: float, miss_dir: str) -> None:
+    global _WORKER
+    cameras = CameraSetup.from_profiles()
+    kinematics = PiperKinematics.from_profile("piper")
+    k = cameras.third_person
+    _WORKER = _Worker(
+        cameras,
+        kinematics,
+        Renderer(kinematics, RenderOptions(noise_std=noise)),
+        OfflineBackend(),
+        PolicyImageTransform(k.width, k.height),
+        noise,
+        Path(miss_dir) if miss_dir else None,
+    )
+
+
+OCCLUSION_BINS = ((0.1, 0.3), (0.3, 0.6))
+
+
+def _occlusion_condition(b: tuple[float, float]) -> str:
+    return f"arm hides {b[0]:.0%}-{b[1]:.0%}"
+
+
+def _save_miss(
+    w: _Worker, cell: CellResult, scene: Scene, frame: Frame, missed_before: int
+) -> None:
+    if w.miss_dir is None or len(cell.misses) == missed_before:
+        return
+    name = f"{cell.setting}_{cell.viewpoint}_{cell.condition}_{scene.seed}".replace(" ", "_")
+    name = name.replace("%", "").replace("-", "_")
+    w.miss_dir.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(w.miss_dir / f"{name}.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+
+
+def run_job(job: Job) -> list[CellResult]:
+    """Render and score the scenes of one job (in a worker process)."""
+    w = _WORKER
+    assert w is not None, "call _init_worker first"
+    cells: dict[str, CellResult] = {}
+
+    def cell_for(viewpoint: str, condition: str) -> CellResult:
+        key = f"{viewpoint}/{condition}"
+        if key not in cells:
+            cells[key] = CellResult(job.setting.value, viewpoint, condition)
+        return cells[key]
+
+    for seed in job.seeds:
+        scene = build_scene(job.setting, seed, job.viewpoint, w.cameras)
+        renderer = w.renderer
+        if job.kind == "first":
+            cell = cell_for(job.viewpoint.value, "first frame")
+        elif job.kind == "lighting":
+            cell = cell_for(job.viewpoint.value, "random lighting")
+            options = random_lighting(np.random.default_rng([seed, 7]), w.noise)
+            renderer = Renderer(w.kinematics, options)
+        else:
+            hidden = occlude_target(scene, w.renderer, np.random.default_rng([seed, 5]))
+            if hidden is None:
+                cell_for(job.viewpoint.value, "occlusion: no arm pose hid the target").n += 1
+                continue
+            b = next((b for b in OCCLUSION_BINS if b[0] <= hidden < b[1]), OCCLUSION_BINS[-1])
+            cell = cell_for(job.viewpoint.value, _occlusion_condition(b))
+        frame = renderer.render(
+            scene.world,
+            scene.third_person.camera(0),
+            with_ids=True,
+            rng=np.random.default_rng([seed, 3]),
+        )
+        before = len(cell.misses)
+        score_frame(cell, scene, frame, w.backend, w.transform)
+        _save_miss(w, cell, scene, frame, before)
+    return list(cells.values())
+
+
+def merge(cells: Sequence[CellResult]) -> list[CellResult]:
+    """Cells of the same (setting, viewpoint, condition) added up, in first-seen order."""
+    out: dict[tuple[str, str, str], CellResult] = {}
+    for c in cells:
+        key = (c.setting, c.viewpoint, c.condition)
+        if key not in out:
+            out[key] = CellResult(*key)
+        m = out[key]
+        m.n += c.n
+        m.correct += c.correct
+        m.wrong_object += c.wrong_object
+        m.parse_failures += c.parse_failures
+        for k, v in c.outcomes.items():
+            m.outcomes[k] = m.outcomes.get(k, 0) + v
+        m.centroid_errors += c.centroid_errors
+        m.ious += c.ious
+        m.peak_hits += c.peak_hits
+        m.tag_visible_n += c.tag_visible_n
+        m.tag_visible_correct += c.tag_visible_correct
+        m.tag_hidden_by_arm += c.tag_hidden_by_arm
+        m.times_ms += c.times_ms
+        m.misses += c.misses
+    return list(out.values())
+
+
+def _print_row(s: dict[str, object]) -> None:
+    def fmt(v: object, spec: str) -> str:
+        return format(v, spec) if isinstance(v, (int, float)) else "-"
+
+    print(
+        f"{s['setting']!s:<8}{s['viewpoint']!s:<13}{s['condition']!s:<22}{s['n']!s:>5}"
+        f"{fmt(s['top1_accuracy'], '.3f'):>8}{fmt(s['median_centroid_error_patches'], '.3f'):>10}"
+        f"{fmt(s['cue_peak_on_target'], '.3f'):>7}{fmt(s['median_iou'], '.3f'):>7}"
+        f"{fmt(s['median_ground_ms'], '.1f'):>7}{s['wrong_object']!s:>7}"
+        + (
+            f"   digits in view: {s['tag_visible_n']}, top-1 {fmt(s['tag_visible_top1'], '.3f')};"
+            f" arm over digits: {s['tag_hidden_by_arm']}"
+            if s["setting"] == "III"
+            else ""
+        ),
+        flush=True,
+    )
+
+
+def _parse_list(text: str, allowed: dict[str, object], what: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in items if t not in allowed]
+    if bad:
+        raise SystemExit(f"unknown {what}: {', '.join(bad)} (choose from {', '.join(allowed)})")
+    return items
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cueflow bench grounding", description=__doc__)
     parser.add_argument("--scenes", type=int, default=500, help="scenes per setting and viewpoint")
@@ -236,100 +449,88 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--noise", type=float, default=2.0, help="pixel noise std, uint8 levels")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--render-scenes", type=int, default=50, help="scenes for render timing")
+    parser.add_argument("--settings", default="I,II,III", help="comma-separated subset")
+    parser.add_argument(
+        "--viewpoints", default="training,mobile_base", help="comma-separated subset"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="processes (ground times are then under load)"
+    )
+    parser.add_argument(
+        "--save-misses", default="", help="write the frame of every miss here as PNG"
+    )
     parser.add_argument("--json", type=str, default="", help="write the summary here")
     args = parser.parse_args(argv)
 
-    cameras = CameraSetup.from_profiles()
-    kinematics = PiperKinematics.from_profile("piper")
-    renderer = Renderer(kinematics, RenderOptions(noise_std=args.noise))
-    backend = OfflineBackend()
-    k = cameras.third_person
-    transform = PolicyImageTransform(k.width, k.height)
+    settings = [
+        Setting(v) for v in _parse_list(args.settings, {s.value: s for s in Setting}, "setting")
+    ]
+    viewpoints = [
+        Viewpoint(v)
+        for v in _parse_list(args.viewpoints, {v.value: v for v in Viewpoint}, "viewpoint")
+    ]
+    chunk = 25
+    jobs: list[Job] = []
 
-    timings = render_timings(kinematics, cameras, transform, args.render_scenes)
-    cells: list[CellResult] = []
-    jobs = [(s, v) for s in Setting for v in Viewpoint]
-    total = len(jobs) * args.scenes + len(Setting) * (args.occlusion_scenes + args.lighting_scenes)
-    bar = tqdm(total=total, desc="grounding", unit="scene")
-    for setting, viewpoint in jobs:
-        cell = CellResult(setting.value, viewpoint.value, "first frame")
-        for seed in range(args.first_seed, args.first_seed + args.scenes):
-            scene = build_scene(setting, seed, viewpoint, cameras)
-            frame = renderer.render(
-                scene.world,
-                scene.third_person.camera(0),
-                with_ids=True,
-                rng=np.random.default_rng([seed, 3]),
-            )
-            score_frame(cell, scene, frame, backend, transform)
-            bar.update()
-        cells.append(cell)
+    def add(kind: str, setting: Setting, viewpoint: Viewpoint, first: int, n: int) -> None:
+        for a in range(first, first + n, chunk):
+            seeds = tuple(range(a, min(a + chunk, first + n)))
+            jobs.append(Job(kind, setting, viewpoint, seeds))
 
-    bins = ((0.1, 0.3), (0.3, 0.6))
-    for setting in Setting:
-        by_bin = {
-            b: CellResult(setting.value, "training", f"arm hides {b[0]:.0%}-{b[1]:.0%}")
-            for b in bins
-        }
-        skipped = 0
-        for i in range(args.occlusion_scenes):
-            seed = 1_000_000 + args.first_seed + i
-            scene = build_scene(setting, seed, Viewpoint.TRAINING, cameras)
-            hidden = occlude_target(scene, renderer, np.random.default_rng([seed, 5]))
-            bar.update()
-            if hidden is None:
-                skipped += 1
-                continue
-            frame = renderer.render(
-                scene.world,
-                scene.third_person.camera(0),
-                with_ids=True,
-                rng=np.random.default_rng([seed, 3]),
-            )
-            for b in bins:
-                if b[0] <= hidden < b[1] or (b == bins[-1] and hidden == b[1]):
-                    score_frame(by_bin[b], scene, frame, backend, transform)
-        cells.extend(by_bin.values())
-        if skipped:
-            tqdm.write(
-                f"setting {setting.value}: {skipped} scenes where no arm pose hid the target"
-            )
-    for setting in Setting:
-        cell = CellResult(setting.value, "training", "random lighting")
-        for i in range(args.lighting_scenes):
-            seed = 2_000_000 + args.first_seed + i
-            scene = build_scene(setting, seed, Viewpoint.TRAINING, cameras)
-            lit = Renderer(
-                kinematics, random_lighting(np.random.default_rng([seed, 7]), args.noise)
-            )
-            frame = lit.render(
-                scene.world,
-                scene.third_person.camera(0),
-                with_ids=True,
-                rng=np.random.default_rng([seed, 3]),
-            )
-            score_frame(cell, scene, frame, backend, transform)
-            bar.update()
-        cells.append(cell)
+    for setting in settings:
+        for viewpoint in viewpoints:
+            add("first", setting, viewpoint, args.first_seed, args.scenes)
+    for setting in settings:
+        add(
+            "occlusion",
+            setting,
+            Viewpoint.TRAINING,
+            1_000_000 + args.first_seed,
+            args.occlusion_scenes,
+        )
+    for setting in settings:
+        add(
+            "lighting",
+            setting,
+            Viewpoint.TRAINING,
+            2_000_000 + args.first_seed,
+            args.lighting_scenes,
+        )
+
+    timings: dict[str, float] = {}
+    if args.render_scenes > 0:
+        _init_worker(args.noise, "")
+        assert _WORKER is not None
+        timings = render_timings(
+            _WORKER.kinematics, _WORKER.cameras, _WORKER.transform, args.render_scenes
+        )
+
+    results: list[CellResult] = []
+    bar = tqdm(total=sum(len(j.seeds) for j in jobs), desc="grounding", unit="scene")
+    if args.workers > 1:
+        ctx = multiprocessing.get_context("fork")
+        with ctx.Pool(args.workers, _init_worker, (args.noise, args.save_misses)) as pool:
+            for job, out in zip(jobs, pool.imap(run_job, jobs), strict=True):
+                results += out
+                bar.update(len(job.seeds))
+    else:
+        _init_worker(args.noise, args.save_misses)
+        for job in jobs:
+            results += run_job(job)
+            bar.update(len(job.seeds))
     bar.close()
 
-    summaries = [c.summary() for c in cells]
-    header = (
+    merged = merge(results)
+    for c in merged:
+        if c.condition.startswith("occlusion:"):
+            print(f"setting {c.setting}: {c.n} scenes where no arm pose hid the target")
+    summaries = [c.summary() for c in merged if not c.condition.startswith("occlusion:")]
+    print(
         f"{'setting':<8}{'viewpoint':<13}{'condition':<22}{'n':>5}{'top-1':>8}{'cent.err':>10}"
         f"{'peak':>7}{'IoU':>7}{'ms':>7}{'wrong':>7}"
     )
-    print(header)
     for s in summaries:
-
-        def fmt(v: object, spec: str) -> str:
-            return format(v, spec) if isinstance(v, (int, float)) else "-"
-
-        print(
-            f"{s['setting']!s:<8}{s['viewpoint']!s:<13}{s['condition']!s:<22}{s['n']!s:>5}"
-            f"{fmt(s['top1_accuracy'], '.3f'):>8}{fmt(s['median_centroid_error_patches'], '.3f'):>10}"
-            f"{fmt(s['cue_peak_on_target'], '.3f'):>7}{fmt(s['median_iou'], '.3f'):>7}"
-            f"{fmt(s['median_ground_ms'], '.1f'):>7}{s['wrong_object']!s:>7}"
-        )
+        _print_row(s)
     for s in summaries:
         outcomes = s["outcomes"]
         assert isinstance(outcomes, dict)
@@ -339,7 +540,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             examples = s["misses"]
             assert isinstance(examples, list)
             print(f"    e.g. {examples[:3]}")
-    print("render, median ms:", ", ".join(f"{k} {v}" for k, v in timings.items()))
+    if timings:
+        print("render, median ms:", ", ".join(f"{k} {v}" for k, v in timings.items()))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"args": vars(args), "cells": summaries, "render_ms": timings}, f, indent=2)
