@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# The shipped checkpoints, from the corpora up: the commands that made checkpoints/base and
+# checkpoints/adapter (docs/policy.md, checkpoints/README.md). Every step is seeded and resumes
+# from its --out folder after an interruption, so running this again continues where it stopped.
+# On 2 CPU cores the whole chain takes a few hours; set STAGE to run one step.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+# shellcheck disable=SC1091
+source .venv/bin/activate
+
+DATA=${DATA:-runs/data}
+TRAIN=${TRAIN:-runs/train}
+THREADS=${THREADS:-2}
+STAGE=${STAGE:-all}
+DS=cueflow_rt.sim.dataset
+
+want() { [[ $STAGE == all || $STAGE == "$1" ]]; }
+
+if want data; then
+    [[ -f $DATA/pretrain/meta/info.json ]] || cueflow gen-data pretrain -o "$DATA/pretrain" --episodes 600
+    [[ -f $DATA/finetune/meta/info.json ]] || cueflow gen-data finetune -o "$DATA/finetune"
+    [[ -f $DATA/counterfactual/meta/info.json ]] ||
+        cueflow gen-data counterfactual -o "$DATA/counterfactual"
+fi
+
+if want pretrain; then
+    # Pretraining: the broad corpus (many colours, never the fine-tuning bags or tags).
+    cueflow train base --dataset $DS:load_demo_dataset --dataset-arg root="$DATA/pretrain" \
+        --out "$TRAIN/base_pretrain" --steps 12000 --save-every 200 --threads "$THREADS" --seed 0
+fi
+
+if want finetune; then
+    # Fine-tuning on the 80 demonstrations; a third of the samples get the generic prompt (the
+    # target descriptor removed) so the base learns "pick a bag", which the cue disambiguates.
+    cueflow train base --init "$TRAIN/base_pretrain" --dataset $DS:load_demo_dataset \
+        --dataset-arg root="$DATA/finetune" --out "$TRAIN/base" --steps 3000 --lr 1e-4 \
+        --warmup-steps 100 --generic-prompt-prob 0.3 --save-every 250 --threads "$THREADS" --seed 0
+fi
+
+if want adapter; then
+    # The adapter on the frozen fine-tuned base: fine-tuning set + counterfactuals, the
+    # deployment prompt for half the samples, the paper's swap and visual-token masking.
+    cueflow train adapter --base "$TRAIN/base" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/counterfactual" --out "$TRAIN/adapter" \
+        --steps "${ADAPTER_STEPS:-5000}" --modulation "${MODULATION:-per_position}" \
+        --generic-prompt-prob 0.5 --swap-prob 0.2 --visual-mask-prob 0.1 \
+        --save-every 250 --threads "$THREADS" --seed 0
+fi
