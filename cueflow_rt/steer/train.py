@@ -14,6 +14,12 @@ cue"), each measured in the ablation table:
 - ``visual_mask_prob``: drop each image token of the base's prefix with this probability; the
   cue is never masked.
 - counterfactual demonstrations come from the dataset (the simulator writes them).
+
+``--base lerobot:DIR`` (alias ``--policy``) steers a LeRobot flow policy instead of the
+built-in base: ``DIR`` is a pretrained policy directory (SmolVLA, pi0, or the CPU stand-in,
+see ``policy/lerobot_flow.py``), and ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset
+(v3.0 / v2.1) with a cue per episode (``policy/lerobot_dataset.py``). Visual masking then drops
+whole cameras, and the base's action space is the policy's normalized, padded one.
 """
 
 from __future__ import annotations
@@ -32,8 +38,9 @@ from cueflow_rt.policy.checkpoint import CONFIG, WEIGHTS, load_base
 from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
+from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.loop import LoopConfig, run_loop
-from cueflow_rt.policy.protocol import FlowPolicy
+from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.train import add_loop_arguments, choose_instructions, loop_config_from
 from cueflow_rt.steer.adapter import CueAdapter, load_adapter, save_adapter
@@ -42,6 +49,7 @@ from cueflow_rt.steer.losses import same_target_mask
 from cueflow_rt.steer.objective import ContrastiveConfig, LossWeights, adapter_objective
 
 BASE_REF = "base_ref.json"
+LEROBOT_PREFIX = "lerobot:"  # --base lerobot:DIR, --dataset lerobot:ROOT
 
 
 class TrainablePolicy(FlowPolicy[Any], Protocol):
@@ -87,7 +95,7 @@ def nearest_neighbour_swap(
 def adapter_batch_loss(
     base: TrainablePolicy,
     adapter: CueAdapter,
-    tokenizer: WordTokenizer,
+    tokenizer: TextTokenizer,
     batch: Batch,
     generator: torch.Generator,
     config: AdapterTrainConfig,
@@ -101,7 +109,9 @@ def adapter_batch_loss(
     if config.visual_mask_prob > 0:
         u = torch.rand(batch.size, num_visual_tokens, generator=generator, device=generator.device)
         keep = (u >= config.visual_mask_prob).to(batch.state.device)
-    obs = batch.observation(tokenizer, instructions, keep)
+    tokens, token_mask = tokenizer(instructions)
+    device = batch.state.device
+    obs = Observation(batch.images, batch.state, tokens.to(device), token_mask.to(device), keep)
     with torch.no_grad():
         prefix = base.encode_prefix(obs)
         a = base.normalize_actions(actions)
@@ -130,7 +140,7 @@ def freeze(module: torch.nn.Module) -> None:
 def train_adapter(
     dataset: Dataset[FlowSample],
     base: TrainablePolicy,
-    tokenizer: WordTokenizer,
+    tokenizer: TextTokenizer,
     adapter_config: AdapterConfig,
     train_config: AdapterTrainConfig,
     out_dir: str | Path,
@@ -179,7 +189,13 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     defaults = AdapterTrainConfig()
     parser = argparse.ArgumentParser(prog="cueflow train adapter", description=__doc__)
     add_loop_arguments(parser, defaults.loop)
-    parser.add_argument("--base", required=True, type=Path, help="the frozen base's checkpoint")
+    parser.add_argument(
+        "--base",
+        "--policy",
+        dest="base",
+        required=True,
+        help="the frozen base's checkpoint, or lerobot:DIR for a pretrained LeRobot flow policy",
+    )
     parser.add_argument("--modulation", choices=["per_dim", "per_position"], default="per_dim")
     parser.add_argument("--lambda-sp", type=float, default=defaults.weights.sp)
     parser.add_argument("--lambda-res", type=float, default=defaults.weights.res)
@@ -195,11 +211,7 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    base = load_base(args.base, args.device)
-    bc = base.config
-    dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
     modulation: ModulationForm = args.modulation
-    adapter_config = AdapterConfig.for_policy(base.spec, bc.cue_grid, modulation)
     train_config = AdapterTrainConfig(
         loop=loop_config_from(args, defaults.loop),
         weights=LossWeights(args.lambda_sp, args.lambda_res, args.lambda_reg),
@@ -213,21 +225,39 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         swap_prob=args.swap_prob,
         visual_mask_prob=args.visual_mask_prob,
     )
+    base: TrainablePolicy
+    tokenizer: TextTokenizer
+    if args.base.startswith(LEROBOT_PREFIX):
+        base_dir = Path(args.base[len(LEROBOT_PREFIX) :])
+        dataset, base, tokenizer, num_visual_tokens, weights = _lerobot_inputs(args, base_dir)
+        cue_grid = tuple(int(n) for n in dataset[0]["cue"].shape)
+        adapter_config = AdapterConfig.for_policy(base.spec, (cue_grid[0], cue_grid[1]), modulation)
+    else:
+        base_dir = Path(args.base)
+        builtin = load_base(base_dir, args.device)
+        bc = builtin.config
+        dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
+        adapter_config = AdapterConfig.for_policy(builtin.spec, bc.cue_grid, modulation)
+        base, tokenizer, num_visual_tokens = (
+            builtin,
+            WordTokenizer(bc.vocab, bc.max_tokens),
+            bc.num_visual_tokens,
+        )
+        weights = base_dir / WEIGHTS
     args.out.mkdir(parents=True, exist_ok=True)
     # Which base this adapter steers: an adapter is meaningless on another base's features.
     (args.out / BASE_REF).write_text(
-        json.dumps({"base": str(args.base), "sha256": file_sha256(args.base / WEIGHTS)}, indent=2)
-        + "\n"
+        json.dumps({"base": str(args.base), "sha256": file_sha256(weights)}, indent=2) + "\n"
     )
     try:
         train_adapter(
             dataset,
             base,
-            WordTokenizer(bc.vocab, bc.max_tokens),
+            tokenizer,
             adapter_config,
             train_config,
             args.out,
-            num_visual_tokens=bc.num_visual_tokens,
+            num_visual_tokens=num_visual_tokens,
             resume=not args.no_resume,
             device=args.device,
         )
@@ -236,3 +266,31 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         return 130
     print(f"adapter checkpoint: {args.out}")
     return 0
+
+
+def _lerobot_inputs(
+    args: argparse.Namespace, base_dir: Path
+) -> tuple[Dataset[FlowSample], TrainablePolicy, TextTokenizer, int, Path]:
+    """(dataset, wrapped policy, its tokenizer, cameras, weights file) for ``--base lerobot:DIR``.
+
+    ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset with the policy's chunk size as
+    the horizon (``--dataset-arg cues=PATH`` / ``image_size=N`` pass through); any other spec
+    resolves as usual (``module:factory``)."""
+    from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset
+    from cueflow_rt.policy.lerobot_flow import load_lerobot_policy, stats_from_json
+
+    extra = parse_dataset_args(args.dataset_arg)
+    config = json.loads((base_dir / CONFIG).read_text())
+    if not args.dataset.startswith(LEROBOT_PREFIX):
+        raise ValueError(
+            "--base lerobot:DIR trains on a LeRobot-format dataset: --dataset lerobot:ROOT"
+        )
+    size = extra.get("image_size")
+    dataset = LeRobotFormatDataset(
+        args.dataset[len(LEROBOT_PREFIX) :],
+        horizon=int(config["chunk_size"]),
+        cues=extra.get("cues") or None,
+        image_size=int(size) if size else None,
+    )
+    loaded = load_lerobot_policy(base_dir, args.device, stats_from_json(dataset.stats()))
+    return dataset, loaded.policy, loaded.tokenizer, loaded.num_cameras, loaded.weights
