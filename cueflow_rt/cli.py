@@ -61,6 +61,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "serve_main",
         "serve the steered policy over openpi's websocket protocol",
     ),
+    "bridge": (
+        "cueflow_rt.deploy.bridge_cli",
+        "bridge_main",
+        "run one task on an arm against a policy server (checks, cameras, 200 Hz tick)",
+    ),
+    "demo": (
+        "cueflow_rt.deploy.demo",
+        "demo_main",
+        "one delivery request on the embedded default: emulator, sim, server and bridge",
+    ),
 }
 
 # Two-word commands: `cueflow train base`, `cueflow train adapter`.

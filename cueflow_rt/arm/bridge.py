@@ -311,6 +311,12 @@ class ArmBridge:
             self._goal_step = -1  # the plan changed: check the goal action again
         return result
 
+    def request_hold(self, hold: bool = True) -> None:
+        """While set, the tick brakes within the smoothing limits and holds (powered),
+        whatever the queue says, as for a hold-tier fault; cleared, it follows the queue again
+        without a jump. For a producer that knows its chunks stopped (a stalled policy link)."""
+        self._hold_requested = hold
+
     # --- the tick -------------------------------------------------------------------------------
 
     def tick(self) -> TickResult:

@@ -1,0 +1,117 @@
+"""What the bridge checks about a server before anything moves.
+
+The actions: joint order, units, zero convention, gripper unit, normalization and the action rate
+must be what this arm's profile executes (:func:`cueflow_rt.runtime.action_check`'s expected
+spec); the horizon must cover at least ``min_horizon`` steps (a chunk has to outlast the stall
+timeout, or the queue runs dry before the bridge notices a stall) and equal ``horizon`` when the
+operator pins one. The observations: the server must accept what this bridge sends (its cameras
+as ``(cameras, S, S, 3)`` uint8, the 7-value state, the prompt and the task id).
+
+A checkpoint trained in simulation is refused on a real arm unless the operator overrides it.
+A profile counts as emulated only when its name says so *and* its CAN interface reaches no
+hardware (python-can's in-process ``virtual`` bus, ``udp_multicast``); anything else is a real arm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from cueflow_rt.config import ArmProfile
+from cueflow_rt.deploy.errors import ServerSpecMismatchError, SimCheckpointRefusedError
+from cueflow_rt.runtime.action_check import EMULATED_INTERFACES, expected_action_spec
+from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
+
+__all__ = ["RobotExpectation", "ServerContract", "check_server", "is_real_arm"]
+
+IMAGES_KEY = "observation/images"
+STATE_KEY = "observation/state"
+FIRST_FRAME_KEY = "task/first_frame"
+
+
+@dataclass(frozen=True)
+class RobotExpectation:
+    """What this bridge can send and execute, besides the arm profile."""
+
+    cameras: int = 2  # third-person, wrist: the order the bridge stacks them in
+    state_dim: int = 7
+    min_horizon: int = 4
+    horizon: int | None = None  # pinned by the operator: the server's must equal it
+
+
+@dataclass(frozen=True)
+class ServerContract:
+    """What the checks established: the policy's image side and its horizon."""
+
+    image_size: int
+    horizon: int
+    trained_in: str
+
+
+def is_real_arm(profile: ArmProfile) -> bool:
+    emulated = "emulated" in profile.name and profile.can.interface in EMULATED_INTERFACES
+    return not emulated
+
+
+def check_server(
+    action: ActionSpec,
+    observation: ObservationSpec,
+    profile: ArmProfile,
+    expectation: RobotExpectation | None = None,
+    *,
+    allow_sim_checkpoint: bool = False,
+) -> ServerContract:
+    """Raise :class:`ServerSpecMismatchError` listing every problem, or
+    :class:`SimCheckpointRefusedError`; otherwise return what the bridge needs to know."""
+    want = expectation or RobotExpectation()
+    problems = action.mismatches(expected_action_spec(profile, action.horizon))
+    if action.horizon < want.min_horizon:
+        problems.append(
+            f"horizon: server sends {action.horizon} steps, the bridge needs at least "
+            f"{want.min_horizon} (a chunk must outlast the stall timeout)"
+        )
+    if want.horizon is not None and action.horizon != want.horizon:
+        problems.append(f"horizon: server sends {action.horizon}, robot expects {want.horizon}")
+    image_size = _check_observation(observation, want, problems)
+    if problems:
+        raise ServerSpecMismatchError(
+            f"refusing server for profile {profile.name!r}: " + "; ".join(problems)
+        )
+    if is_real_arm(profile) and action.trained_in == "sim" and not allow_sim_checkpoint:
+        raise SimCheckpointRefusedError(
+            f"the server's checkpoint was trained in simulation and profile {profile.name!r} "
+            f"drives a real arm ({profile.can.interface}/{profile.can.channel}); pass "
+            "--allow-sim-checkpoint to run it anyway"
+        )
+    return ServerContract(image_size, action.horizon, action.trained_in)
+
+
+def _check_observation(spec: ObservationSpec, want: RobotExpectation, problems: list[str]) -> int:
+    images = spec.arrays.get(IMAGES_KEY)
+    size = 0
+    if images is None:
+        problems.append(f"observation: the server does not take {IMAGES_KEY!r}")
+    elif images.dtype != "uint8" or len(images.shape) != 4 or images.shape[3] != 3:
+        problems.append(f"observation: {IMAGES_KEY} is {images.shape} {images.dtype}, "
+                        "the bridge sends (cameras, S, S, 3) uint8")  # fmt: skip
+    else:
+        cameras, height, width = images.shape[:3]
+        if cameras != want.cameras:
+            problems.append(f"observation: the server wants {cameras} cameras, "
+                            f"the bridge has {want.cameras}")  # fmt: skip
+        if height != width or height < 1:
+            problems.append(f"observation: {IMAGES_KEY} must be square, got {height}x{width}")
+        size = height
+    state = spec.arrays.get(STATE_KEY)
+    if state is None or state.shape != (want.state_dim,) or state.dtype != "float32":
+        got = "nothing" if state is None else f"{state.shape} {state.dtype}"
+        problems.append(f"observation: {STATE_KEY} is {got}, "
+                        f"the bridge sends ({want.state_dim},) float32")  # fmt: skip
+    for key in ("prompt", "task/id"):
+        if key not in spec.text:
+            problems.append(f"observation: the server does not take the text field {key!r}")
+    unknown = [k for k in spec.arrays if k not in (IMAGES_KEY, STATE_KEY, FIRST_FRAME_KEY)]
+    required = [k for k in unknown if k not in spec.optional]
+    if required:
+        problems.append(f"observation: the server requires {required}, which the bridge "
+                        "does not send")  # fmt: skip
+    return size

@@ -1,0 +1,174 @@
+"""Test doubles for the bridge process's observation loop: a clock, a link, cameras, an arm port
+(a real ChunkQueue behind it) and a judge. Shared by the tests/test_deploy_*.py files."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from cueflow_rt._rust import ChunkQueue, PushResult
+from cueflow_rt.deploy.cameras import Capture
+from cueflow_rt.deploy.check import ServerContract
+from cueflow_rt.deploy.link import Backoff, StallGuard
+from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop
+from cueflow_rt.runtime.client import LinkError
+
+F32 = npt.NDArray[np.float32]
+HORIZON = 8
+SIZE = 16
+REST = np.array([0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.05], np.float32)
+
+
+class FakeClock:
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@dataclass
+class FakeArm:
+    """The arm port over a real chunk queue; ``consume(t)`` plays the 200 Hz tick's sampling."""
+
+    queue: ChunkQueue = field(default_factory=lambda: ChunkQueue(REST.copy()))
+    holds: list[bool] = field(default_factory=list)
+    pushes: list[tuple[int, F32, PushResult]] = field(default_factory=list)
+
+    def push_chunk(self, chunk: npt.ArrayLike, k_obs: int) -> PushResult:
+        array = np.asarray(chunk, dtype=np.float32)
+        result = self.queue.push(array, k_obs)
+        self.pushes.append((k_obs, array, result))
+        return result
+
+    def request_hold(self, hold: bool = True) -> None:
+        self.holds.append(hold)
+
+    def consume(self, steps: int) -> None:
+        """Let ``steps`` more action steps pass on the queue's axis."""
+        self.queue.sample(float(self.queue.next_step + steps - 1))
+
+
+class FakeLink:
+    """A policy: replies ``chunk_for(obs)``; ``during`` runs while the request is out (e.g.
+    steps consumed by the tick); ``fail`` makes requests and reconnects raise LinkError."""
+
+    def __init__(self, arm: FakeArm, clock: FakeClock) -> None:
+        self.arm, self.clock = arm, clock
+        self.requests: list[dict[str, Any]] = []
+        self.fail = False
+        self.reconnect_fail = False
+        self.reconnects = 0
+        self.during: Callable[[], None] | None = None
+        self.ground: dict[str, Any] = {"status": "ready", "prompt": "p", "label": "bag_order_2"}
+        self.metadata: dict[str, Any] = {}
+        self.offset = 0.01
+
+    def chunk_for(self, obs: dict[str, Any]) -> F32:
+        state = np.asarray(obs["observation/state"], np.float32)
+        steps = np.arange(1, HORIZON + 1, dtype=np.float32)[:, None]
+        return (state[None, :] + self.offset * steps).astype(np.float32)
+
+    def infer(self, obs: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+        self.requests.append(obs)
+        if self.fail:
+            raise LinkError("fake: connection dropped")
+        if self.during is not None:
+            self.during()
+        self.clock.t += 0.01
+        if self.ground.get("status") != "ready":
+            return {"actions": np.zeros((0, 7), np.float32), "grounding": dict(self.ground)}
+        reply: dict[str, Any] = {
+            "actions": self.chunk_for(obs),
+            "grounding": dict(self.ground),
+            "server_timing": {"infer_ms": 5.0, "prev_total_ms": 0.0},
+        }
+        if "task/first_frame" in obs:
+            reply["cue"] = np.ones((4, 4), np.float32)
+        return reply
+
+    def reconnect(self) -> None:
+        self.reconnects += 1
+        if self.reconnect_fail:
+            raise LinkError("fake: refused")
+
+    def close(self) -> None:
+        pass
+
+
+class FakeCameras:
+    def __init__(self) -> None:
+        self.captures = 0
+
+    def capture(self, now: float, *, full_frame: bool) -> Capture:
+        self.captures += 1
+        views = np.full((2, SIZE, SIZE, 3), self.captures % 256, np.uint8)
+        full = np.full((24, 32, 3), self.captures % 256, np.uint8) if full_frame else None
+        return Capture(views, full)
+
+    def close(self) -> None:
+        pass
+
+
+class FakeStates:
+    def __init__(self, arm: FakeArm) -> None:
+        self.arm = arm
+        self.value: F32 | None = None
+
+    def state(self) -> F32 | None:
+        if self.value is not None:
+            return self.value.copy()
+        return np.asarray(self.arm.queue.hold_target, np.float32).copy()
+
+
+class FakeJudge:
+    def __init__(self) -> None:
+        self.outcome: str | None = None
+        self.calls = 0
+
+    def judge(self, elapsed_s: float) -> str | None:
+        self.calls += 1
+        return self.outcome
+
+
+def straight_return(start: F32) -> F32:
+    goal = REST[:6]
+    path = np.linspace(start[:6], goal, 5, dtype=np.float32)
+    return np.concatenate([path, np.full((5, 1), start[6], np.float32)], axis=1)
+
+
+@dataclass
+class Harness:
+    clock: FakeClock
+    arm: FakeArm
+    link: FakeLink
+    cameras: FakeCameras
+    states: FakeStates
+    judge: FakeJudge
+    guard: StallGuard
+    loop: ObservationLoop
+
+
+def harness(
+    *, rtc: bool = False, time_limit: float = 60.0, backoff: Backoff | None = None
+) -> Harness:
+    clock = FakeClock()
+    arm = FakeArm()
+    link = FakeLink(arm, clock)
+    cameras, states, judge = FakeCameras(), FakeStates(arm), FakeJudge()
+    guard = StallGuard(arm, 0.2, clock())
+    contract = ServerContract(SIZE, HORIZON, "sim")
+    config = LoopConfig(
+        "Give me the bag with order number 2", "t1", rtc=rtc, episode_time_limit_s=time_limit
+    )
+    loop = ObservationLoop(
+        link, arm, guard, cameras, states, config, contract,
+        plan_return=straight_return, check_server=lambda meta: contract, judge=judge,
+        backoff=backoff or Backoff(initial_s=0.1, factor=2.0, max_delay_s=0.4, max_attempts=4),
+        clock=clock,
+    )  # fmt: skip
+    return Harness(clock, arm, link, cameras, states, judge, guard, loop)
