@@ -1,17 +1,41 @@
-"""The end-to-end benchmark runs and reports sane figures (no timing is asserted)."""
+"""The end-to-end benchmark runs for real (server process, bridge tick, in-process emulator on the
+virtual bus, tiny model) and reports every configuration (no timing is asserted)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 
 from cueflow_rt.bench import e2e
 
 
-@pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_e2e_benchmark_reports_each_delay() -> None:
-    rows = e2e.run(cycles=3, delays_ms=[0.0, 20.0], base=None, adapter=None)
-    assert [r["delay_ms"] for r in rows] == [0.0, 20.0]
-    for r in rows:
-        assert r["cycles"] == 3 and 0 <= r["deadline_misses"] <= 3
-        assert 0 < r["p50_ms"] <= r["p99_ms"] <= r["max_ms"]
-    assert rows[1]["p50_ms"] >= 20.0  # the injected round trip is inside the latency
+@pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::ResourceWarning")
+def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
+    options = e2e.Options(
+        cycles=8, rtt_ms=(0.0, 40.0), modes=("rtc", "sync"), tiny=True, bus="virtual",
+        sched="other", component_reps=1, warmup_chunks=1,
+    )  # fmt: skip
+    results = e2e.run(options)
+    assert results["info"]["grounding"]["status"] == "ready"  # System 2 once, at task start
+    configs = results["configs"]
+    if "aborted" not in results["info"]:  # an e-stop that could not be recovered is a result too
+        assert [(c["rtt_ms"], c["mode"]) for c in configs] == [
+            (0.0, "rtc"), (0.0, "sync"), (40.0, "rtc"), (40.0, "sync"),
+        ]  # fmt: skip
+    for c in configs:
+        assert c["cycles"] == 8 and 0 <= c["deadline_misses"] <= c["chunks"]
+        # Every RTC chunk took the server's RTC path; no synchronous one did.
+        assert c["chunks_rtc"] == (c["chunks"] if c["mode"] == "rtc" else 0)
+        assert c["underruns"] >= 0 and c["tick_jitter_us"]["n"] > 0
+        if c["chunks"]:
+            lat = c["latency_ms"]
+            assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert set(results["components_us"]) >= {
+        "grounding_system2", "prefix_encoding", "sampling_unsteered", "sampling_steered",
+        "sampling_steered_rtc", "rust_integrator", "queue_sample", "queue_push", "limits",
+        "ruckig", "codec", "bus_send_tick",
+    }  # fmt: skip
+    assert results["components_us"]["ruckig"]["n"] > 0  # timed inside the live ticks
+    table = e2e.write_outputs(results, tmp_path)
+    assert "| 0 | rtc |" in table and (tmp_path / "results.json").exists()

@@ -1,0 +1,157 @@
+"""The policy server of the end-to-end benchmark, in its own process (as on the workstation).
+
+``python -m cueflow_rt.bench.e2e_server [--base CKPT [--adapter CKPT]] [--tiny]`` serves the
+steered policy on loopback (a free port) with torch on one thread and prints one JSON line,
+``{"port": N}``, once it listens; it serves until stdin closes or SIGTERM.
+
+On top of ``cueflow serve``'s protocol it accepts real-time chunking per observation:
+``rtc/leftover`` ((n, 7) float32, raw units: the robot's plan from the observation's step on),
+``rtc/delay_steps`` and ``rtc/execution_horizon`` (ints). With them the chunk is inpainted onto
+the leftover (:func:`cueflow_rt.steer.rtc_predict.predict_rtc`); the reply says
+``rtc: true``.
+
+Without checkpoints the models are randomly initialized at the default size (timing does not
+depend on the weights) with action statistics centred on the arm's rest pose and a small
+spread, so the chunks the benchmark's bridge executes stay inside the safe workspace.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from cueflow_rt.runtime.service import CueSteeredPolicy
+from cueflow_rt.runtime.spec import FieldSpec, ObservationError, ObservationSpec
+from cueflow_rt.steer.predictor import ChunkPredictor
+from cueflow_rt.steer.rtc_predict import RtcRequestError, predict_rtc
+
+# The rest pose of the PiPER profile and a small open gripper: where untrained chunks land.
+SAFE_CENTRE = (0.0, 0.04, -0.04, 0.0, 0.0, 0.0, 0.02)
+SAFE_SPREAD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.002)
+
+
+class RtcSteeredPolicy(CueSteeredPolicy):
+    """:class:`CueSteeredPolicy` that also takes the ``rtc/*`` fields (see the module doc)."""
+
+    def __init__(self, predictor: ChunkPredictor, *args: Any, **kwargs: Any) -> None:
+        super().__init__(predictor, *args, **kwargs)
+        spec = self.observation_spec
+        self.observation_spec = ObservationSpec(
+            arrays={**spec.arrays, "rtc/leftover": FieldSpec((-1, 7), "float32")},
+            text=spec.text,
+            optional=(*spec.optional, "rtc/leftover"),
+        )
+        self.rtc_chunks = 0
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        if "rtc/leftover" not in obs:
+            return {**super().infer(obs), "rtc": False}
+        delay, horizon = (
+            _int_field(obs, "rtc/delay_steps"),
+            _int_field(obs, "rtc/execution_horizon"),
+        )
+        task_id = str(obs["task/id"])
+        if "task/first_frame" in obs:
+            refusal = self._ground(task_id, obs["task/first_frame"], str(obs["prompt"]))
+            if refusal is not None:
+                return {**refusal, "rtc": False}
+        task = self._tasks.get(task_id)
+        if task is None:
+            raise ObservationError(f"task {task_id!r} has no grounding yet: send task/first_frame")
+        cue = np.zeros_like(task.cue) if task.done else task.cue
+        images, state = np.array(obs["observation/images"]), np.array(obs["observation/state"])
+        try:
+            actions = predict_rtc(
+                self.predictor,
+                images,
+                state,
+                task.prompt,
+                cue,
+                np.array(obs["rtc/leftover"]),
+                delay,
+                horizon,
+                layout="hwc",
+            )
+        except RtcRequestError as error:
+            raise ObservationError(str(error)) from error
+        self.rtc_chunks += 1
+        return {
+            "actions": actions,
+            "cue": cue,
+            "grounding": {"status": "ready", "prompt": task.prompt, "label": task.label},
+            "rtc": True,
+        }
+
+
+def _int_field(obs: dict[str, Any], key: str) -> int:
+    value = obs.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ObservationError(f"{key}: expected an integer, got {type(value).__name__}")
+    return int(value)
+
+
+def build_predictor(
+    base: Path | None = None, adapter: Path | None = None, *, tiny: bool = False, seed: int = 0
+) -> ChunkPredictor:
+    """The served predictor: checkpoints, or untrained models centred on a safe pose."""
+    import torch
+
+    from cueflow_rt.policy.config import BaseConfig, tiny_base_config
+    from cueflow_rt.policy.model import CueflowVLA
+    from cueflow_rt.steer import AdapterConfig, CueAdapter
+
+    if base is not None:
+        return ChunkPredictor.from_checkpoints(base, adapter)
+    torch.manual_seed(seed)
+    model = CueflowVLA(tiny_base_config() if tiny else BaseConfig())
+    centre = torch.tensor(SAFE_CENTRE)
+    model.set_normalization(centre, torch.tensor(SAFE_SPREAD), centre, torch.full((7,), 0.1))
+    steer = CueAdapter(AdapterConfig.for_policy(model.spec, model.config.cue_grid, "per_dim"))
+    with torch.no_grad():  # a non-zero head, so steering does real work (bench policy does too)
+        steer.film.out.weight.normal_(0.0, 0.05)
+    return ChunkPredictor(model, steer)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from cueflow_rt.grounding import OfflineBackend
+    from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
+
+    parser = argparse.ArgumentParser(prog="python -m cueflow_rt.bench.e2e_server")
+    parser.add_argument("--base", type=Path)
+    parser.add_argument("--adapter", type=Path)
+    parser.add_argument("--tiny", action="store_true", help="a tiny untrained model (tests)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # the policy on one core, as the budget says
+    predictor = build_predictor(args.base, args.adapter, tiny=args.tiny)
+    policy = RtcSteeredPolicy(predictor, OfflineBackend())
+    stop = threading.Event()
+
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_term)
+    with ServerThread(PolicyServer(policy, ServerConfig(port=0))) as server:
+        print(json.dumps({"port": server.port}), flush=True)
+
+        def watch_stdin() -> None:
+            sys.stdin.read()
+            stop.set()
+
+        watcher = threading.Thread(target=watch_stdin, daemon=True)
+        watcher.start()  # the parent closing our stdin (or dying) ends the server
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,89 @@
+"""One chunk with real-time chunking, in the robot's units: :meth:`ChunkPredictor.predict` plus
+the previous chunk's leftover and the inference delay.
+
+``predict_rtc`` builds the same observation and draws the noise from the same seeded generator
+as ``ChunkPredictor.predict``, normalizes the leftover (raw units, (n, 7) with n >= 1, padded
+with its last real action to the horizon) with the base's statistics and samples through
+:class:`~cueflow_rt.steer.sampling.SteeredSampler` with :class:`~cueflow_rt.steer.rtc.RtcInputs`:
+the first ``delay_steps`` actions are guided onto the leftover and left unmodulated by the cue.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from cueflow_rt.policy.protocol import Observation
+from cueflow_rt.steer.predictor import ChunkPredictor, ImageLayout
+from cueflow_rt.steer.rtc import RtcInputs, pad_leftover
+from cueflow_rt.steer.sampling import SteerOptions
+
+
+class RtcRequestError(ValueError):
+    """A real-time-chunking request that cannot be honoured (shapes, d/s out of range)."""
+
+
+def rtc_bounds(horizon: int, delay_steps: int, execution_horizon: int) -> int:
+    """``s`` clipped into ``[max(1, d), H - d]``; raises when no such ``s`` exists (d > H/2)."""
+    if delay_steps < 0:
+        raise RtcRequestError(f"the delay must be >= 0 steps, got {delay_steps}")
+    low, high = max(1, delay_steps), horizon - delay_steps
+    if low > high:
+        raise RtcRequestError(
+            f"a delay of {delay_steps} steps leaves no execution horizon s with d <= s <= H - d "
+            f"(H = {horizon}): real-time chunking needs d <= H / 2"
+        )
+    return min(max(execution_horizon, low), high)
+
+
+def predict_rtc(
+    predictor: ChunkPredictor,
+    images: npt.ArrayLike,
+    state: npt.ArrayLike,
+    instruction: str,
+    cue: npt.ArrayLike | None,
+    leftover: npt.ArrayLike,
+    delay_steps: int,
+    execution_horizon: int,
+    *,
+    layout: ImageLayout = "chw",
+    strength: float | None = None,
+    max_guidance: float = 5.0,
+) -> npt.NDArray[np.float32]:
+    """As ``predictor.predict``, inpainted onto ``leftover`` ((n, 7) raw units, the plan for
+    steps ``k_obs, k_obs + 1, ...``) with ``delay_steps`` frozen; ``execution_horizon`` is
+    clipped into ``[max(1, d), H - d]``. Returns (H, 7) float32 in raw units."""
+    c = predictor.base.config
+    real = np.asarray(leftover, dtype=np.float32)
+    if real.ndim != 2 or real.shape[0] == 0 or real.shape[1] != c.action_dim:
+        raise RtcRequestError(f"the leftover must be (n >= 1, {c.action_dim}), got {real.shape}")
+    if not np.isfinite(real).all():
+        raise RtcRequestError("the leftover contains NaN or infinity")
+    s = rtc_bounds(c.horizon, int(delay_steps), int(execution_horizon))
+    img = torch.as_tensor(np.asarray(images, dtype=np.uint8))
+    if layout == "hwc":
+        img = img.permute(0, 3, 1, 2)
+    want = (c.num_cameras, 3, c.image_size, c.image_size)
+    if tuple(img.shape) != want:
+        raise RtcRequestError(f"images {tuple(img.shape)} (as CHW), the policy expects {want}")
+    tokens, mask = predictor.tokenizer([instruction])
+    st = torch.as_tensor(np.asarray(state, dtype=np.float32))[None]
+    obs = Observation(img[None].contiguous(), st, tokens, mask).to(predictor.device)
+    cue_t = None
+    if predictor.adapter is not None:
+        if cue is None:
+            raise RtcRequestError("a steered predictor needs a cue (the zero cue for none)")
+        cue_t = torch.as_tensor(np.asarray(cue, dtype=np.float32))[None].to(predictor.device)
+    padded = torch.as_tensor(pad_leftover(real, c.horizon))[None].to(predictor.device)
+    with torch.no_grad():
+        target = predictor.base.normalize_actions(padded)
+    rtc = RtcInputs(target, int(delay_steps), s, max_guidance)
+    noise = torch.randn(1, c.horizon, c.action_dim, generator=predictor._generator)
+    normalized = predictor.sampler.sample(
+        obs, cue_t, noise.to(predictor.device), predictor.num_steps, SteerOptions(strength), rtc
+    )
+    with torch.no_grad():
+        actions = predictor.base.unnormalize_actions(normalized.to(predictor.device))
+    out: npt.NDArray[np.float32] = actions[0].cpu().numpy().astype(np.float32)
+    return out
