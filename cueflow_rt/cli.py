@@ -24,7 +24,11 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "grounding": ("cueflow_rt.bench.grounding", "offline System 2 accuracy on seeded scenes"),
     "e2e": (
         "cueflow_rt.bench.e2e",
-        "observation -> chunk over the websocket at 15 Hz, injected RTT",
+        "server, bridge and emulator at 15 Hz: obs -> chunk, underruns, tick jitter; RTT, RTC",
+    ),
+    "latency-success": (
+        "cueflow_rt.eval.latency",
+        "delivery success in sim vs injected round trip, with and without RTC (--base CKPT)",
     ),
 }
 
