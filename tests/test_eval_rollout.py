@@ -65,7 +65,7 @@ def test_an_ungroundable_instruction_is_refused_before_moving(recorder: Recorder
     method = PolicyMethod(ChunkPredictor(base, adapter), OfflineBackend())
     result = run_episode(scene(3), method, recorder, "give me the bag with order number 9")
     assert result.outcome is None and result.steps == 0 and result.refusal
-    assert result.refusal.startswith("not_found")
+    assert result.refusal.startswith(("not_found", "hidden"))
 
 
 def test_wilson_interval() -> None:
@@ -96,6 +96,8 @@ def test_eval_command_writes_table_json_and_plot(tmp_path: object) -> None:
         "--settings",
         "I",
         "III",
+        "--viewpoints",
+        "training",
         "--episodes",
         "2",
         "--max-steps",
@@ -106,8 +108,14 @@ def test_eval_command_writes_table_json_and_plot(tmp_path: object) -> None:
     ]
     assert cli.main(argv) == 0
     report = json.loads((out / "eval" / "results.json").read_text())
-    assert set(report["methods"]) == {"Base", "expert (oracle)"}
-    assert report["methods"]["Base"]["I"]["trials"] == 2
-    assert len(report["methods"]["expert (oracle)"]["III"]["closest_approach_m"]) == 2
+    success = report["success"]["training"]
+    assert set(success) == {"Base", "expert (oracle)"}
+    assert success["Base"]["I"]["trials"] == 2
+    assert success["Base"]["Average"]["trials"] == 4
+    assert len(report["episodes"]) == 8  # 2 methods x 2 settings x 2 episodes
+    assert all("closest_approach_m" in e for e in report["episodes"])
     assert (out / "eval" / "success.png").stat().st_size > 0
-    assert "| Base |" in (out / "eval" / "table.md").read_text()
+    assert (out / "eval" / "episodes.jsonl").exists()
+    table = (out / "eval" / "table.md").read_text()
+    assert "| Base |" in table and "| expert (oracle) |" in table
+    assert "Tabletop (training viewpoint): setting III" in table

@@ -1,224 +1,142 @@
-"""``cueflow eval``: success rates per method and setting, as a table shaped like the paper's
-Table 2 (markdown and JSON) and a bar plot PNG.
+"""``cueflow eval``: success rates per method, setting and viewpoint, as a table shaped like the
+paper's Table 2 (markdown and JSON) and a bar plot PNG; and the cue-swap, reactivity and
+ablation tests. See docs/eval.md.
 
-    cueflow eval --base CKPT [--adapter CKPT] [--expert] --settings I II III \\
-        --viewpoint training --episodes 24 --out runs/eval
+    cueflow eval --base CKPT [--base-l CKPT] [--adapter CKPT] [--vp CKPT] [--geometric] \\
+        [--oracle-cue] [--expert] [--protocol paper|random --episodes N] \\
+        [--viewpoints training mobile_base] [--test table|cue-swap|reactivity] \\
+        [--ablation LABEL=ADAPTER ...] --workers 2 --out runs/eval/table2
 
-Every method gets the same raw user instruction: the paper's prompt templates in turn, filled
-with the scene's target. Seeds are ``first_seed .. first_seed + episodes - 1`` for every setting
-and method, so the methods see the same scenes.
+Every method gets the same raw user instruction and the same scenes. The paper protocol runs
+24 episodes per setting and viewpoint (6 prompts x 2 layouts x 2 tasks); the random one
+``--episodes`` seeded draws. Results are appended per episode to ``OUT/episodes.jsonl``: a rerun
+with the same ``--out`` skips what is done, and ``--workers`` processes give the same table.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
-from collections.abc import Callable
 from pathlib import Path
 
-from cueflow_rt.eval.rollout import ChunkMethod, EpisodeResult, run_episode
-from cueflow_rt.eval.stats import Rate, wilson
+from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
+from cueflow_rt.eval.protocol import Test, build_plan
+from cueflow_rt.sim.scene import Setting, Viewpoint
+
+ABLATION_EPISODES = 48
 
 
-def scene_instruction(setting: object, scene: object, index: int) -> str:
-    from cueflow_rt.grounding.templates import prompt_for
-
-    bag = scene.target_bag  # type: ignore[attr-defined]
-    value = str(bag.spec.tag_value) if bag.spec.tag_value is not None else bag.spec.descriptor.value
-    return prompt_for(setting, value, index)  # type: ignore[arg-type]
-
-
-def evaluate(
-    methods: dict[str, Callable[[], ChunkMethod]],
-    settings: list[str],
-    viewpoint: str,
-    episodes: int,
-    first_seed: int,
-    execution_horizon: int,
-    max_steps: int,
-    progress: bool = True,
-) -> dict[str, dict[str, list[EpisodeResult]]]:
-    from tqdm import tqdm
-
-    from cueflow_rt.arm.kinematics import PiperKinematics
-    from cueflow_rt.config import load_arm_profile
-    from cueflow_rt.sim.record import Recorder
-    from cueflow_rt.sim.scene import Setting, Viewpoint
-    from cueflow_rt.sim.setup import CameraSetup, build_scene
-
-    recorder = Recorder(PiperKinematics.from_profile("piper"), load_arm_profile("piper"))
-    cameras = CameraSetup.from_profiles()
-    results: dict[str, dict[str, list[EpisodeResult]]] = {}
-    total = len(methods) * len(settings) * episodes
-    with tqdm(total=total, desc="eval", disable=not progress) as bar:
-        for name, make in methods.items():
-            method = make()
-            results[name] = {}
-            for setting_name in settings:
-                setting = Setting(setting_name)
-                runs = []
-                for i in range(episodes):
-                    scene = build_scene(setting, first_seed + i, Viewpoint(viewpoint), cameras)
-                    instruction = scene_instruction(setting, scene, i)
-                    horizon = 1 if name == "expert (oracle)" else execution_horizon
-                    runs.append(
-                        run_episode(
-                            scene,
-                            method,
-                            recorder,
-                            instruction,
-                            execution_horizon=horizon,
-                            max_steps=max_steps,
-                        )
-                    )
-                    bar.update(1)
-                results[name][setting_name] = runs
-    return results
+def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
+    base = str(args.base) if args.base else None
+    specs: list[MethodSpec] = []
+    policy = MethodKind.POLICY.value
+    if base is not None and not args.ablation:
+        specs.append(MethodSpec("Base", policy, base))
+    if args.base_l is not None:
+        specs.append(MethodSpec("Base-L", policy, str(args.base_l)))
+    if args.geometric:
+        specs.append(MethodSpec("MOKA-like (geometric)", MethodKind.GEOMETRIC.value))
+    if args.vp is not None:
+        specs.append(MethodSpec("VP-VLA-style", MethodKind.VISUAL_PROMPT.value, str(args.vp)))
+    if args.adapter is not None:
+        if base is None:
+            raise SystemExit("cueflow eval: --adapter needs --base (the frozen base)")
+        specs.append(MethodSpec("Ours", policy, base, str(args.adapter)))
+        if args.oracle_cue:
+            specs.append(
+                MethodSpec(f"Ours {ORACLE_TAG}", policy, base, str(args.adapter), oracle_cue=True)
+            )
+    for item in args.ablation:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            raise SystemExit(f"cueflow eval: --ablation expects LABEL=ADAPTER, got {item!r}")
+        if base is None:
+            raise SystemExit("cueflow eval: --ablation needs --base (the frozen base)")
+        specs.append(MethodSpec(f"Ours [{label}]", policy, base, path))
+    if args.expert:
+        specs.append(MethodSpec(f"expert {ORACLE_TAG}", MethodKind.EXPERT.value))
+    return specs
 
 
-def rates(results: dict[str, dict[str, list[EpisodeResult]]]) -> dict[str, dict[str, Rate]]:
-    return {
-        method: {s: wilson(sum(r.success for r in runs), len(runs)) for s, runs in per.items()}
-        for method, per in results.items()
-    }
-
-
-def markdown_table(table: dict[str, dict[str, Rate]], viewpoint: str) -> str:
-    settings = list(next(iter(table.values())))
-    lines = [
-        f"| method ({viewpoint}) | " + " | ".join(f"setting {s}" for s in settings) + " |",
-        "|---|" + "---:|" * len(settings),
-    ]
-    for method, per in table.items():
-        lines.append(f"| {method} | " + " | ".join(str(per[s]) for s in settings) + " |")
-    return "\n".join(lines)
-
-
-def bar_plot(table: dict[str, dict[str, Rate]], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    settings = list(next(iter(table.values())))
-    width = 0.8 / len(table)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    for i, (method, per) in enumerate(table.items()):
-        x = np.arange(len(settings)) + i * width
-        values = [100 * per[s].value for s in settings]
-        errors = [
-            [100 * (per[s].value - per[s].low) for s in settings],
-            [100 * (per[s].high - per[s].value) for s in settings],
-        ]
-        ax.bar(x, values, width, yerr=errors, capsize=3, label=method)
-    ax.set_xticks(
-        np.arange(len(settings)) + width * (len(table) - 1) / 2, [f"setting {s}" for s in settings]
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cueflow eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    ax.set_title(title)
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    m = p.add_argument_group("methods (rows)")
+    m.add_argument("--base", type=Path, help="base checkpoint: the Base row (and Ours' base)")
+    m.add_argument("--base-l", type=Path, help="a base fine-tuned on paraphrased prompts: Base-L")
+    m.add_argument("--adapter", type=Path, help="adapter checkpoint: the Ours row")
+    m.add_argument("--vp", type=Path, help="a base trained with --visual-prompt: the VP-VLA row")
+    m.add_argument("--geometric", action="store_true", help="the MOKA-like geometric row")
+    m.add_argument(
+        "--oracle-cue", action="store_true", help="add 'Ours (oracle)': ground-truth cue"
+    )
+    m.add_argument("--expert", action="store_true", help="add the scripted expert (oracle)")
+    m.add_argument(
+        "--ablation",
+        action="append",
+        default=[],
+        metavar="LABEL=ADAPTER",
+        help="an adapter to compare (repeat); rows 'Ours [LABEL]' on --base, random protocol,\n"
+        f"--episodes per cell (default {ABLATION_EPISODES})",
+    )
+    e = p.add_argument_group("episodes (columns)")
+    e.add_argument("--protocol", choices=["paper", "random"], help="default: paper")
+    e.add_argument("--episodes", type=int, help="random protocol: episodes per cell")
+    e.add_argument("--settings", nargs="+", default=["I", "II", "III"], choices=["I", "II", "III"])
+    e.add_argument(
+        "--viewpoints",
+        "--viewpoint",
+        nargs="+",
+        default=["training", "mobile_base"],
+        choices=[v.value for v in Viewpoint],
+    )
+    e.add_argument(
+        "--test",
+        default="table",
+        choices=["table", "cue-swap", "reactivity"],
+        help="table: Table 2; cue-swap: the instruction names bag A, the cue marks bag B;\n"
+        "reactivity: the target moves after grounding",
+    )
+    e.add_argument("--first-seed", type=int, default=10_000, help="apart from training seeds")
+    r = p.add_argument_group("running")
+    r.add_argument("--execution-horizon", type=int, default=8)
+    r.add_argument("--max-steps", type=int, default=400)
+    r.add_argument("--workers", type=int, default=1, help="processes (same results as one)")
+    r.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    r.add_argument("--out", type=Path, default=Path("runs/eval"))
+    r.add_argument("--no-progress", action="store_true")
+    return p
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="cueflow eval", description=__doc__)
-    parser.add_argument("--base", type=Path, help="base checkpoint: the Base row")
-    parser.add_argument("--adapter", type=Path, help="adapter checkpoint: the Ours row")
-    parser.add_argument("--expert", action="store_true", help="add the scripted expert (oracle)")
-    parser.add_argument("--settings", nargs="+", default=["I", "II", "III"])
-    parser.add_argument("--viewpoint", default="training")
-    parser.add_argument("--episodes", type=int, default=24)
-    parser.add_argument("--first-seed", type=int, default=10_000)  # apart from training seeds
-    parser.add_argument("--execution-horizon", type=int, default=8)
-    parser.add_argument("--max-steps", type=int, default=400)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=Path("runs/eval"))
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
-    methods = _methods(args)
+    from cueflow_rt.eval.report import write_report
+    from cueflow_rt.eval.runner import RunSettings, run_plan
+
+    p = parser()
+    args = p.parse_args(argv)
+    methods = methods_from_args(args)
     if not methods:
-        parser.error("nothing to evaluate: pass --base (and --adapter) or --expert")
-    results = evaluate(
-        methods,
-        args.settings,
-        args.viewpoint,
-        args.episodes,
-        args.first_seed,
-        args.execution_horizon,
-        args.max_steps,
-        progress=not args.no_progress,
+        p.error("nothing to evaluate: pass --base (and --adapter ...), --geometric or --expert")
+    protocol = args.protocol or ("random" if args.ablation or args.episodes else "paper")
+    episodes = args.episodes or ABLATION_EPISODES
+    if protocol == "paper" and args.episodes is not None:
+        p.error("--episodes is for --protocol random (the paper protocol has 24 per cell)")
+    if args.ablation and episodes < ABLATION_EPISODES:
+        print(f"note: ablation cells of {episodes} episodes (the protocol asks for >= 48)")
+    test = Test(args.test.replace("-", "_"))
+    plan = build_plan(
+        [Setting(s) for s in args.settings],
+        [Viewpoint(v) for v in args.viewpoints],
+        protocol=protocol,
+        episodes=episodes,
+        first_seed=args.first_seed,
+        test=test,
     )
-    table = rates(results)
-    args.out.mkdir(parents=True, exist_ok=True)
-    text = markdown_table(table, args.viewpoint)
-    (args.out / "table.md").write_text(text + "\n")
-    report = {
-        method: {
-            s: {
-                "successes": r.successes,
-                "trials": r.trials,
-                "rate": r.value,
-                "low": r.low,
-                "high": r.high,
-                "outcomes": [
-                    e.outcome.value if e.outcome else f"refused: {e.refusal}"
-                    for e in results[method][s]
-                ],
-                # null where the method never moved (a refusal): JSON has no infinity
-                "closest_approach_m": [
-                    None if math.isinf(e.closest_approach_m) else e.closest_approach_m
-                    for e in results[method][s]
-                ],
-            }
-            for s, r in per.items()
-        }
-        for method, per in table.items()
-    }
-    (args.out / "results.json").write_text(
-        json.dumps({"viewpoint": args.viewpoint, "methods": report}, indent=2)
+    settings = RunSettings(args.execution_horizon, args.max_steps, args.threads)
+    records = run_plan(
+        methods, plan, args.out, settings, workers=args.workers, progress=not args.no_progress
     )
-    bar_plot(
-        table, args.out / "success.png", f"success rate, {args.viewpoint} viewpoint, Wilson 95 %"
-    )
+    text = write_report(records, args.out, test.value)
     print(text)
-    print(f"\nwrote {args.out}/table.md, results.json, success.png")
+    print(f"\nwrote {args.out}/table.md, results.json, success.png (episodes.jsonl: per episode)")
     return 0
-
-
-def _methods(args: argparse.Namespace) -> dict[str, Callable[[], ChunkMethod]]:
-    methods: dict[str, Callable[[], ChunkMethod]] = {}
-
-    def policy(adapter: Path | None) -> Callable[[], ChunkMethod]:
-        def make() -> ChunkMethod:
-            import torch
-
-            from cueflow_rt.eval.methods import PolicyMethod
-            from cueflow_rt.grounding import OfflineBackend
-            from cueflow_rt.steer.predictor import ChunkPredictor
-
-            torch.set_num_threads(args.threads)
-            predictor = ChunkPredictor.from_checkpoints(args.base, adapter)
-            return PolicyMethod(predictor, OfflineBackend() if adapter else None)
-
-        return make
-
-    if args.base is not None:
-        methods["Base"] = policy(None)
-        if args.adapter is not None:
-            methods["Ours"] = policy(args.adapter)
-    if args.expert:
-
-        def expert() -> ChunkMethod:
-            from cueflow_rt.arm.kinematics import PiperKinematics
-            from cueflow_rt.eval.methods import ExpertMethod
-            from cueflow_rt.sim.expert import ScriptedExpert
-
-            return ExpertMethod(ScriptedExpert(PiperKinematics.from_profile("piper")))
-
-        methods["expert (oracle)"] = expert
-    return methods

@@ -2,46 +2,99 @@
 
 - :class:`PolicyMethod`: the built-in policy through a :class:`ChunkPredictor`. With an adapter
   it is *Ours*: System 2 grounds the instruction once from the first frame, the base gets the
-  standardized (generic) prompt and the adapter the cue. Without one it is *Base*: the raw
-  instruction goes to the base as its prompt.
+  standardized (generic) prompt and the adapter the cue. Without one it is *Base* (or *Base-L*,
+  the same class on a base fine-tuned with paraphrased prompts): the raw instruction goes to the
+  base as its prompt. With ``oracle=True`` the cue comes from the simulator's ground truth (the
+  renderer's id buffer) instead of pixels: only ever in a row labelled "(oracle)".
 - :class:`ExpertMethod`: the scripted expert behind the same interface, reading the simulator's
   ground truth: an oracle row, and the check that the harness itself can succeed.
+- ``cueflow_rt.baselines``: :class:`GeometricMethod` (MOKA-like) and
+  :class:`VisualPromptMethod` (VP-VLA-style).
+
+:class:`MethodSpec` is a method as plain data (a label, a kind, checkpoint paths): what the
+command line builds and worker processes rebuild with :func:`build_method`. A spec whose method
+reads the ground truth must carry "(oracle)" in its label; constructing one without is an error.
 """
 
 from __future__ import annotations
 
+import enum
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
+from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
-from cueflow_rt.sim.expert import ScriptedExpert
+from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.sim.expert import PlanError, ScriptedExpert
+from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.predictor import ChunkPredictor
 
+ORACLE_TAG = "(oracle)"
+
 
 class PolicyMethod:
-    def __init__(self, predictor: ChunkPredictor, backend: GroundingBackend | None = None) -> None:
-        if predictor.adapter is not None and backend is None:
+    def __init__(
+        self,
+        predictor: ChunkPredictor,
+        backend: GroundingBackend | None = None,
+        *,
+        oracle_renderer: Renderer | None = None,
+    ) -> None:
+        steered = predictor.adapter is not None
+        if steered and backend is None and oracle_renderer is None:
             raise ValueError("a steered method needs a System 2 backend to ground its cue")
+        if oracle_renderer is not None and not steered:
+            raise ValueError("an oracle cue needs an adapter to take it")
         self.predictor = predictor
         self.backend = backend
+        self.oracle_renderer = oracle_renderer
         self._prompt = ""
         self._cue: npt.NDArray[np.float32] | None = None
 
+    @property
+    def reads_ground_truth(self) -> bool:
+        return self.oracle_renderer is not None or bool(self.backend and self.backend.is_oracle)
+
+    @property
+    def policy_config(self) -> BaseConfig:
+        return self.predictor.base.config
+
     def begin(
-        self, scene: Scene, first_frame: npt.NDArray[np.uint8], instruction: str
+        self,
+        scene: Scene,
+        first_frame: npt.NDArray[np.uint8],
+        instruction: str,
+        cue_instruction: str | None = None,
     ) -> str | None:
         self.predictor.reset()
-        if self.predictor.adapter is None or self.backend is None:
+        if self.predictor.adapter is None:
             self._prompt, self._cue = instruction, None
             return None
+        backend = self.backend
+        if self.oracle_renderer is not None:
+            frame = self.oracle_renderer.render(
+                scene.world, scene.third_person.camera(0), with_ids=True
+            )
+            backend = OracleBackend(scene.world, frame)
+        assert backend is not None
         config = self.predictor.base.config
         transform = config.image_transform(first_frame.shape[1], first_frame.shape[0])
-        result = ground_instruction(first_frame, instruction, self.backend, transform)
+        result = ground_instruction(first_frame, cue_instruction or instruction, backend, transform)
         if isinstance(result, NoCue):
             return f"{result.kind.value}: {result.reason}"
         self._prompt, self._cue = result.prompt, np.asarray(result.cue, dtype=np.float32)
+        if cue_instruction is not None:
+            # Cue swap: the base is told bag A in words (the standardized command naming it),
+            # the adapter is cued to bag B; the generic prompt would leave nothing to contradict.
+            own = parse_instruction(instruction)
+            if isinstance(own, ParseFailure):
+                return f"unparsed: {own.reason}"
+            self._prompt = own.command
         return None
 
     def chunk(
@@ -51,16 +104,31 @@ class PolicyMethod:
 
 
 class ExpertMethod:
-    """The expert's next targets as a chunk (it re-plans nothing; it reads the ground truth)."""
+    """The expert's next targets as a chunk (it re-plans nothing; it reads the ground truth).
+
+    In the cue-swap test it goes to the cued bag (it is told the ground truth of the cue)."""
+
+    uses_images = False  # scripted: plays its plan open loop
+    reads_ground_truth = True
 
     def __init__(self, expert: ScriptedExpert, horizon: int = 16) -> None:
         self.expert = expert
         self.horizon = horizon
 
     def begin(
-        self, scene: Scene, first_frame: npt.NDArray[np.uint8], instruction: str
+        self,
+        scene: Scene,
+        first_frame: npt.NDArray[np.uint8],
+        instruction: str,
+        cue_instruction: str | None = None,
     ) -> str | None:
-        self.expert.reset(scene.world, scene.target)
+        target = scene.target
+        if cue_instruction is not None:
+            target = _bag_named_by(scene, cue_instruction) or target
+        try:
+            self.expert.reset(scene.world, target)
+        except PlanError as error:
+            return f"no plan: {error}"
         return None
 
     def chunk(
@@ -69,3 +137,85 @@ class ExpertMethod:
         # One target per call, held over the chunk: run it with execution_horizon=1.
         target = self.expert.act(state.astype(np.float64)).astype(np.float32)
         return np.repeat(target[None, :], self.horizon, axis=0)
+
+
+def _bag_named_by(scene: Scene, instruction: str) -> str | None:
+    from cueflow_rt.grounding.oracle import bag_matches
+
+    parsed = parse_instruction(instruction)
+    if isinstance(parsed, ParseFailure):
+        return None
+    names = [b.name for b in scene.world.bags if bag_matches(b, parsed.target)]
+    return names[0] if len(names) == 1 else None
+
+
+class MethodKind(enum.Enum):
+    POLICY = "policy"  # Base, Base-L (no adapter) and Ours (adapter)
+    GEOMETRIC = "geometric"  # MOKA-like
+    VISUAL_PROMPT = "visual_prompt"  # VP-VLA-style
+    EXPERT = "expert"  # scripted, ground truth
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    label: str
+    kind: str  # a MethodKind value
+    base: str | None = None
+    adapter: str | None = None
+    oracle_cue: bool = False  # ground-truth cue instead of System 2 (labelled rows only)
+
+    def __post_init__(self) -> None:
+        kind = MethodKind(self.kind)
+        if kind in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT) and self.base is None:
+            raise ValueError(f"{self.label}: a {kind.value} method needs a base checkpoint")
+        if self.oracle_cue and (kind is not MethodKind.POLICY or self.adapter is None):
+            raise ValueError(f"{self.label}: only a steered policy takes an oracle cue")
+        if self.reads_ground_truth and ORACLE_TAG not in self.label:
+            raise ValueError(
+                f"{self.label!r} reads the simulator's ground truth: label it {ORACLE_TAG}"
+            )
+
+    @property
+    def reads_ground_truth(self) -> bool:
+        return self.oracle_cue or MethodKind(self.kind) is MethodKind.EXPERT
+
+    def execution_horizon(self, default: int) -> int:
+        """Scripted methods hand back one target per call (held over the chunk): horizon 1."""
+        if MethodKind(self.kind) in (MethodKind.EXPERT, MethodKind.GEOMETRIC):
+            return 1
+        return default
+
+
+def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
+    """The method of a spec (a ``ChunkMethod``), loading its checkpoints. Imports torch only for
+    the policy kinds."""
+    from cueflow_rt.arm.kinematics import PiperKinematics
+    from cueflow_rt.grounding import OfflineBackend
+
+    kind = MethodKind(spec.kind)
+    if kind is MethodKind.EXPERT:
+        return ExpertMethod(ScriptedExpert(PiperKinematics.from_profile("piper")))
+    if kind is MethodKind.GEOMETRIC:
+        from cueflow_rt.baselines.geometric import GeometricMethod
+        from cueflow_rt.policy.config import BaseConfig
+
+        # Its cue is built on the base's patch grid (only the mask matters to it).
+        return GeometricMethod(
+            OfflineBackend(), PiperKinematics.from_profile("piper"), policy_config=BaseConfig()
+        )
+    assert spec.base is not None
+    if kind is MethodKind.VISUAL_PROMPT:
+        from cueflow_rt.baselines.visual_prompt import VisualPromptMethod, read_style
+
+        style = read_style(spec.base)
+        return VisualPromptMethod(
+            ChunkPredictor.from_checkpoints(spec.base), OfflineBackend(), style
+        )
+    predictor = ChunkPredictor.from_checkpoints(spec.base, spec.adapter)
+    if spec.adapter is None:
+        return PolicyMethod(predictor)
+    if spec.oracle_cue:
+        if renderer is None:
+            raise ValueError("an oracle cue needs the evaluation's renderer")
+        return PolicyMethod(predictor, oracle_renderer=renderer)
+    return PolicyMethod(predictor, OfflineBackend())

@@ -9,6 +9,7 @@ the robot bridge uses, and judged by the simulator's rules.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -25,9 +26,17 @@ class ChunkMethod(Protocol):
     """A method under evaluation (Base, Ours, a baseline, or the scripted expert as a check)."""
 
     def begin(
-        self, scene: Scene, first_frame: npt.NDArray[np.uint8], instruction: str
+        self,
+        scene: Scene,
+        first_frame: npt.NDArray[np.uint8],
+        instruction: str,
+        cue_instruction: str | None = None,
     ) -> str | None:
-        """Start an episode; a string is a refusal (e.g. System 2 found nothing): no motion."""
+        """Start an episode; a string is a refusal (e.g. System 2 found nothing): no motion.
+
+        ``cue_instruction`` (the cue-swap test only): ground the cue from this instruction,
+        which names another bag, while the policy's words come from ``instruction``. Methods
+        without a cue ignore it."""
         ...
 
     def chunk(
@@ -46,10 +55,18 @@ class EpisodeResult:
     # Reaching precision (ground truth, diagnostics only): the closest the TCP came to the
     # instructed bag's grasp point. Most failures of the feasibility study were near misses.
     closest_approach_m: float = float("inf")
+    first_grasp: str | None = None  # the first bag the gripper closed on
+    delivered: tuple[str, ...] = ()  # bags in the crate at the end
+    moved: bool = False  # reactivity test: the target was moved during the episode
 
     @property
     def success(self) -> bool:
         return self.outcome is Outcome.SUCCESS
+
+
+# Called after every action step with the world and the step index (the reactivity test moves
+# the target bag from here); returns whether it changed the scene.
+Perturbation = Callable[[SimWorld, int], bool]
 
 
 def run_episode(
@@ -60,27 +77,49 @@ def run_episode(
     *,
     execution_horizon: int = 8,
     max_steps: int = 400,
+    cue_instruction: str | None = None,
+    judged_target: str | None = None,
+    perturb: Perturbation | None = None,
 ) -> EpisodeResult:
-    """Roll one episode of ``scene`` (mutated in place) out with ``method``."""
+    """Roll one episode of ``scene`` (mutated in place) out with ``method``.
+
+    ``judged_target`` is the bag whose delivery counts as success (default: the scene's
+    instructed target; the cue-swap test judges the cued bag)."""
     first_frame = recorder.renderer.render(scene.world, scene.third_person.camera(0)).rgb
-    refusal = method.begin(scene, first_frame, instruction)
+    refusal = method.begin(scene, first_frame, instruction, cue_instruction)
     if refusal is not None:
         return EpisodeResult(None, 0, 0, refusal)
-    world = SimWorld(scene, recorder.kinematics, recorder.profile, rules=recorder.config.rules)
+    target = judged_target or scene.target
+    world = SimWorld(
+        scene, recorder.kinematics, recorder.profile, target=target, rules=recorder.config.rules
+    )
     chunks, closest = 0, float("inf")
+    first_grasp: str | None = None
+    moved = False
 
     def result(outcome: Outcome) -> EpisodeResult:
-        return EpisodeResult(outcome, world.step_index, chunks, None, closest)
+        delivered = tuple(world.world.delivered)
+        return EpisodeResult(
+            outcome, world.step_index, chunks, None, closest, first_grasp, delivered, moved
+        )
 
+    # Scripted methods that never look at the views (``uses_images = False``) get a blank array
+    # instead of two renders per step.
+    blank = None if getattr(method, "uses_images", True) else _blank_views(recorder)
     while world.step_index < max_steps:
         state = world.arm_position.astype(np.float32)
-        actions = method.chunk(recorder.observe(scene, world.step_index), state)
+        views = recorder.observe(scene, world.step_index) if blank is None else blank
+        actions = method.chunk(views, state)
         if actions.ndim != 2 or actions.shape[1] != 7 or not np.isfinite(actions).all():
             raise ValueError(f"method returned an invalid chunk of shape {actions.shape}")
         chunks += 1
-        for target in actions[:execution_horizon]:
-            done = world.step(target).done
-            closest = min(closest, _distance_to_target(scene, recorder, world))
+        for action in actions[:execution_horizon]:
+            done = world.step(action).done
+            if first_grasp is None and world.world.attached_bag is not None:
+                first_grasp = world.world.attached_bag
+            closest = min(closest, _distance_to_target(scene, target, recorder, world))
+            if perturb is not None and not done:
+                moved = perturb(world, world.step_index) or moved
             if done or world.step_index >= max_steps:
                 break
         if world.outcome is not Outcome.RUNNING:
@@ -89,8 +128,12 @@ def run_episode(
     return result(Outcome.TIMEOUT)
 
 
-def _distance_to_target(scene: Scene, recorder: Recorder, world: SimWorld) -> float:
-    bag = scene.target_bag
-    grasp = bag.grasp_point
+def _blank_views(recorder: Recorder) -> npt.NDArray[np.uint8]:
+    size = recorder.config.policy_config().image_size
+    return np.zeros((2, 3, size, size), dtype=np.uint8)
+
+
+def _distance_to_target(scene: Scene, target: str, recorder: Recorder, world: SimWorld) -> float:
+    grasp = scene.world.bag(target).grasp_point
     tcp = recorder.kinematics.tcp_pose(world.world.arm.q)[:3, 3]
     return float(np.linalg.norm(grasp - tcp))

@@ -5,12 +5,17 @@ checkpoint) and keeps its normalization unless ``--renormalize``, so both live i
 space. Language dropout (``--generic-prompt-prob``) replaces the instruction with the sample's
 deployment prompt (the target descriptor removed) for that fraction of samples; the feasibility
 study found it gives the base a "pick the object" prior that a cue can then disambiguate.
+
+``--visual-prompt`` trains the VP-VLA-style baseline instead (``baselines/visual_prompt.py``):
+each sample's cue is drawn into its third-person view as a visual prompt, and an auxiliary
+grounding head on the prefix adds ``--grounding-weight`` times its loss.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -23,7 +28,7 @@ from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_con
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
-from cueflow_rt.policy.loop import LoopConfig, run_loop
+from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
 
@@ -33,6 +38,8 @@ class BaseTrainConfig:
     loop: LoopConfig = field(default_factory=lambda: LoopConfig())
     generic_prompt_prob: float = 0.0
     generic_prompt: str | None = None  # for samples without a deploy_instruction
+    visual_prompt: bool = False  # the VP-VLA-style baseline: prompt overlay + grounding loss
+    grounding_weight: float = 0.1
 
 
 def choose_instructions(
@@ -117,19 +124,68 @@ def train_base(
             train_config.generic_prompt,
         )
 
+    def save(directory: Path) -> object:
+        return save_base(directory, model)
+
+    params = list(model.parameters())
+    step_loss: StepLoss = loss_fn
+    writer: Callable[[Path], object] = save
+    if train_config.visual_prompt:
+        step_loss, extra, writer = _visual_prompt_parts(
+            model, tokenizer, train_config, out, resuming
+        )
+        params += extra
     run_loop(
-        params=list(model.parameters()),
-        loss_fn=loss_fn,
+        params=params,
+        loss_fn=step_loss,
         dataset=dataset,
         cfg=train_config.loop,
         out_dir=out,
-        save=lambda d: save_base(d, model),
+        save=writer,
         resume=resuming,
         device=device,
         desc="train base",
         stop_after=stop_after,
     )
     return model.eval()
+
+
+def _visual_prompt_parts(
+    model: CueflowVLA,
+    tokenizer: WordTokenizer,
+    train_config: BaseTrainConfig,
+    out: Path,
+    resuming: bool,
+) -> tuple[StepLoss, list[torch.nn.Parameter], Callable[[Path], object]]:
+    """The VP-VLA-style run's loss, extra parameters (the grounding head) and checkpoint writer
+    (the base's weights, the head, and the visual-prompt marker the evaluation checks)."""
+    from cueflow_rt.baselines import visual_prompt as vp
+
+    head = vp.load_head(out, model.config) if resuming else vp.GroundingHead(model.config)
+    head = head.to(next(model.parameters()).device).train()
+    tap = vp.PrefixTap(model)
+    style = vp.PromptStyle()
+
+    def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        return vp.visual_prompt_loss(
+            model,
+            head,
+            tap,
+            tokenizer,
+            batch,
+            g,
+            grounding_weight=train_config.grounding_weight,
+            generic_prompt_prob=train_config.generic_prompt_prob,
+            generic_prompt=train_config.generic_prompt,
+            style=style,
+        )
+
+    def save(directory: Path) -> None:
+        save_base(directory, model)
+        vp.save_head(directory, head)
+        vp.write_marker(directory, style, train_config.grounding_weight)
+
+    return loss_fn, list(head.parameters()), save
 
 
 def _set_stats(model: CueflowVLA, dataset: Dataset[FlowSample]) -> None:
@@ -179,6 +235,12 @@ def train_base_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
     parser.add_argument("--model-config", type=Path, help="JSON of BaseConfig fields to override")
     parser.add_argument("--tiny", action="store_true", help="the tiny test model (smoke runs)")
+    parser.add_argument(
+        "--visual-prompt",
+        action="store_true",
+        help="the VP-VLA-style baseline: cue drawn into the image + auxiliary grounding loss",
+    )
+    parser.add_argument("--grounding-weight", type=float, default=0.1)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -193,6 +255,8 @@ def train_base_main(argv: list[str] | None = None) -> int:
         loop=loop_config_from(args, LoopConfig()),
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
+        visual_prompt=args.visual_prompt,
+        grounding_weight=args.grounding_weight,
     )
     try:
         train_base(

@@ -1,0 +1,202 @@
+"""Tables from episode records: the paper's Table 2 shape (methods as rows; per viewpoint the
+settings and their average as columns), success with Wilson 95 % intervals, as markdown, JSON
+and a bar plot; and the cue-swap table (how often the cued bag B vs the named bag A).
+
+"Average" pools a method's episodes over the settings shown (with 24 episodes per setting this
+is the mean of the three rates, the paper's average), with its own Wilson interval.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from cueflow_rt.eval.stats import Rate, wilson
+
+Record = dict[str, Any]
+VIEWPOINT_TITLES = {"training": "Tabletop (training viewpoint)", "mobile_base": "Mobile base"}
+AVERAGE = "Average"
+
+# table[viewpoint][method][column] -> Rate
+Table = dict[str, dict[str, dict[str, Rate]]]
+
+
+def _ordered(values: list[str], order: list[str]) -> list[str]:
+    seen = [v for v in order if v in values]
+    return seen + sorted(set(values) - set(seen))
+
+
+def success_table(records: list[Record], field: str = "success") -> Table:
+    """Rates of ``record[field]`` (truthy = hit) per viewpoint, method and setting, plus the
+    average column. Methods keep their first-seen order."""
+    methods: list[str] = []
+    viewpoints: list[str] = []
+    cells: dict[tuple[str, str, str], list[bool]] = {}
+    for r in records:
+        episode = r["episode"]
+        vp, setting, method = episode["viewpoint"], episode["setting"], r["method"]
+        if method not in methods:
+            methods.append(method)
+        if vp not in viewpoints:
+            viewpoints.append(vp)
+        cells.setdefault((vp, method, setting), []).append(bool(_value(r, field)))
+    table: Table = {}
+    for vp in _ordered(viewpoints, list(VIEWPOINT_TITLES)):
+        settings = _ordered(sorted({s for (v, _, s) in cells if v == vp}), ["I", "II", "III"])
+        table[vp] = {}
+        for method in methods:
+            row: dict[str, Rate] = {}
+            pooled: list[bool] = []
+            for s in settings:
+                hits = cells.get((vp, method, s), [])
+                row[s] = wilson(sum(hits), len(hits))
+                pooled += hits
+            row[AVERAGE] = wilson(sum(pooled), len(pooled))
+            table[vp][method] = row
+    return table
+
+
+def _value(record: Record, field: str) -> object:
+    if field == "cue_followed":  # the cued bag B delivered (judged target of the cue swap)
+        return record["success"]
+    if field == "language_followed":  # the named bag A picked first
+        return record["first_grasp"] == record["episode"]["target"]
+    return record[field]
+
+
+def _cell(rate: Rate) -> str:
+    if rate.trials == 0:
+        return "-"
+    return f"{100 * rate.value:.1f} [{100 * rate.low:.1f}, {100 * rate.high:.1f}]"
+
+
+def markdown(table: Table, title: str = "success rate (%)") -> str:
+    """One table, methods as rows; per viewpoint its settings and the average (the paper's
+    Table 2 halves side by side). Cells: rate [Wilson 95 % interval]; n in the header."""
+    viewpoints = list(table)
+    columns = [(vp, c) for vp in viewpoints for c in next(iter(table[vp].values()))]
+    header = ["method"] + [
+        f"{VIEWPOINT_TITLES.get(vp, vp)}: {'setting ' + c if c != AVERAGE else c}"
+        for vp, c in columns
+    ]
+    methods = list(next(iter(table.values())))
+    lines = [
+        f"{title}, Wilson 95 % intervals",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|---|" + "---:|" * len(columns),
+    ]
+    for m in methods:
+        cells = [_cell(table[vp][m][c]) for vp, c in columns]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    trials = sorted({table[vp][m][c].trials for vp, c in columns if c != AVERAGE for m in methods})
+    lines += ["", f"episodes per cell: {', '.join(map(str, trials))}"]
+    return "\n".join(lines)
+
+
+def table_json(table: Table) -> dict[str, Any]:
+    return {
+        vp: {
+            method: {
+                column: {
+                    "successes": r.successes,
+                    "trials": r.trials,
+                    "rate": None if r.trials == 0 else r.value,
+                    "low": r.low,
+                    "high": r.high,
+                }
+                for column, r in row.items()
+            }
+            for method, row in per.items()
+        }
+        for vp, per in table.items()
+    }
+
+
+def bar_plot(table: Table, path: Path, title: str) -> None:
+    """One panel per viewpoint, settings (and the average) on the x axis, a bar per method with
+    its Wilson interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    viewpoints = list(table)
+    fig, axes = plt.subplots(
+        1, len(viewpoints), figsize=(6.4 * len(viewpoints), 3.8), squeeze=False
+    )
+    for ax, vp in zip(axes[0], viewpoints, strict=True):
+        per = table[vp]
+        columns = list(next(iter(per.values())))
+        width = 0.8 / max(1, len(per))
+        for i, (method, row) in enumerate(per.items()):
+            x = np.arange(len(columns)) + i * width
+            values = [100 * row[c].value if row[c].trials else 0.0 for c in columns]
+            errors = [
+                [
+                    100 * max(0.0, row[c].value - row[c].low) if row[c].trials else 0
+                    for c in columns
+                ],
+                [
+                    100 * max(0.0, row[c].high - row[c].value) if row[c].trials else 0
+                    for c in columns
+                ],
+            ]
+            ax.bar(x, values, width, yerr=errors, capsize=3, label=method)
+        ax.set_xticks(
+            np.arange(len(columns)) + width * (len(per) - 1) / 2,
+            [c if c == AVERAGE else f"setting {c}" for c in columns],
+        )
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(0, 105)
+        ax.set_title(VIEWPOINT_TITLES.get(vp, vp))
+        ax.legend(fontsize="small")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def outcome_counts(records: list[Record]) -> dict[str, dict[str, dict[str, int]]]:
+    """method -> "viewpoint/setting" -> outcome (or "refused") -> count: what the failures were."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for r in records:
+        cell = f"{r['episode']['viewpoint']}/{r['episode']['setting']}"
+        outcome = r["outcome"] or "refused"
+        per = out.setdefault(r["method"], {}).setdefault(cell, {})
+        per[outcome] = per.get(outcome, 0) + 1
+    return out
+
+
+def write_report(records: list[Record], out_dir: Path, test: str) -> str:
+    """table.md, results.json and success.png for a test's records; returns the markdown."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if test == "cue_swap":
+        cue = success_table(records, "cue_followed")
+        words = success_table(records, "language_followed")
+        text = "\n\n".join(
+            [
+                markdown(cue, "cue swap: the cued bag B delivered (%)"),
+                markdown(words, "cue swap: the named bag A grasped first (%)"),
+            ]
+        )
+        report: dict[str, Any] = {
+            "test": test,
+            "cue_followed": table_json(cue),
+            "language_followed": table_json(words),
+        }
+        plotted, title = cue, "cue swap: cued bag delivered, Wilson 95 %"
+    else:
+        table = success_table(records)
+        label = "reactivity (target moved after grounding): " if test == "reactivity" else ""
+        text = markdown(table, f"{label}success rate (%)")
+        report = {"test": test, "success": table_json(table)}
+        plotted, title = table, f"{label}success rate, Wilson 95 %"
+    report["outcomes"] = outcome_counts(records)
+    report["episodes"] = records
+    (out_dir / "table.md").write_text(text + "\n")
+    (out_dir / "results.json").write_text(json.dumps(report, indent=2) + "\n")
+    bar_plot(plotted, out_dir / "success.png", title)
+    return text
