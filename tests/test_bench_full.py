@@ -183,7 +183,7 @@ def test_report_structure_table_and_plots(tmp_path: Path) -> None:
         "tick_jitter_us", "tick_work_us", "server_infer_ms", "queue", "estops",
     }  # fmt: skip
     assert (tmp_path / "out" / "table.md").read_text() == table
-    assert "| 40 | rtc | 5 (5) |" in table and "| limits | 0 | - |" in table
+    assert "| 40 | rtc | 5 (5, 0) |" in table and "| limits | 0 | - |" in table
     assert "40 ms, rtc: 0 underruns (0): met" in table
     for png in ("latency_hist.png", "tick_jitter_hist.png"):
         assert (tmp_path / "out" / png).stat().st_size > 0

@@ -85,6 +85,7 @@ class Options:
     bus: str = "udp_multicast"  # or "virtual"
     sched: str = "fifo"  # or "other"
     component_reps: int = 50
+    component_budget_s: float = 180.0  # the policy-side timings stop after this (>= 1 round)
     warmup_chunks: int = 10
 
     def check(self) -> None:
@@ -103,6 +104,8 @@ class Options:
             raise BenchConfigError("--sched is fifo or other")
         if self.component_reps < 1:
             raise BenchConfigError("--component-reps must be at least 1")
+        if not self.component_budget_s > 0:
+            raise BenchConfigError("--component-budget-s must be > 0")
         if self.adapter is not None and self.base is None:
             raise BenchConfigError("--adapter needs --base")
 
@@ -211,7 +214,9 @@ def summarize(seg: Segment, cycles: int) -> dict[str, Any]:
         "latency_ms": percentiles(lat, 1e3),
         "server_infer_ms": percentiles([c.server_infer_ms for c in seg.chunks]),
         "deadline_misses": int((lat > PERIOD_S).sum()),
-        "delay_steps": percentiles([c.delay_steps for c in accepted]),
+        "chunks_accepted": len(accepted),
+        # Every chunk's delay, rejected (expired) ones included: their latency is real.
+        "delay_steps": percentiles([c.delay_steps for c in seg.chunks]),
         "rtc_delay_asked": percentiles([c.rtc_delay for c in seg.chunks if c.rtc_delay >= 0]),
         "queue": seg.queue,
         "underruns": seg.queue.get("underruns", 0),
@@ -352,6 +357,21 @@ def _start_server(options: Options) -> tuple[subprocess.Popen[str], int]:
     return proc, port
 
 
+PRODUCER_PRIORITY = 30  # below the tick (50) and the emulated arm's controller (40)
+
+
+def _producer_scheduling(sched: str) -> str:
+    """The calling thread under SCHED_FIFO ``PRODUCER_PRIORITY`` (``sched="fifo"``) or back to
+    SCHED_OTHER; what happened."""
+    from cueflow_rt.arm.realtime import use_fifo_scheduling
+    from cueflow_rt.bench.tick import _default_scheduling
+
+    if sched == "fifo":
+        return use_fifo_scheduling(PRODUCER_PRIORITY)
+    _default_scheduling()
+    return "SCHED_OTHER"
+
+
 def _stop_server(proc: subprocess.Popen[str]) -> None:
     if proc.stdin is not None:
         proc.stdin.close()
@@ -451,13 +471,15 @@ def _scene_frame(image_size: int) -> tuple[np.ndarray, np.ndarray, str]:
     from cueflow_rt.sim.scene import Setting, Viewpoint
     from cueflow_rt.sim.setup import CameraSetup, build_scene
 
-    scene = build_scene(Setting.III, 4, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    # Setting I (a colour word): the simplest grounding, so the benchmark does not depend on
+    # tag reading; what System 2 costs is timed as a component either way.
+    scene = build_scene(Setting.I, 0, Viewpoint.TRAINING, CameraSetup.from_profiles())
     frame = Renderer(PiperKinematics.from_profile("piper")).render(
         scene.world, scene.third_person.camera(0)
     )
     rgb = frame.rgb
     view = BaseConfig(image_size=image_size).image_transform(rgb.shape[1], rgb.shape[0]).apply(rgb)
-    return rgb, view, f"give me the bag with order number {scene.target_bag.spec.tag_value}"
+    return rgb, view, f"give me the {scene.target_bag.spec.descriptor.value} bag"
 
 
 class InferenceLoop:
@@ -569,7 +591,11 @@ def run(options: Options) -> dict[str, Any]:
 
         def controller() -> None:
             try:
-                _default_scheduling()  # this thread and the client's reader: not real-time
+                # The producer side (this thread, the inference threads and the websocket's
+                # reader, which inherit it): real-time below the tick, or the default. Under
+                # SCHED_OTHER on a loaded machine a producer thread can be descheduled while it
+                # holds the GIL, and the FIFO tick then waits for it (priority inversion).
+                info["producer_scheduling"] = _producer_scheduling(options.sched)
                 client = PolicyClient(f"ws://127.0.0.1:{port}")
                 images_spec = client.observation_spec.arrays["observation/images"].shape
                 horizon = int(client.action_spec.horizon)
@@ -585,6 +611,8 @@ def run(options: Options) -> dict[str, Any]:
                 first = client.infer({**obs, "task/first_frame": frame}, timeout_s=60)
                 info["first_request_ms"] = (time.perf_counter() - t0) * 1e3
                 info["grounding"] = first.get("grounding", {})
+                if info["grounding"].get("status") != "ready":
+                    raise RuntimeError(f"the benchmark's task did not ground: {info['grounding']}")
                 info["horizon"], info["execution_horizon_sync"] = horizon, s_sync
                 warm = Segment(0.0, "warmup")
                 loop = InferenceLoop(
@@ -744,7 +772,10 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
         fn()
     reps = {k: (max(1, options.component_reps // 10) if k == "grounding_system2" else
                 options.component_reps) for k in tasks}  # fmt: skip
+    t_start = time.perf_counter()
     for i in range(options.component_reps):
+        if i > 0 and time.perf_counter() - t_start > options.component_budget_s:
+            break  # a loaded machine: fewer rounds (each row says its n)
         for name, fn in _rotated(list(tasks.items()), i):
             if i < reps[name]:
                 t0 = time.perf_counter()
@@ -770,10 +801,11 @@ def markdown(results: dict[str, Any]) -> str:
     lines = [
         f"End-to-end at 15 Hz: {o['cycles']} action periods per configuration, "
         f"{results['machine']['cpus']} CPUs (load before {results['machine']['load_before'][0]:.1f}), "
-        f"bus {o['bus']}, bridge under {results['info'].get('scheduling', '?')}, "
+        f"bus {o['bus']}, tick under {results['info'].get('scheduling', '?')}, producer threads "
+        f"under {results['info'].get('producer_scheduling', '?')}, "
         f"H = {results['info'].get('horizon', '?')}.",
         "",
-        "| RTT ms | mode | chunks (RTC) | obs→chunk p50 / p99 / max ms | server infer p50 / p99 ms "
+        "| RTT ms | mode | chunks (RTC, expired) | obs→chunk p50 / p99 / max ms | server infer p50 / p99 ms "
         "| deadline misses | delay steps p50 / max | underruns | stale dropped | hold ticks "
         "| tick jitter p50 / p99 / max µs | tick work p50 / p99 µs | e-stops |",
         "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -782,7 +814,8 @@ def markdown(results: dict[str, Any]) -> str:
         lat, inf, dl = r["latency_ms"], r["server_infer_ms"], r["delay_steps"]
         jit, work = r["tick_jitter_us"], r["tick_work_us"]
         lines.append(
-            f"| {r['rtt_ms']:g} | {r['mode']} | {r['chunks']} ({r['chunks_rtc']}) | "
+            f"| {r['rtt_ms']:g} | {r['mode']} | {r['chunks']} ({r['chunks_rtc']}, "
+            f"{r['chunks'] - r['chunks_accepted']}) | "
             f"{_f(lat['p50'])} / {_f(lat['p99'])} / {_f(lat['max'])} | "
             f"{_f(inf['p50'])} / {_f(inf['p99'])} | {r['deadline_misses']} / {r['chunks']} | "
             f"{_f(dl['p50'], 0)} / {_f(dl['max'], 0)} | {r['underruns']} | "
@@ -790,6 +823,10 @@ def markdown(results: dict[str, Any]) -> str:
             f"{_f(jit['p50'], 0)} / {_f(jit['p99'], 0)} / {_f(jit['max'], 0)} | "
             f"{_f(work['p50'], 0)} / {_f(work['p99'], 0)} | {len(r['estops'])} |"
         )
+    first = results["info"].get("first_request_ms")
+    if first is not None:
+        lines += ["", f"First request of the task (System 2 grounding + first chunk, over the "
+                      f"wire): {first:.1f} ms."]  # fmt: skip
     lines += ["", "| component | n | p50 µs | p99 µs | max µs |", "|---|---:|---:|---:|---:|"]
     for name, p in results["components_us"].items():
         lines.append(f"| {name} | {p['n']} | {_f(p['p50'])} | {_f(p['p99'])} | {_f(p['max'])} |")
@@ -877,12 +914,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bus", choices=("udp_multicast", "virtual"), default="udp_multicast")
     parser.add_argument("--sched", choices=("fifo", "other"), default="fifo")
     parser.add_argument("--component-reps", type=int, default=50)
+    parser.add_argument("--component-budget-s", type=float, default=180.0)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_e2e"))
     args = parser.parse_args(argv)
     options = Options(
         cycles=args.cycles, rtt_ms=tuple(args.rtt_ms), modes=tuple(args.modes),
         execution_horizon=args.execution_horizon, base=args.base, adapter=args.adapter,
         tiny=args.tiny, bus=args.bus, sched=args.sched, component_reps=args.component_reps,
+        component_budget_s=args.component_budget_s,
     )  # fmt: skip
     try:
         options.check()
