@@ -25,8 +25,9 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
         ]  # fmt: skip
     for c in configs:
         assert c["cycles"] == 8 and 0 <= c["deadline_misses"] <= c["chunks"]
-        # Every RTC chunk took the server's RTC path; no synchronous one did.
-        assert c["chunks_rtc"] == (c["chunks"] if c["mode"] == "rtc" else 0)
+        # RTC requests (those that found a plan to inpaint) took the server's RTC path; no
+        # synchronous one did.
+        assert c["chunks_rtc"] <= c["chunks"] if c["mode"] == "rtc" else c["chunks_rtc"] == 0
         assert c["underruns"] >= 0 and c["tick_jitter_us"]["n"] > 0
         if c["chunks"]:
             lat = c["latency_ms"]

@@ -79,7 +79,7 @@ class FakeBridge:
         self._thread.join(5)
 
 
-def run_loop(mode: str, chunks: int = 3) -> tuple[e2e.Segment, list[dict[str, Any]]]:
+def run_loop(mode: str, chunks: int = 4) -> tuple[e2e.Segment, list[dict[str, Any]]]:
     sent: list[dict[str, Any]] = []
 
     def infer(obs: dict[str, Any]) -> dict[str, Any]:
@@ -91,7 +91,7 @@ def run_loop(mode: str, chunks: int = 3) -> tuple[e2e.Segment, list[dict[str, An
         }
 
     seg = e2e.Segment(0.0, mode)
-    with FakeBridge(steps_per_s=150.0) as bridge:
+    with FakeBridge(steps_per_s=15.0) as bridge:
         loop = e2e.InferenceLoop(
             infer, bridge, {"prompt": "x"}, mode=mode, rtt_s=0.0, horizon=8,
             execution_horizon=3, segment=seg,
@@ -109,16 +109,19 @@ def run_loop(mode: str, chunks: int = 3) -> tuple[e2e.Segment, list[dict[str, An
 
 def test_rtc_mode_sends_the_leftover_and_the_measured_delay() -> None:
     seg, sent = run_loop("rtc")
-    first = sent[0]
-    assert first["rtc/delay_steps"] == 0  # nothing measured yet
-    assert first["rtc/leftover"].shape == (1, 7)  # the hold: nothing planned
-    later = sent[2]
-    assert later["rtc/leftover"].dtype == np.float32 and later["rtc/leftover"].shape[1] == 7
-    measured = max(c.delay_steps for c in seg.chunks[:2])
-    assert later["rtc/delay_steps"] == min(measured, 8 // 2)  # RTC needs d <= H / 2
-    assert later["rtc/execution_horizon"] == max(1, later["rtc/delay_steps"])
-    assert later["observation/state"].shape == (7,)
-    assert all(c.rtc and c.rtc_delay >= 0 for c in seg.chunks)
+    assert "rtc/leftover" not in sent[0]  # nothing planned yet: nothing to inpaint
+    assert not seg.chunks[0].rtc and seg.chunks[0].rtc_delay == -1
+    guided = [(i, o) for i, o in enumerate(sent) if "rtc/leftover" in o]
+    assert guided  # an 8-step chunk lasts 0.53 s at 15 Hz: later requests find a plan
+    for i, obs in guided:
+        leftover = obs["rtc/leftover"]
+        assert leftover.dtype == np.float32 and leftover.ndim == 2 and leftover.shape[1] == 7
+        assert 1 <= leftover.shape[0] <= 8
+        measured = max(c.delay_steps for c in seg.chunks[:i])  # what had been measured
+        assert obs["rtc/delay_steps"] == min(measured, 8 // 2)  # RTC needs d <= H / 2
+        assert obs["rtc/execution_horizon"] == max(1, obs["rtc/delay_steps"])
+        assert obs["observation/state"].shape == (7,)
+    assert all(c.rtc == (c.rtc_delay >= 0) for c in seg.chunks)
     stamps = [c.k_obs for c in seg.chunks]
     assert stamps == sorted(stamps)  # observations stamped on the queue's axis, in order
 

@@ -122,16 +122,16 @@ def test_the_delay_is_honoured_and_the_leftover_is_the_plan(recorder: Recorder, 
     expected = [(k, (k - d) // s, d + (k - d) % s) for k in range(d, 14)]
     assert ep.executed[d:] == expected
     assert ep.underruns == 0
-    kinds = {c[0] for c in method.calls}
-    assert kinds == ({"rtc"} if rtc else {"plain"}) and ep.rtc_chunks == (ep.chunks if rtc else 0)
+    kinds = [c[0] for c in method.calls]
+    # The first chunk has nothing to inpaint (nothing is planned yet): a plain one.
+    assert kinds == (["plain"] + ["rtc"] * (ep.chunks - 1) if rtc else ["plain"] * ep.chunks)
+    assert ep.rtc_chunks == (ep.chunks - 1 if rtc else 0)
     if rtc:
-        # Each RTC request gets d and s, and the leftover the robot has at that step: the hold
-        # at the start, then the previous chunk's rows from (launch - previous launch) on.
-        first = method.calls[0]
-        assert first[1:3] == (2, 4) and first[3] is not None and first[3].shape == (1, 7)
+        # Each RTC request gets d and s, and the leftover the robot has at that step: the
+        # previous chunk's rows from (launch - previous launch) on.
         for n in range(1, ep.chunks):
-            leftover = method.calls[n][3]
-            assert leftover is not None
+            _, delay, horizon, leftover = method.calls[n]
+            assert (delay, horizon) == (2, 4) and leftover is not None
             np.testing.assert_array_equal(leftover, kept[n - 1][s:])
 
 
@@ -170,9 +170,9 @@ def test_a_tiny_policy_takes_the_rtc_path(
             scene(1), method, recorder, "give me the black bag", settings, horizon=H
         )
         assert ep.outcome is not None and ep.chunks == 3 == len(seen)
-        if rtc:
-            assert method.rtc_calls == 3 and ep.rtc_chunks == 3
-            assert all(r is not None and r.delay_steps == 2 for r in seen)  # type: ignore[attr-defined]
+        if rtc:  # the first chunk is plain (nothing planned), the others guided with d = 2
+            assert method.rtc_calls == 2 and ep.rtc_chunks == 2 and seen[0] is None
+            assert all(r is not None and r.delay_steps == 2 for r in seen[1:])  # type: ignore[attr-defined]
         else:
             assert all(r is None for r in seen) and ep.rtc_chunks == 0
         assert [e[1] for e in ep.executed[:2]] == [-1, -1]  # the first chunk is 2 steps late

@@ -19,7 +19,8 @@ Per injected round trip and client mode (``--cycles`` action periods each, 66.7 
 
 * ``rtc``: real-time chunking. Observations at 15 Hz (back to back when a chunk takes longer);
   each carries the queue's leftover plan, the delay ``d`` (the max of the last 16 measured
-  delays, in consumed steps) and ``s = max(1, d)``; the server inpaints the chunk onto it.
+  delays, in consumed steps) and ``s = max(1, d)``; the server inpaints the chunk onto it. When
+  nothing is planned (the first chunk, or after the plan ran out) the request is a plain one.
 * ``async``: the same loop without the leftover: each chunk replaces the plan, its stale first
   steps dropped by the queue (naive asynchronous chunking).
 * ``sync``: synchronous chunking (openpi's ActionChunkBroker, ``cueflow eval``): the first
@@ -530,10 +531,9 @@ class InferenceLoop:
             k_obs = int(plan.start_step)
             obs = {**self.obs, "observation/state": np.asarray(queue.hold_target, np.float32)}
             rtc_delay = -1
-            if self.mode == "rtc":
+            if self.mode == "rtc" and plan.real_steps > 0:  # nothing planned: nothing to inpaint
                 rtc_delay = min(max(self.delays, default=0), self.horizon // 2)
-                real = plan.actions if plan.real_steps > 0 else queue.hold_target[None]
-                obs["rtc/leftover"] = np.ascontiguousarray(real, dtype=np.float32)
+                obs["rtc/leftover"] = np.ascontiguousarray(plan.actions, dtype=np.float32)
                 obs["rtc/delay_steps"] = rtc_delay
                 obs["rtc/execution_horizon"] = max(1, rtc_delay)
             time.sleep(self.rtt_s / 2)

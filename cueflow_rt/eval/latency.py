@@ -12,8 +12,9 @@ plan lives in the runtime's :class:`~cueflow_rt._rust.ChunkQueue` (replace polic
 ``k``, so stale steps are dropped by the same code as on the robot.
 
 * ``rtc``: real-time chunking: the chunk is sampled with the predictor's guided sampling
-  (:func:`~cueflow_rt.steer.rtc_predict.predict_rtc`) onto the queue's leftover at ``k`` (the
-  hold where nothing is planned, as at the start) with the delay ``d``.
+  (:func:`~cueflow_rt.steer.rtc_predict.predict_rtc`) onto the queue's leftover at ``k`` with
+  the delay ``d``. Where nothing is planned (the first chunk of an episode, or after the plan
+  ran out) the chunk is a plain one: there is nothing to inpaint.
 * ``naive``: the plain chunk replaces the plan; its first ``d`` actions are stale and dropped.
 
 The inference time is a parameter (``--infer-ms``, default 25 ms: ``cueflow bench policy``'s
@@ -241,10 +242,9 @@ def run_latency_episode(
         if pending is None and k >= next_launch:
             images = recorder.observe(scene, k)
             state = world.arm_position.astype(np.float32)
-            if settings.rtc:
-                plan = queue.leftover()
-                real = plan.actions if plan.real_steps > 0 else queue.hold_target[None]
-                actions = method.chunk_rtc(images, state, real, d, s)
+            plan = queue.leftover()
+            if settings.rtc and plan.real_steps > 0:  # nothing planned: nothing to inpaint
+                actions = method.chunk_rtc(images, state, plan.actions, d, s)
                 rtc_chunks += 1
             else:
                 actions = method.chunk(images, state)
