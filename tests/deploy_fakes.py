@@ -3,14 +3,21 @@
 
 from __future__ import annotations
 
+import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import can
 import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, PushResult
+from cueflow_rt.arm.bridge import ArmBridge, TickResult
+from cueflow_rt.arm.can_bus import BusRecorder
+from cueflow_rt.arm.emulator import PiperEmulator
+from cueflow_rt.config import ArmProfile
 from cueflow_rt.deploy.cameras import Capture
 from cueflow_rt.deploy.check import ServerContract
 from cueflow_rt.deploy.link import Backoff, StallGuard
@@ -63,7 +70,7 @@ class FakeLink:
         self.fail = False
         self.reconnect_fail = False
         self.reconnects = 0
-        self.during: Callable[[], None] | None = None
+        self.during: Callable[[], object] | None = None
         self.ground: dict[str, Any] = {"status": "ready", "prompt": "p", "label": "bag_order_2"}
         self.metadata: dict[str, Any] = {}
         self.offset = 0.01
@@ -172,3 +179,75 @@ def harness(
         clock=clock,
     )  # fmt: skip
     return Harness(clock, arm, link, cameras, states, judge, guard, loop)
+
+
+class SwitchClock:
+    """Real monotonic time until ``freeze``; then a fake clock that only ``advance`` moves."""
+
+    def __init__(self) -> None:
+        self.fake: float | None = None
+
+    def __call__(self) -> float:
+        return time.monotonic() if self.fake is None else self.fake
+
+    def freeze(self) -> None:
+        self.fake = time.monotonic()
+
+    def advance(self, dt: float) -> None:
+        assert self.fake is not None
+        self.fake += dt
+
+
+class Lockstep:
+    """The arm bridge and the PiPER emulator on one virtual bus, on one clock.
+
+    ``start`` runs in real time (configure and activation wait on real feedback, with the
+    emulator's own thread); ``lock`` stops that thread and freezes the clock; from then on every
+    ``step`` is one 5 ms period for both: the emulator takes the host frames sent so far, steps
+    its dynamics and sends its feedback, then the bridge ticks. Nothing depends on how fast this
+    machine is: a test counts ticks, never seconds.
+    """
+
+    def __init__(self, profile: ArmProfile, q0: list[float] | None = None) -> None:
+        self.profile = profile
+        self.clock = SwitchClock()
+        channel = f"lockstep_{uuid.uuid4().hex[:10]}"
+        self.emulator = PiperEmulator(
+            can.Bus(interface="virtual", channel=channel), profile, q0=q0, clock=self.clock
+        )
+        self.bridge_bus = can.Bus(interface="virtual", channel=channel)
+        self.bridge = ArmBridge(profile, self.bridge_bus, clock=self.clock)
+        self.recorder = BusRecorder(can.Bus(interface="virtual", channel=channel))
+        self.dt = profile.rates.command_dt
+
+    def start(self, *, activate: bool = True) -> None:
+        self.emulator.start()
+        self.bridge.configure()
+        if activate:
+            self.bridge.activate()
+
+    def lock(self) -> None:
+        self.emulator.stop()
+        self.clock.freeze()
+
+    def step(self) -> TickResult:
+        self.clock.advance(self.dt)
+        em = self.emulator
+        msg = em.bus.recv(0.0)
+        while msg is not None:
+            em.handle(msg)
+            msg = em.bus.recv(0.0)
+        em._tick(self.dt)  # one feedback period of the emulated arm
+        return self.bridge.tick()
+
+    def frames(self) -> list[tuple[float, int, bytes]]:
+        time.sleep(0.05)  # the recorder's thread takes what is already on the bus
+        return self.recorder.frames()
+
+    def close(self) -> None:
+        self.emulator.stop()
+        self.bridge.close()
+        self.bridge_bus.shutdown()
+        self.recorder.close()
+        self.emulator.bus.shutdown()
+        assert self.emulator.error is None

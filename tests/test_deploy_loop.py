@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from deploy_fakes import HORIZON, REST, harness
+from deploy_fakes import HORIZON, REST, Harness, harness
 
 from cueflow_rt.deploy.errors import (
     LinkLostError,
@@ -19,6 +19,10 @@ from cueflow_rt.deploy.link import Backoff
 from cueflow_rt.deploy.loop import LoopConfig, Phase
 
 
+def phase(h: Harness) -> Phase:
+    return h.loop.phase  # a call: the type checker keeps no earlier narrowing
+
+
 def test_first_observation_grounds_then_observations_follow_the_action_rate() -> None:
     h = harness()
     wake = h.loop.update()
@@ -27,7 +31,7 @@ def test_first_observation_grounds_then_observations_follow_the_action_rate() ->
     assert first["task/first_frame"].shape == (24, 32, 3)
     assert first["observation/images"].shape == (2, 16, 16, 3)
     assert first["observation/state"].dtype == np.float32
-    assert h.loop.phase is Phase.RUNNING
+    assert phase(h) is Phase.RUNNING
     assert h.loop.grounding == {"status": "ready", "prompt": "p", "label": "bag_order_2"}
     assert h.loop.cue is not None and h.loop.cue.shape == (4, 4)
     assert wake == pytest.approx(100.0 + 1 / 15)
@@ -89,7 +93,7 @@ def test_an_ungrounded_instruction_moves_nothing() -> None:
     h.link.ground = {"status": "not_found", "reason": "no bag with order number 2"}
     with pytest.raises(TaskRefusedError, match="not_found: no bag with order number 2"):
         h.loop.update()
-    assert h.loop.phase is Phase.FAILED and not h.arm.pushes
+    assert phase(h) is Phase.FAILED and not h.arm.pushes
     assert h.loop.update() == math.inf  # finished: nothing more happens
 
 
@@ -131,7 +135,7 @@ def test_link_loss_reconnects_with_bounded_backoff_and_regrounds() -> None:
     h.link.fail = True
     h.clock.t += 1 / 15
     wake = h.loop.update()
-    assert h.loop.phase is Phase.RECONNECTING and wake == pytest.approx(h.clock.t + 0.1)
+    assert phase(h) is Phase.RECONNECTING and wake == pytest.approx(h.clock.t + 0.1)
     h.link.fail, h.link.reconnect_fail = False, True
     attempts_at = []
     for _ in range(3):  # refused twice more, spaced 0.2 then 0.4 s
@@ -148,7 +152,7 @@ def test_link_loss_reconnects_with_bounded_backoff_and_regrounds() -> None:
     h.link.reconnect_fail = False
     h.clock.t = wake
     h.loop.update()  # reconnected; the next update observes
-    assert h.loop.phase is Phase.RUNNING and h.loop.stats.reconnects == 1
+    assert phase(h) is Phase.RUNNING and h.loop.stats.reconnects == 1
     h.loop.update()
     resent = h.link.requests[-1]
     np.testing.assert_array_equal(resent["task/first_frame"], frame)  # the task's own frame
@@ -164,7 +168,7 @@ def test_link_loss_past_every_attempt_is_a_typed_error() -> None:
         for _ in range(10):
             h.clock.t = wake
             wake = h.loop.update()
-    assert h.loop.phase is Phase.FAILED and h.link.reconnects == 3
+    assert phase(h) is Phase.FAILED and h.link.reconnects == 3
 
 
 def test_stall_guard_holds_flushes_and_drops_replies_from_before_the_stall() -> None:
@@ -201,7 +205,7 @@ def test_success_sends_the_done_signal_and_returns_to_the_waiting_pose() -> None
     h.clock.t += 1 / 15
     asked = len(h.link.requests)
     h.loop.update()
-    assert h.loop.outcome == "success" and h.loop.phase is Phase.RETURNING
+    assert h.loop.outcome == "success" and phase(h) is Phase.RETURNING
     done = h.link.requests[-1]
     assert done["task/done"] is True and "task/first_frame" not in done
     assert len(h.link.requests) == asked + 1 and h.loop.stats.done_sent
@@ -216,9 +220,11 @@ def test_success_sends_the_done_signal_and_returns_to_the_waiting_pose() -> None
         h.loop.update()
         if h.loop.finished:
             break
-    assert h.loop.phase is Phase.DONE
+    assert phase(h) is Phase.DONE
     assert len(h.link.requests) == asked + 1
-    np.testing.assert_allclose(h.states.state()[:6], REST[:6], atol=1e-6)  # type: ignore[index]
+    final = h.states.state()
+    assert final is not None
+    np.testing.assert_allclose(final[:6], REST[:6], atol=1e-6)
 
 
 def test_the_time_limit_ends_the_task_even_while_reconnecting() -> None:
@@ -227,10 +233,10 @@ def test_the_time_limit_ends_the_task_even_while_reconnecting() -> None:
     h.link.fail = h.link.reconnect_fail = True
     h.clock.t += 1 / 15
     h.loop.update()
-    assert h.loop.phase is Phase.RECONNECTING
+    assert phase(h) is Phase.RECONNECTING
     h.clock.t += 1.0
     h.loop.update()
-    assert h.loop.outcome == "time_limit" and h.loop.phase is Phase.RETURNING
+    assert h.loop.outcome == "time_limit" and phase(h) is Phase.RETURNING
     assert not h.loop.stats.done_sent  # no link: the return does not need one
 
 

@@ -22,7 +22,7 @@ from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
 from cueflow_rt.deploy.link import StallGuard
 from cueflow_rt.deploy.loop import ObservationLoop
 
-__all__ = ["StateBoard", "TickLog", "run_task"]
+__all__ = ["StateBoard", "TickLog", "TickSide", "measured_state", "run_task"]
 
 F32 = npt.NDArray[np.float32]
 
@@ -72,6 +72,42 @@ def measured_state(arm: ArmBridge) -> F32 | None:
     return np.array([*joints[0], 0.0 if width is None else width], dtype=np.float32)
 
 
+class TickSide:
+    """What runs after every tick, on the tick thread: publish the measured state, run the
+    stall guard, log commanded and measured joints, then the caller's ``on_tick``."""
+
+    def __init__(
+        self,
+        arm: ArmBridge,
+        guard: StallGuard,
+        board: StateBoard,
+        log: TickLog | None = None,
+        t0: float = 0.0,
+        on_tick: Callable[[TickResult], None] | None = None,
+    ) -> None:
+        self.arm, self.guard, self.board, self.log = arm, guard, board, log
+        self.t0, self.on_tick = t0, on_tick
+
+    def __call__(self, result: TickResult) -> None:
+        now = self.arm.clock()
+        measured = measured_state(self.arm)
+        if measured is not None:
+            self.board.publish(measured)
+        held = self.guard.update(now)
+        log = self.log
+        if log is not None:
+            sent = result.sent if result.sent is not None else np.full(7, np.nan)
+            log.t.append(now - self.t0)
+            log.commanded.append(np.asarray(sent, dtype=np.float64))
+            log.measured.append(
+                np.full(7, np.nan) if measured is None else measured.astype(np.float64)
+            )
+            log.held.append(held)
+            log.motion.append(result.motion.value)
+        if self.on_tick is not None:
+            self.on_tick(result)
+
+
 def run_task(
     arm: ArmBridge,
     loop: ObservationLoop,
@@ -104,23 +140,7 @@ def run_task(
         except BaseException as error:  # handed to the tick thread, which stops the arm
             failure.append(error)
 
-    def tick_side(result: TickResult) -> None:
-        now = arm.clock()
-        measured = measured_state(arm)
-        if measured is not None:
-            board.publish(measured)
-        held = guard.update(now)
-        if log is not None:
-            sent = result.sent if result.sent is not None else np.full(7, np.nan)
-            log.t.append(now - t0)
-            log.commanded.append(np.asarray(sent, dtype=np.float64))
-            log.measured.append(
-                np.full(7, np.nan) if measured is None else measured.astype(np.float64)
-            )
-            log.held.append(held)
-            log.motion.append(result.motion.value)
-        if on_tick is not None:
-            on_tick(result)
+    tick_side = TickSide(arm, guard, board, log, t0, on_tick)
 
     thread = threading.Thread(target=loop_thread, name="cueflow-observe", daemon=True)
     thread.start()

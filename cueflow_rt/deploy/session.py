@@ -105,6 +105,22 @@ class TaskSession:
             raise ValueError(f"stall_timeout_s must be in (0, command_timeout_s = {timeout})")
 
     def run(self, *, max_seconds: float | None = None, handle_signals: bool = True) -> None:
+        """Start (unless :meth:`start` was called), then run the task on this thread's tick."""
+        if self.loop is None:
+            self.start()
+        assert self.loop is not None and self.guard is not None
+        run_task(
+            self.arm,
+            self.loop,
+            self.guard,
+            self.board,
+            log=self.log,
+            max_seconds=max_seconds,
+            handle_signals=handle_signals,
+        )
+
+    def start(self) -> ObservationLoop:
+        """Activate the arm (its measured pose becomes the waiting pose) and build the loop."""
         arm = self.arm
         arm.activate()
         state = measured_state(arm)
@@ -138,12 +154,4 @@ class TaskSession:
             pause=self.pause,
             on_capture=self.on_capture,
         )
-        run_task(
-            arm,
-            self.loop,
-            self.guard,
-            board,
-            log=self.log,
-            max_seconds=max_seconds,
-            handle_signals=handle_signals,
-        )
+        return self.loop

@@ -1,0 +1,102 @@
+"""A stalled server against the real arm bridge and the PiPER emulator in lockstep on a virtual
+bus (tests/deploy_fakes.Lockstep: one fake clock, one 5 ms step for both): the stall guard holds
+the arm before the bridge's own command timeout, the arm stops within that timeout, a chunk
+computed before the stall is refused afterwards, and fresh chunks resume the motion without a
+jump. Everything is counted in ticks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from deploy_fakes import Lockstep
+from test_bridge import chunk_toward, count, fast_profile, motion_of
+
+from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion
+from cueflow_rt.arm.safety import Fault
+from cueflow_rt.deploy.link import StallGuard
+
+JOINT_LSB = np.pi / 180_000.0
+GOAL = np.array([0.35, 0.8, -0.7, 0.3, -0.3, 0.4, 0.03])  # clear of every keep-out box
+EVERY = 13  # ticks between chunks: a 15 Hz policy
+
+
+@dataclass
+class Trace:
+    sent: list[np.ndarray] = field(default_factory=list)
+    held: list[bool] = field(default_factory=list)
+    no_fresh: list[bool] = field(default_factory=list)
+    accepted_at: list[int] = field(default_factory=list)  # tick indices of accepted chunks
+
+
+def run_ticks(rig: Lockstep, guard: StallGuard, trace: Trace, ticks: int, *, serving: bool) -> None:
+    bridge = rig.bridge
+    for _ in range(ticks):
+        n = len(trace.sent)
+        if serving and n % EVERY == 0:
+            assert bridge.queue is not None
+            chunk = chunk_toward(bridge.queue.hold_target, GOAL, 30)
+            if bridge.push_chunk(chunk, bridge.queue.next_step).accepted:
+                guard.fresh(bridge.clock())
+                trace.accepted_at.append(n)
+        result = rig.step()
+        trace.held.append(guard.update(bridge.clock()))
+        trace.sent.append(np.full(7, np.nan) if result.sent is None else result.sent)
+        trace.no_fresh.append(Fault.NO_FRESH_CHUNK in result.faults)
+
+
+def state_of(bridge: ArmBridge) -> BridgeState:
+    return bridge.state
+
+
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_stall_holds_then_stops_within_the_command_timeout_and_resumes_without_a_jump() -> None:
+    profile = fast_profile(command_timeout_s=0.5)
+    rig = Lockstep(profile)
+    try:
+        rig.start()
+        rig.lock()
+        bridge = rig.bridge
+        assert bridge.queue is not None
+        guard = StallGuard(bridge, 0.15, bridge.clock())
+        trace = Trace()
+        run_ticks(rig, guard, trace, 100, serving=True)  # 0.5 s tracking toward the goal
+        assert motion_of(bridge) is Motion.TRACKING and not any(trace.held)
+        # An observation captured now whose reply will only arrive after the stall.
+        stale_k = bridge.queue.next_step
+        stale_chunk = chunk_toward(bridge.queue.hold_target, GOAL + 0.2, 30)
+        stall_tick = len(trace.sent)
+        run_ticks(rig, guard, trace, 160, serving=False)  # the server stalls for 0.8 s
+        assert guard.stalls == 1 and motion_of(bridge) is Motion.HOLDING
+        assert state_of(bridge) is BridgeState.ACTIVE  # a hold, powered: no e-stop
+
+        first_held = trace.held.index(True)
+        last_fresh = trace.accepted_at[-1]
+        assert first_held - last_fresh == pytest.approx(0.15 * 200, abs=2)
+        assert not trace.no_fresh[first_held]  # the guard held before the bridge's backstop
+        commands = np.array(trace.sent)[:, :6]
+        steps = np.abs(np.diff(commands, axis=0)).max(axis=1)
+        moving = np.flatnonzero(steps > JOINT_LSB)
+        stopped_tick = int(moving[-1]) + 2
+        assert stall_tick < stopped_tick < len(trace.sent)  # it was moving into the stall
+        timeout_ticks = profile.safety.command_timeout_s * profile.rates.command_hz
+        assert stopped_tick - last_fresh <= timeout_ticks  # stopped within the command timeout
+
+        # The reply from before the stall arrives now: the queue refuses it (flushed since).
+        assert bridge.push_chunk(stale_chunk, stale_k).status == "rejected_older"
+        held_pose = commands[-1].copy()
+        resume_tick = len(trace.sent)
+        run_ticks(rig, guard, trace, 120, serving=True)  # fresh chunks again
+        assert motion_of(bridge) is Motion.TRACKING and not trace.held[-1]
+        commands = np.array(trace.sent)[:, :6]
+        assert np.abs(commands[-1] - held_pose).max() > 0.01  # it moved on
+        # Never a jump: every tick's change within the smoothing's speed limit.
+        vmax = np.asarray(profile.limits.velocity) * profile.rates.command_dt
+        deltas = np.abs(np.diff(commands, axis=0))
+        assert np.all(deltas <= vmax * 1.02 + 2 * JOINT_LSB)
+        assert np.abs(commands[resume_tick] - held_pose).max() <= vmax.max() + 2 * JOINT_LSB
+        frames = rig.frames()
+        assert count(frames, 0x150) == 0 and count(frames, 0x471, action="disable") == 0
+    finally:
+        rig.close()
