@@ -18,8 +18,10 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 @pytest.fixture(scope="module")
 def scene_png(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     scene = build_scene(Setting.III, 7, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    # The arm's waiting pose can hide a sticker (tests/test_grounding_offline.py covers that);
+    # the CLI is tested on the bags alone.
     frame = Renderer(PiperKinematics.from_profile("piper")).render(
-        scene.world, scene.third_person.camera(0)
+        scene.world, scene.third_person.camera(0), draw_arm=False
     )
     path = tmp_path_factory.mktemp("ground") / "scene.png"
     cv2.imwrite(str(path), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.grounding.digits import find_tags, read_glyph
+from cueflow_rt.bench.grounding import tag_occlusion
+from cueflow_rt.grounding.digits import find_tags, read_glyph, scan_tags
 from cueflow_rt.grounding.instruction import TargetSpec
 from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.oracle import OracleBackend
@@ -57,15 +58,26 @@ def test_grounds_the_instructed_bag(
     cameras: CameraSetup, renderer: Renderer, setting: Setting, viewpoint: Viewpoint
 ) -> None:
     backend = OfflineBackend()
-    for seed in range(4):
+    grounded = 0
+    for seed in range(8):
         scene = build_scene(setting, 100 + seed, viewpoint, cameras)
         frame = _render(renderer, scene)
         result = backend.ground(frame.rgb, _spec(scene))
+        hidden = tag_occlusion(scene, frame)
+        if hidden is not None and sum(hidden) > 0.0:
+            # The waiting arm (or a bag) stands in front of the target's digits: never a guess,
+            # never another bag.
+            assert isinstance(result, NotFound | Grounded), (seed, result)
+            if isinstance(result, Grounded):
+                assert _object_under(frame, result.target.mask) == scene.target
+            continue
         assert isinstance(result, Grounded), (seed, result)
         assert _object_under(frame, result.target.mask) == scene.target
         truth = frame.object_mask(scene.target)
         iou = (truth & result.target.mask).sum() / (truth | result.target.mask).sum()
         assert iou > 0.8, (seed, iou)
+        grounded += 1
+    assert grounded >= 4
 
 
 def test_same_colour_twice_is_ambiguous(cameras: CameraSetup, renderer: Renderer) -> None:
@@ -90,8 +102,9 @@ def test_absent_targets_are_not_found(cameras: CameraSetup, renderer: Renderer) 
         if Descriptor(colour) not in present:
             result = backend.ground(frame.rgb, TargetSpec(descriptor=colour))
             assert isinstance(result, NotFound), colour
-    unknown = backend.ground(frame.rgb, TargetSpec(descriptor="green"))
-    assert isinstance(unknown, NotFound) and "known" in unknown.reason
+    # A colour word with no colour model (grey is the arm's colour) is not found, saying why.
+    unknown = backend.ground(frame.rgb, TargetSpec(descriptor="grey"))
+    assert isinstance(unknown, NotFound) and "no colour model" in unknown.reason
 
 
 def _sticker(text: str, font: int, size: int = 40, scale: float = 1.0) -> np.ndarray:
@@ -119,6 +132,20 @@ def test_refuses_a_cut_digit() -> None:
     # Something grey covers the right half of the sticker and of the glyph.
     cv2.rectangle(image, (60, 30), (100, 100), (110, 112, 118), -1)
     assert find_tags(image) == []
+    scan = scan_tags(image)
+    assert scan.readings == [] and len(scan.cut_glyphs) >= 1  # the cut "2" falls in two pieces
+    # Asked for its number, the backend says the digit may be behind the occluder.
+    result = OfflineBackend().ground(image, TargetSpec(tag_value=2))
+    assert isinstance(result, NotFound) and result.hidden_candidates >= 1, result
+    assert "partly hidden" in result.reason
+
+
+def test_a_whole_sticker_with_another_number_is_simply_not_found() -> None:
+    result = OfflineBackend().ground(
+        _sticker("3", cv2.FONT_HERSHEY_DUPLEX), TargetSpec(tag_value=2)
+    )
+    assert isinstance(result, NotFound) and result.hidden_candidates == 0, result
+    assert "legible tags: 3" in result.reason
 
 
 def test_a_blank_glyph_is_not_a_digit() -> None:
@@ -164,9 +191,24 @@ def test_grounds_under_another_light(cameras: CameraSetup, setting: Setting) -> 
         PiperKinematics.from_profile("piper"),
         RenderOptions(light_direction=(0.3, -0.9, 0.6), ambient=0.6, gain=0.9, noise_std=2.0),
     )
-    for seed in range(3):
+    grounded = 0
+    for seed in range(6):
         scene = build_scene(setting, 300 + seed, Viewpoint.TRAINING, cameras)
         frame = _render(dim, scene)
         result = OfflineBackend().ground(frame.rgb, _spec(scene))
+        hidden = tag_occlusion(scene, frame)
+        if hidden is not None and sum(hidden) > 0.0:
+            assert not isinstance(result, Ambiguous), (seed, result)
+            continue  # the target's digits are partly hidden (see the test above)
         assert isinstance(result, Grounded), (seed, result)
         assert _object_under(frame, result.target.mask) == scene.target
+        grounded += 1
+    assert grounded >= 3
+
+
+def test_two_stickers_joined_by_a_light_occluder_read_as_two_numbers() -> None:
+    left, right = _sticker("2", cv2.FONT_HERSHEY_DUPLEX), _sticker("1", cv2.FONT_HERSHEY_DUPLEX)
+    image = np.concatenate([left, right], axis=1)
+    # A light-grey bar (it passes the paper test) joins the two stickers' paper.
+    cv2.rectangle(image, (70, 75), (170, 80), (205, 205, 208), -1)
+    assert sorted(t.value for t in find_tags(image)) == [1, 2]

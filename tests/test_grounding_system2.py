@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from cueflow_rt.arm.kinematics import PiperKinematics
@@ -41,3 +42,17 @@ def test_instruction_to_cue_and_typed_refusals() -> None:
     assert isinstance(missing, NoCue) and missing.kind is NoCueKind.NOT_FOUND
     vague = ground_instruction(frame.rgb, "put it in the box", backend, transform)
     assert isinstance(vague, NoCue) and vague.kind is NoCueKind.UNPARSED
+
+
+def test_a_cut_tag_asks_to_look_again() -> None:
+    # A white sticker printed "2" on a light-blue bag, half covered by something grey.
+    image = np.full((120, 120, 3), (132, 170, 214), dtype=np.uint8)
+    cv2.rectangle(image, (40, 40), (80, 80), (250, 250, 250), -1)
+    cv2.putText(image, "2", (50, 72), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (10, 10, 10), 3, cv2.LINE_AA)
+    cv2.rectangle(image, (60, 30), (100, 100), (110, 112, 118), -1)
+    transform = PolicyImageTransform(120, 120)
+    hidden = ground_instruction(image, "order number 2", OfflineBackend(), transform)
+    assert isinstance(hidden, NoCue) and hidden.kind is NoCueKind.HIDDEN, hidden
+    clear = np.full((120, 120, 3), (132, 170, 214), dtype=np.uint8)
+    absent = ground_instruction(clear, "order number 2", OfflineBackend(), transform)
+    assert isinstance(absent, NoCue) and absent.kind is NoCueKind.NOT_FOUND

@@ -62,8 +62,10 @@ def test_parse_repairs_what_models_emit() -> None:
 @pytest.fixture(scope="module")
 def scene_frame() -> tuple[Scene, Frame]:
     scene = build_scene(Setting.II, 21, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    # The bags alone (the arm's waiting pose can stand in front of them): these tests are
+    # about the decode path, not occlusion.
     frame = Renderer(PiperKinematics.from_profile("piper")).render(
-        scene.world, scene.third_person.camera(0), with_ids=True
+        scene.world, scene.third_person.camera(0), with_ids=True, draw_arm=False
     )
     return scene, frame
 

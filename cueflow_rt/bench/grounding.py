@@ -65,6 +65,7 @@ class CellResult:
     ious: list[float] = field(default_factory=list)
     peak_hits: int = 0
     times_ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)  # process CPU time: robust to load
     # Setting III: frames where the target's printed digits are wholly in view (no other
     # object in front of the sticker's inner part), and how many of those were grounded.
     tag_visible_n: int = 0
@@ -96,6 +97,7 @@ class CellResult:
             "cue_peak_on_target": round(self.peak_hits / self.n, 4) if self.n else None,
             "median_iou": med(self.ious),
             "median_ground_ms": med(self.times_ms),
+            "median_ground_cpu_ms": med(self.cpu_ms),
             "tag_visible_n": self.tag_visible_n,
             "tag_visible_top1": (
                 round(self.tag_visible_correct / self.tag_visible_n, 4)
@@ -103,7 +105,7 @@ class CellResult:
                 else None
             ),
             "tag_hidden_by_arm": self.tag_hidden_by_arm,
-            "misses": self.misses[:20],
+            "misses": self.misses,
         }
 
 
@@ -176,9 +178,10 @@ def score_frame(
         if visible
         else ""
     )
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = backend.ground(frame.rgb, parsed.target)
     cell.times_ms.append((time.perf_counter() - t0) * 1e3)
+    cell.cpu_ms.append((time.process_time() - c0) * 1e3)
     kind = type(result).__name__
     cell.outcomes[kind] = cell.outcomes.get(kind, 0) + 1
     if not isinstance(result, Grounded):
@@ -406,6 +409,7 @@ def merge(cells: Sequence[CellResult]) -> list[CellResult]:
         m.tag_visible_correct += c.tag_visible_correct
         m.tag_hidden_by_arm += c.tag_hidden_by_arm
         m.times_ms += c.times_ms
+        m.cpu_ms += c.cpu_ms
         m.misses += c.misses
     return list(out.values())
 
@@ -418,7 +422,8 @@ def _print_row(s: dict[str, object]) -> None:
         f"{s['setting']!s:<8}{s['viewpoint']!s:<13}{s['condition']!s:<22}{s['n']!s:>5}"
         f"{fmt(s['top1_accuracy'], '.3f'):>8}{fmt(s['median_centroid_error_patches'], '.3f'):>10}"
         f"{fmt(s['cue_peak_on_target'], '.3f'):>7}{fmt(s['median_iou'], '.3f'):>7}"
-        f"{fmt(s['median_ground_ms'], '.1f'):>7}{s['wrong_object']!s:>7}"
+        f"{fmt(s['median_ground_ms'], '.1f'):>7}{fmt(s['median_ground_cpu_ms'], '.1f'):>7}"
+        f"{s['wrong_object']!s:>7}"
         + (
             f"   digits in view: {s['tag_visible_n']}, top-1 {fmt(s['tag_visible_top1'], '.3f')};"
             f" arm over digits: {s['tag_hidden_by_arm']}"
@@ -527,7 +532,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     summaries = [c.summary() for c in merged if not c.condition.startswith("occlusion:")]
     print(
         f"{'setting':<8}{'viewpoint':<13}{'condition':<22}{'n':>5}{'top-1':>8}{'cent.err':>10}"
-        f"{'peak':>7}{'IoU':>7}{'ms':>7}{'wrong':>7}"
+        f"{'peak':>7}{'IoU':>7}{'ms':>7}{'cpu ms':>7}{'wrong':>7}"
     )
     for s in summaries:
         _print_row(s)

@@ -42,6 +42,9 @@ _SHEAR = (-0.25, 0.0, 0.25)  # horizontal shear: the same sticker seen from the 
 # (or under a dim lamp) still counts; ink is far darker than any paper.
 PAPER_HSV = ((0, 0, 100), (180, 45, 255))
 INK_MAX_VALUE = 90
+# A glyph whose surrounding ring is up to this fraction not-paper (an occluder touching one
+# corner) is still read, with the bare-glyph thresholds; beyond it the glyph counts as cut.
+TOUCH_MAX_RING_FRACTION = 0.12
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,6 +164,28 @@ def _read_rectified(
     return glyphs or None
 
 
+def _numbers(glyphs: list[_Glyph]) -> list[list[_Glyph]]:
+    """Glyphs on one paper component, left to right, grouped into numbers: digits of one number
+    sit side by side (gap under one glyph height, rows overlapping). Two stickers can share a
+    paper component (a light-grey occluder touching both): their digits are far apart."""
+    out: list[list[_Glyph]] = []
+    for g in sorted(glyphs, key=lambda g: g[3][0]):
+        x, y, _, gh = g[3]
+        if out:
+            px, py, pw, ph = out[-1][-1][3]
+            gap = x - (px + pw)
+            rows_overlap = min(y + gh, py + ph) - max(y, py) > 0.5 * min(gh, ph)
+            if gap < max(gh, ph) and rows_overlap:
+                out[-1].append(g)
+                continue
+        out.append([g])
+    return out
+
+
+def _overlaps(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
 def _similar_glyphs(stats: npt.NDArray[np.int32], i: int) -> npt.NDArray[np.int64]:
     """Ink components that could be another digit next to component ``i``."""
     h, area = int(stats[i, cv2.CC_STAT_HEIGHT]), int(stats[i, cv2.CC_STAT_AREA])
@@ -169,50 +194,110 @@ def _similar_glyphs(stats: npt.NDArray[np.int32], i: int) -> npt.NDArray[np.int6
     return np.flatnonzero(ok)
 
 
+# digit, score, margin, box (x, y, w, h), touched by an occluder
+_Glyph = tuple[int, float, float, tuple[int, int, int, int], bool]
+
+
+@dataclass(frozen=True, eq=False)
+class TagScan:
+    readings: list[TagReading]
+    # Boxes (x0, y0, x1, y1) of ink blobs on paper that were refused because something other
+    # than paper touches them: digits an occluder cuts. The number asked for may be one of them.
+    cut_glyphs: list[tuple[int, int, int, int]]
+
+
 def find_tags(image: RgbImage, min_glyph_height_px: int = 6) -> list[TagReading]:
     """Every sticker with whole, readable ink in the image."""
+    return scan_tags(image, min_glyph_height_px).readings
+
+
+def scan_tags(image: RgbImage, min_glyph_height_px: int = 6) -> TagScan:
+    """Every sticker with whole, readable ink in the image, and the cut glyphs that were refused."""
     hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
     paper = cv2.inRange(hsv, PAPER_HSV[0], PAPER_HSV[1])
     ink = (hsv[..., 2] < INK_MAX_VALUE).astype(np.uint8)
     _, paper_labels, paper_stats, _ = cv2.connectedComponentsWithStats(paper, connectivity=8)
-    n_ink, ink_labels, raw_stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
-    ink_stats: npt.NDArray[np.int32] = np.asarray(raw_stats, dtype=np.int32)
     h, w = ink.shape
-    glyphs_by_sticker: dict[int, list[tuple[int, float, float, tuple[int, int, int, int]]]] = {}
-    for i in range(1, n_ink):
-        x, y, bw, bh, area = (int(v) for v in ink_stats[i])
+    glyphs_by_sticker: dict[int, list[_Glyph]] = {}
+    cut: list[tuple[int, int, int, int]] = []
+
+    def consider(labels: npt.NDArray[np.int32], stats: npt.NDArray[np.int32], i: int) -> bool:
+        """Read blob ``i`` as a glyph; True when it was read (else it may be split below)."""
+        x, y, bw, bh, area = (int(v) for v in stats[i])
         if bh < min_glyph_height_px or area < 6 or bw > 3 * bh:
-            continue
+            return False
         x0, y0 = max(x - 3, 0), max(y - 3, 0)
         x1, y1 = min(x + bw + 3, w), min(y + bh + 3, h)
-        blob = (ink_labels[y0:y1, x0:x1] == i).astype(np.uint8)
+        blob = (labels[y0:y1, x0:x1] == i).astype(np.uint8)
         near = cv2.dilate(blob, np.ones((3, 3), np.uint8))
         far = cv2.dilate(blob, np.ones((5, 5), np.uint8))
         ring = (far > 0) & (near == 0)
         if not ring.any() or x0 == 0 or y0 == 0 or x1 == w or y1 == h:
-            continue
+            return False
         ring_labels = paper_labels[y0:y1, x0:x1][ring]
+        if not np.any(ring_labels):
+            return False
         # Ring pixels may be paper, or ink of a neighbouring glyph of similar size ("12");
         # anything else (the arm, a bag, the table) means the glyph is cut or not on a sticker.
-        neighbours = ink_labels[y0:y1, x0:x1][ring]
-        foreign = (ring_labels == 0) & ~np.isin(neighbours, _similar_glyphs(ink_stats, i))
-        if np.any(foreign) or not np.any(ring_labels):
-            continue
+        neighbours = labels[y0:y1, x0:x1][ring]
+        foreign = (ring_labels == 0) & ~np.isin(neighbours, _similar_glyphs(stats, i))
         # Paper around a glyph is one evenly lit surface; a grey occluder next to white paper
         # (the arm passes the paper test when the light is dim) is much darker than it.
         ring_v = hsv[y0:y1, x0:x1, 2][ring].astype(np.float32)
-        if ring_v.min() < 0.75 * float(np.percentile(ring_v, 90)):
-            continue
-        sticker = int(np.bincount(ring_labels[ring_labels > 0]).argmax())
-        if area > 0.5 * paper_stats[sticker, cv2.CC_STAT_AREA]:
-            continue  # a dark object in front of something white, not ink on a sticker
+        paper_v = ring_v[ring_labels > 0]
+        dim = (ring_labels > 0) & (ring_v < 0.75 * float(np.percentile(paper_v, 90)))
+        bad = float(np.mean(foreign | dim))
+        on_paper = int(np.bincount(ring_labels[ring_labels > 0]).argmax())
+        if area > 0.5 * paper_stats[on_paper, cv2.CC_STAT_AREA]:
+            return False  # a dark object in front of something white, not ink on a sticker
+        if bad > TOUCH_MAX_RING_FRACTION:
+            # Mostly paper around it, and no bigger than a glyph on that paper: a cut digit.
+            if np.mean(ring_labels > 0) >= 0.5 and bh <= paper_stats[on_paper, cv2.CC_STAT_HEIGHT]:
+                cut.append((x, y, x + bw, y + bh))
+            return False
         digit, score, margin = read_glyph(blob)
-        if digit >= 0:
-            glyphs_by_sticker.setdefault(sticker, []).append((digit, score, margin, (x, y, bw, bh)))
+        if digit < 0:
+            return False
+        glyphs_by_sticker.setdefault(on_paper, []).append(
+            (digit, score, margin, (x, y, bw, bh), bad > 0)
+        )
+        return True
+
+    n_ink, raw_labels, raw_stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
+    ink_labels: npt.NDArray[np.int32] = np.asarray(raw_labels, dtype=np.int32)
+    ink_stats: npt.NDArray[np.int32] = np.asarray(raw_stats, dtype=np.int32)
+    read = np.zeros(n_ink, dtype=bool)
+    for i in range(1, n_ink):
+        read[i] = consider(ink_labels, ink_stats, i)
+    # A glyph that an occluder's dark outline touches is one ink blob with the occluder. The
+    # glyph still lies in a hole of the paper (closed over the one- or two-pixel contact), the
+    # occluder outside it: split such blobs along the paper's holes and read the pieces.
+    closed = cv2.morphologyEx(paper, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    _, outside_labels = cv2.connectedComponents((closed == 0).astype(np.uint8), connectivity=4)
+    edge = np.unique(
+        np.concatenate(
+            [outside_labels[0], outside_labels[-1], outside_labels[:, 0], outside_labels[:, -1]]
+        )
+    )
+    holes = ((closed == 0) & ~np.isin(outside_labels, edge)).astype(np.uint8)
+    # The closing also takes thin strokes for paper: give the holes their one pixel back.
+    holes = cv2.dilate(holes, np.ones((3, 3), np.uint8))
+    merged = ~read[ink_labels] & (ink_labels > 0)
+    n_split, raw_split_labels, raw_split, _ = cv2.connectedComponentsWithStats(
+        (merged & (holes > 0)).astype(np.uint8), connectivity=8
+    )
+    split_labels: npt.NDArray[np.int32] = np.asarray(raw_split_labels, dtype=np.int32)
+    split_stats: npt.NDArray[np.int32] = np.asarray(raw_split, dtype=np.int32)
+    for i in range(1, n_split):
+        consider(split_labels, split_stats, i)
 
     out: list[TagReading] = []
-    for sticker, glyphs in glyphs_by_sticker.items():
-        glyphs.sort(key=lambda g: g[3][0])
+    groups = [
+        (sticker, group)
+        for sticker, glyphs in glyphs_by_sticker.items()
+        for group in _numbers(glyphs)
+    ]
+    for sticker, glyphs in groups:
         xs = [g[3][0] for g in glyphs] + [g[3][0] + g[3][2] for g in glyphs]
         ys = [g[3][1] for g in glyphs] + [g[3][1] + g[3][3] for g in glyphs]
         # The sticker is the paper around the glyphs -- but only near them: a white bag touching
@@ -233,7 +318,9 @@ def find_tags(image: RgbImage, min_glyph_height_px: int = 6) -> list[TagReading]
         mask[sy : sy + sh, sx : sx + sw] = filled
         readings = [(g[0], g[1], g[2]) for g in glyphs]
         rectified = False
-        corners = _sticker_corners(filled)
+        # A glyph an occluder touches is read as it is, never through a rectification (which
+        # would need the whole sticker); the stricter thresholds for bare glyphs apply.
+        corners = None if any(g[4] for g in glyphs) else _sticker_corners(filled)
         if corners is not None:
             better = _read_rectified(image, corners + np.array([sx, sy]))
             if better is not None and len(better) == len(glyphs):
@@ -250,4 +337,5 @@ def find_tags(image: RgbImage, min_glyph_height_px: int = 6) -> list[TagReading]
                 rectified,
             )
         )
-    return out
+    unique_cut = [b for k, b in enumerate(cut) if not any(_overlaps(b, c) for c in cut[:k])]
+    return TagScan(out, unique_cut)

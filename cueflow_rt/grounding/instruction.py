@@ -30,11 +30,16 @@ DESCRIPTOR_WORDS: dict[str, tuple[str, ...]] = {
     "red": ("red", "crimson", "scarlet"),
     "brown": ("brown", "kraft"),
     "white": ("white",),
-    "green": ("green",),
+    "green": ("green", "lime"),
+    "teal": ("teal", "turquoise", "cyan"),
+    # Compound names first, so "navy blue" is navy and not also blue.
+    "navy": ("navy blue", "navy"),
     "blue": ("blue",),
     "yellow": ("yellow",),
     "orange": ("orange",),
-    "purple": ("purple", "violet"),
+    "purple": ("purple", "violet", "lilac"),
+    "magenta": ("magenta", "fuchsia"),
+    "maroon": ("maroon", "burgundy"),
     "grey": ("grey", "gray", "silver"),
     "pink": ("pink",),
 }
@@ -132,12 +137,18 @@ def _normalize(text: str) -> str:
 
 def _descriptors(text: str) -> list[str]:
     found: list[str] = []
-    for canonical, words in DESCRIPTOR_WORDS.items():
-        for word in words:
-            if re.search(rf"(?<![\w-]){re.escape(word)}(?![\w-])", text):
+    # Longest names first, each match blanked out: "navy blue" names one colour.
+    names = sorted(
+        ((w, c) for c, words in DESCRIPTOR_WORDS.items() for w in words), key=lambda wc: -len(wc[0])
+    )
+    for word, canonical in names:
+        pattern = rf"(?<![\w-]){re.escape(word)}(?![\w-])"
+        if re.search(pattern, text):
+            if canonical not in found:
                 found.append(canonical)
-                break
-    return found
+            text = re.sub(pattern, " ", text)
+    order = list(DESCRIPTOR_WORDS)
+    return sorted(found, key=order.index)
 
 
 def _tag_values(text: str) -> set[int]:

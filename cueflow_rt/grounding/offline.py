@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from cueflow_rt.grounding.digits import TagReading, find_tags
+from cueflow_rt.grounding.digits import TagReading, TagScan, scan_tags
 from cueflow_rt.grounding.instruction import TargetSpec
 from cueflow_rt.grounding.types import (
     Ambiguous,
@@ -38,12 +38,44 @@ DEFAULT_COLOUR_CLASSES: dict[str, tuple[HsvBox, ...]] = {
     "brown": (((7, 100, 35), (22, 255, 175)),),
 }
 
+# Plain colour words that are not one of the bags' descriptors ("the green bag", "the yellow
+# one"): hue bands of the usual colour names (OpenCV hue = degrees / 2), with saturation and value
+# floors that keep out the grey arm, the beige table and the olive wall. Where two names share a
+# hue they differ in saturation or value: orange is brown's saturated, bright sibling (S >= 205
+# against brown's ~176); navy is dark blue, maroon dark red (V <= 118: a face of a bright colour
+# turned from the light stays above that under the default light, not under a very dim one);
+# pink is red's pale, bright sibling. "white" is the same box as the plastic bag's class. Grey has
+# no box: from colour alone it is the arm.
+FREE_COLOUR_CLASSES: dict[str, tuple[HsvBox, ...]] = {
+    "white": (((0, 0, 138), (180, 32, 255)),),
+    "orange": (((8, 205, 90), (22, 255, 255)),),
+    "yellow": (((22, 120, 90), (34, 255, 255)),),
+    "green": (((35, 100, 45), (80, 255, 255)),),
+    "teal": (((80, 100, 45), (100, 255, 255)),),
+    "blue": (((100, 80, 45), (128, 255, 255)),),
+    "navy": (((105, 140, 30), (130, 255, 118)),),
+    "purple": (((128, 80, 45), (148, 255, 255)),),
+    "magenta": (((148, 150, 60), (165, 255, 255)),),
+    "pink": (((155, 60, 140), (180, 165, 255)), ((0, 60, 140), (4, 165, 255))),
+    "maroon": (((165, 170, 30), (180, 255, 118)), ((0, 170, 30), (4, 255, 118))),
+}
+
+# Fixtures of the scene that a free colour word must never ground to: the sim's drop-off crate is
+# dark green (hue 69, S ~168, V <= 135), inside "green". A deployment lists its own.
+DEFAULT_FIXTURES: dict[str, tuple[HsvBox, ...]] = {
+    "drop-off crate": (((64, 140, 40), (74, 200, 150)),),
+}
+
 
 @dataclass(frozen=True)
 class OfflineConfig:
     colour_classes: dict[str, tuple[HsvBox, ...]] = field(
         default_factory=lambda: dict(DEFAULT_COLOUR_CLASSES)
     )
+    free_colour_classes: dict[str, tuple[HsvBox, ...]] = field(
+        default_factory=lambda: dict(FREE_COLOUR_CLASSES)
+    )
+    fixtures: dict[str, tuple[HsvBox, ...]] = field(default_factory=lambda: dict(DEFAULT_FIXTURES))
     # Smallest object, as a fraction of the image area (a bag a quarter hidden by the arm at
     # the far edge of the workspace is still above it at 1280x720).
     min_area_fraction: float = 0.0004
@@ -76,14 +108,15 @@ class OfflineBackend:
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError("expected an RGB uint8 image (H, W, 3)")
         cfg = self.config
+        scan = scan_tags(image)
         tags = [
             t
-            for t in find_tags(image)
+            for t in scan.readings
             if (t.rectified and t.score >= cfg.min_tag_score and t.margin >= cfg.min_tag_margin)
             or (t.score >= cfg.min_bare_tag_score and t.margin >= cfg.min_bare_tag_margin)
         ]
         if target.tag_value is not None:
-            return self._ground_tag(image, tags, target.tag_value)
+            return self._ground_tag(image, tags, target.tag_value, scan)
         assert target.descriptor is not None
         return self._ground_colour(image, tags, target.descriptor)
 
@@ -92,14 +125,20 @@ class OfflineBackend:
     def _ground_colour(
         self, image: RgbImage, tags: list[TagReading], descriptor: str
     ) -> GroundingResult:
-        boxes = self.config.colour_classes.get(descriptor)
+        cfg = self.config
+        boxes = cfg.colour_classes.get(descriptor)
+        free = boxes is None
         if boxes is None:
-            known = ", ".join(sorted(self.config.colour_classes))
+            boxes = cfg.free_colour_classes.get(descriptor)
+        if boxes is None:
+            known = ", ".join(sorted({*cfg.colour_classes, *cfg.free_colour_classes}))
             return NotFound(f"no colour model for {descriptor!r} (known: {known})", self.name)
-        hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
-        mask = np.zeros(image.shape[:2], dtype=np.uint8)
-        for lo, hi in boxes:
-            mask |= np.asarray(cv2.inRange(hsv, lo, hi), dtype=np.uint8)
+        hsv = np.asarray(cv2.cvtColor(image, cv2.COLOR_RGB2HSV), dtype=np.uint8)
+        mask = _in_boxes(hsv, boxes)
+        if free:
+            # A plain colour word names an object, never the scene's fixtures.
+            for fixture in cfg.fixtures.values():
+                mask[_in_boxes(hsv, fixture) > 0] = 0
         for tag in tags:
             grown = cv2.dilate(tag.mask.astype(np.uint8), np.ones((5, 5), np.uint8))
             mask[grown > 0] = 0
@@ -157,12 +196,17 @@ class OfflineBackend:
 
     # -- tags -----------------------------------------------------------------------------------
 
-    def _ground_tag(self, image: RgbImage, tags: list[TagReading], value: int) -> GroundingResult:
+    def _ground_tag(
+        self, image: RgbImage, tags: list[TagReading], value: int, scan: TagScan
+    ) -> GroundingResult:
         matches = [i for i, t in enumerate(tags) if t.value == value]
         if not matches:
             seen = sorted({t.value for t in tags})
             what = ", ".join(map(str, seen)) if seen else "none"
-            return NotFound(f"no tag reads {value} (legible tags: {what})", self.name)
+            # A digit that something cuts is refused, not guessed; it may be the one asked for.
+            cut = len(scan.cut_glyphs)
+            hidden = f"; {cut} partly hidden digit{'s' if cut > 1 else ''}" if cut else ""
+            return NotFound(f"no tag reads {value} (legible tags: {what}{hidden})", self.name, cut)
         bags = self._bags_of_tags(image, tags)
         masks = [TargetMask.from_mask(bags[i], tags[i].score, f"order {value}") for i in matches]
         masks.sort(key=lambda m: -m.score)
@@ -240,6 +284,13 @@ class OfflineBackend:
             full[y0:y1, x0:x1] = (region > 0) | (sticker > 0)
             out.append(full)
         return out
+
+
+def _in_boxes(hsv: npt.NDArray[np.uint8], boxes: tuple[HsvBox, ...]) -> npt.NDArray[np.uint8]:
+    mask = np.zeros(hsv.shape[:2], dtype=np.uint8)
+    for lo, hi in boxes:
+        mask |= np.asarray(cv2.inRange(hsv, lo, hi), dtype=np.uint8)
+    return mask
 
 
 def _background_like(image: RgbImage) -> BoolMask:

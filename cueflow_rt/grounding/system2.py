@@ -21,6 +21,7 @@ from cueflow_rt.grounding.types import (
 class NoCueKind(enum.Enum):
     UNPARSED = "unparsed"  # the instruction names no single bag: ask again
     NOT_FOUND = "not_found"  # nothing in view matches: ask again, or look elsewhere
+    HIDDEN = "hidden"  # not found, but a candidate is partly hidden: clear the view, look again
     AMBIGUOUS = "ambiguous"  # several match: ask which
 
 
@@ -58,7 +59,8 @@ def ground_instruction(
         return NoCue(NoCueKind.UNPARSED, parsed.reason, None, parsed)
     result = backend.ground(image, parsed.target)
     if isinstance(result, NotFound):
-        return NoCue(NoCueKind.NOT_FOUND, result.reason, parsed, result)
+        kind = NoCueKind.HIDDEN if result.hidden_candidates else NoCueKind.NOT_FOUND
+        return NoCue(kind, result.reason, parsed, result)
     if isinstance(result, Ambiguous):
         return NoCue(NoCueKind.AMBIGUOUS, result.reason, parsed, result)
     cue = make_cue(transform, result.target.mask, cue_config)

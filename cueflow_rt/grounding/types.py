@@ -61,6 +61,9 @@ class Grounded:
 class NotFound:
     reason: str
     backend: str = ""
+    # Things that might be the target but are partly hidden (a tag whose digits an occluder
+    # cuts): when > 0, clearing the view (moving the arm away) and looking again may find it.
+    hidden_candidates: int = 0
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,10 @@ Convention = Literal["relative_1000", "absolute_resized", "absolute"]
 
 
 class TextGenerator(Protocol):
+    """A vision-language model: the raw reply to one image and prompt. A generator may also
+    carry ``convention`` (how its boxes are written) and ``last_input_size`` (the (W', H') its
+    processor fed the model for the latest image), which ``VlmBackend`` reads when present."""
+
     def generate(self, image: RgbImage, prompt: str) -> str: ...
 
 
@@ -178,19 +182,25 @@ class VlmBackend:
         self,
         generator: TextGenerator,
         segmenter: BoxSegmenter,
-        convention: Convention = "relative_1000",
+        convention: Convention | None = None,
         duplicate_iou: float = 0.7,
     ) -> None:
+        """``convention`` defaults to the generator's own (``Qwen3VlGenerator`` knows it from the
+        model's config), else Qwen3-VL's 0-1000 relative boxes."""
         self.generator = generator
         self.segmenter = segmenter
-        self.convention = convention
+        own = getattr(generator, "convention", None)
+        self.convention: Convention = convention or own or "relative_1000"
         self.duplicate_iou = duplicate_iou
 
     def ground(self, image: RgbImage, target: TargetSpec) -> GroundingResult:
         reply = self.generator.generate(image, grounding_prompt(target))
         h, w = image.shape[:2]
+        resized = getattr(self.generator, "last_input_size", None)
+        if self.convention == "absolute_resized" and resized is None:
+            return NotFound("the generator did not say what size it fed the model", self.name)
         boxes: list[ParsedBox] = []
-        for b in parse_boxes(reply, (w, h), self.convention):
+        for b in parse_boxes(reply, (w, h), self.convention, resized):
             if all(box_iou(b.box, kept.box) < self.duplicate_iou for kept in boxes):
                 boxes.append(b)
         if not boxes:
@@ -216,8 +226,18 @@ def _transformers() -> Any:
         raise ImportError("the VLM backend needs `pip install transformers`") from e
 
 
+# How each Qwen-VL generation writes its boxes (docs/grounding.md, the coordinate table).
+MODEL_CONVENTIONS: dict[str, Convention] = {
+    "qwen3_vl": "relative_1000",
+    "qwen3_vl_moe": "relative_1000",
+    "qwen2_5_vl": "absolute_resized",
+    "qwen2_vl": "relative_1000",
+}
+
+
 class Qwen3VlGenerator:
-    """A Qwen3-VL-class model from a local directory, through transformers (imported here)."""
+    """A Qwen-VL-class model (Qwen3-VL; Qwen2.5-VL and Qwen2-VL load the same way) from a local
+    directory, through transformers (imported here). Greedy decoding."""
 
     def __init__(
         self, model_dir: str | Path, device: str = "cpu", max_new_tokens: int = 256
@@ -230,10 +250,19 @@ class Qwen3VlGenerator:
         self.model = tf.AutoModelForImageTextToText.from_pretrained(
             path, local_files_only=True, dtype="auto"
         ).to(device)
+        self.model.eval()
+        model_type = str(getattr(self.model.config, "model_type", ""))
+        if model_type not in MODEL_CONVENTIONS:
+            known = ", ".join(MODEL_CONVENTIONS)
+            raise ValueError(f"unsupported model type {model_type!r} (known: {known})")
+        self.convention: Convention = MODEL_CONVENTIONS[model_type]
         self.device = device
         self.max_new_tokens = max_new_tokens
+        self.last_input_size: tuple[int, int] | None = None
 
-    def generate(self, image: RgbImage, prompt: str) -> str:
+    def inputs(self, image: RgbImage, prompt: str) -> Any:
+        """The processor's tensors for one image and prompt (chat template, generation prompt
+        added); also records the size the image was resized to."""
         pil = importlib.import_module("PIL.Image").fromarray(image)
         messages = [
             {
@@ -248,9 +277,23 @@ class Qwen3VlGenerator:
             return_dict=True,
             return_tensors="pt",
         ).to(self.device)
-        out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
-        new_tokens = out[:, inputs["input_ids"].shape[1] :]
+        _, grid_h, grid_w = (int(v) for v in inputs["image_grid_thw"][0])
+        patch = int(self.processor.image_processor.patch_size)
+        self.last_input_size = (grid_w * patch, grid_h * patch)
+        return inputs
+
+    def decode(self, sequences: Any, prompt_length: int) -> str:
+        """The reply text of ``generate``'s output: the prompt's ids stripped, special tokens
+        dropped."""
+        new_tokens = sequences[:, prompt_length:]
         return str(self.processor.batch_decode(new_tokens, skip_special_tokens=True)[0])
+
+    def generate(self, image: RgbImage, prompt: str) -> str:
+        torch = importlib.import_module("torch")
+        inputs = self.inputs(image, prompt)
+        with torch.no_grad():
+            out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
+        return self.decode(out, int(inputs["input_ids"].shape[1]))
 
 
 class Sam2Segmenter:
