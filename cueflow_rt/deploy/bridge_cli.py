@@ -136,8 +136,8 @@ def _run(args: argparse.Namespace) -> int:
         stack.callback(cameras.close)
         bus = open_bus(profile.can.interface, profile.can.channel,
                        can_filters=BRIDGE_FEEDBACK_FILTERS)  # fmt: skip
+        stack.callback(bus.shutdown)  # after the bridge's exit (LIFO): it may still tick
         arm = stack.enter_context(ArmBridge(profile, bus))
-        stack.callback(bus.shutdown)
         arm.configure()
         config = LoopConfig(
             args.instruction,

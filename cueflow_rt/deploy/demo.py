@@ -72,6 +72,7 @@ class DemoOptions:
     video: bool = True
     snapshot_every: int = 5  # observations between the frames kept for the strip and video
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
+    request_timeout_s: float = 0.5  # a later reply is a stall: reconnect
 
 
 @dataclass
@@ -130,7 +131,9 @@ def run_demo(options: DemoOptions) -> DemoResult:
     frames: list[tuple[float, npt.NDArray[np.uint8], npt.NDArray[np.uint8]]] = []
     session: TaskSession | None = None
     sim: SimTask | None = None
-    with ServerThread(PolicyServer(policy, ServerConfig(host="127.0.0.1", port=0))) as server:
+    server = ServerThread(PolicyServer(policy, ServerConfig(host="127.0.0.1", port=0)))
+    server.__enter__()
+    try:
         link = ClientLink(server.uri)
         checker = ServerChecker(profile)
         try:
@@ -153,6 +156,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
                 options.instruction,
                 f"demo-{stamp}",
                 action_hz=profile.rates.action_hz,
+                request_timeout_s=options.request_timeout_s,
                 episode_time_limit_s=options.time_limit_s,
             )
             try:
@@ -164,10 +168,15 @@ def run_demo(options: DemoOptions) -> DemoResult:
                 arm.close()
                 bus.shutdown()
                 sim.stop_emulator()
-        except (DeployError, ActionSpecMismatchError, CueflowError, TimeoutError) as caught:
+        except (DeployError, ActionSpecMismatchError, CueflowError) as caught:
             error = caught
         finally:
             link.close()
+    finally:
+        try:
+            server.__exit__(None, None, None)
+        except TimeoutError:  # a slow shutdown must not cost the run folder
+            print("cueflow demo: the policy server was slow to shut down", file=sys.stderr)
     return _write_outputs(options, run_dir, session, sim, frames, error, predictor)
 
 

@@ -9,6 +9,7 @@ __all__ = [
     "DeployError",
     "LinkLostError",
     "ReturnMotionError",
+    "RunInterruptedError",
     "ServerRefusedError",
     "ServerSpecMismatchError",
     "SimCheckpointRefusedError",
@@ -46,6 +47,11 @@ class ServerRefusedError(DeployError):
 class TaskRefusedError(DeployError):
     """System 2 could not ground the instruction (not found, unparsed, ambiguous): nothing
     moved. Ask the user again."""
+
+
+class RunInterruptedError(DeployError):
+    """The run ended before the task did (a signal, or the run's own time cap); the arm was
+    stopped by the arm bridge's fault tiers."""
 
 
 class ReturnMotionError(DeployError):

@@ -50,6 +50,7 @@ from cueflow_rt._rust import CueflowError
 from cueflow_rt.deploy.cameras import CameraRig, Capture
 from cueflow_rt.deploy.check import ServerContract
 from cueflow_rt.deploy.errors import (
+    CameraError,
     LinkLostError,
     ReturnMotionError,
     ServerRefusedError,
@@ -309,7 +310,7 @@ class ObservationLoop:
         k_obs, epoch, fence = queue.next_step, self.guard.epoch, self._fence
         capture = self.cameras.capture(now, full_frame=want_full)
         if want_full and capture.first_frame is None:
-            raise ServerRefusedError("the cameras gave no full frame for grounding")
+            raise CameraError("the cameras gave no full frame for grounding")
         obs = self._observation(capture, state)
         if self.config.rtc and self._skip_rtc:
             self._skip_rtc = False

@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
+from cueflow_rt.deploy.errors import RunInterruptedError
 from cueflow_rt.deploy.link import StallGuard
 from cueflow_rt.deploy.loop import ObservationLoop
 
@@ -160,5 +161,8 @@ def run_task(
     if failure:
         raise failure[0]
     if not loop.finished:
-        loop_time = math.inf if max_seconds is None else max_seconds
-        raise TimeoutError(f"the task did not finish within {loop_time} s")
+        cap = math.inf if max_seconds is None else max_seconds
+        raise RunInterruptedError(
+            f"the run ended before the task (cap {cap} s; bridge {arm.state.value}, "
+            f"stop fault {None if arm.stop_fault is None else arm.stop_fault.value})"
+        )
