@@ -5,9 +5,10 @@
 model hub by name, which tests never touch. The stand-in has LeRobot 0.4.4's call signatures,
 tensor shapes, dict KV cache and sampling loop (accumulated float32 time, in-place Euler).
 
-Checked: the wrapped, runtime-integrated chunk equals the model's own ``sample_actions`` for
-the same noise (1e-5, both integrators); a zero-initialised adapter leaves the chunk bit for
-bit; the feature is exactly what ``action_out_proj`` receives; and ``cueflow train adapter
+Checked: the model's own loop driven through the wrapper equals its ``sample_actions`` bit for
+bit, and the runtime's integrators agree with it to float32 time round-off (mean 1e-5, max
+5e-5: LeRobot 0.4 accumulates its time, the runtime recomputes 1 - k/N); a zero-initialised
+adapter leaves the chunk bit for bit; the feature is exactly what ``action_out_proj`` receives; and ``cueflow train adapter
 --base lerobot:DIR --dataset lerobot:ROOT`` runs 3 steps on a LeRobot v3.0 dataset (parquet +
 mp4) written here, changing only the adapter.
 """
@@ -83,14 +84,42 @@ def test_spec_and_protocol(policy: LeRobotFlowPolicy) -> None:
     assert (s.feature_dim, s.num_steps, s.time_convention) == (24, 10, "noise_at_1")
 
 
+def lerobot_loop(
+    policy: LeRobotFlowPolicy, prefix: Any, eps: torch.Tensor, accumulate: bool
+) -> torch.Tensor:
+    """LeRobot 0.4's Euler loop driven through the wrapper's ``step``: float32 ``dt``, in-place
+    update, and the time either accumulated in float32 (``time += dt``, as the model does) or
+    recomputed as the runtime's ``1 - k/N``."""
+    n = policy.spec.num_steps
+    dt = torch.tensor(-1.0 / n, dtype=torch.float32)
+    x = eps.clone()
+    time = torch.tensor(1.0, dtype=torch.float32)
+    for k in range(n):
+        t = time if accumulate else torch.tensor(1.0 - k / n, dtype=torch.float32)
+        v, _ = policy.step(prefix, x, t.expand(x.shape[0]))
+        x += dt * v
+        time += dt
+    return x
+
+
 def test_wrapped_sampling_equals_the_models_own(policy: LeRobotFlowPolicy) -> None:
     obs, eps = observation(), noise()
     reference = policy.model_sample(obs, eps)
     prefix = policy.encode_prefix(obs)
+    # The wrapper's prefix and step are the model's: its own loop through them, bit for bit.
+    assert torch.equal(lerobot_loop(policy, prefix, eps, accumulate=True), reference)
+    # The runtime's integrators (tau_k = 1 - k/N from integers) agree with the model's chunk
+    # to 1e-5 per element on average and 5e-5 at worst. The whole gap is the time values:
+    # LeRobot 0.4 accumulates float32 time (1 ulp-scale drift), and its time embedding's
+    # shortest period (4e-3) magnifies that. With the runtime's times the same loop matches
+    # the integrators to 1e-6.
+    fresh_loop = lerobot_loop(policy, prefix, eps, accumulate=False)
     for integrator in ("rust", "torch"):
         chunk = sample_actions(policy, prefix, eps, integrator=integrator)
-        torch.testing.assert_close(chunk, reference, atol=1e-5, rtol=0)
-    assert torch.equal(eps, noise())  # neither loop wrote the caller's noise
+        torch.testing.assert_close(chunk, fresh_loop, atol=1e-6, rtol=0)
+        torch.testing.assert_close(chunk, reference, atol=5e-5, rtol=0)
+        assert float((chunk - reference).abs().mean()) < 1e-5
+    assert torch.equal(eps, noise())  # no loop wrote the caller's noise
     assert (reference - eps).abs().max() > 0.1  # the flow moved the chunk
 
     # The check can fail: the same loop with the time reversed (t = 1 - tau) lands elsewhere.

@@ -197,9 +197,11 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
                 )
         if bgr is None:
             raise RuntimeError(f"camera {key}: frame {row} does not decode")
+        image = np.asarray(bgr, dtype=np.uint8)
         if self.image_size is not None:
-            bgr = cv2.resize(bgr, (self.image_size, self.image_size), interpolation=cv2.INTER_AREA)
-        rgb: npt.NDArray[np.uint8] = bgr[:, :, ::-1].transpose(2, 0, 1).copy()
+            size = (self.image_size, self.image_size)
+            image = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), np.uint8)
+        rgb: npt.NDArray[np.uint8] = image[:, :, ::-1].transpose(2, 0, 1).copy()
         return rgb
 
     # ---- Dataset ---------------------------------------------------------------------------

@@ -204,7 +204,7 @@ class LeRobotFlowPolicy:
         self.inputs = inputs
         self.actions = actions
         self._out_proj = out_proj
-        self._step_signature = inspect.signature(self._flow.denoise_step)
+        self._step_signature = inspect.signature(_method(model, "denoise_step"))
         self._spec = PolicySpec(
             horizon=horizon,
             action_dim=action_dim,
@@ -300,6 +300,13 @@ class LeRobotFlowPolicy:
         with torch.no_grad():
             out: torch.Tensor = self._flow.sample_actions(*self.inputs(obs), noise=noise.clone())
         return out
+
+
+def _method(obj: object, name: str) -> Callable[..., Any]:
+    method: Callable[..., Any] = getattr(obj, name)
+    if not callable(method):
+        raise TypeError(f"{name} is not callable")
+    return method
 
 
 def _cache_length(arguments: dict[str, Any]) -> int | None:

@@ -40,7 +40,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -139,7 +139,7 @@ class Layer(nn.Module):
 
     def heads(self, proj: nn.Linear, x: torch.Tensor) -> torch.Tensor:
         out: torch.Tensor = proj(x)
-        return out.unflatten(-1, (-1, self.head_dim))
+        return out.reshape(*out.shape[:-1], -1, self.head_dim)
 
     def finish(self, x: torch.Tensor, attended: torch.Tensor) -> torch.Tensor:
         x = x + self.o_proj(attended)
@@ -186,7 +186,7 @@ class StandinVLMWithExpert(nn.Module):
         if prefix is not None and suffix is None:  # the prefix pass
             cache: KVCache = {}
             x = prefix
-            for i, layer in enumerate(self.vlm_layers):
+            for i, layer in enumerate(cast(list[Layer], list(self.vlm_layers))):
                 h = layer.input_layernorm(x)
                 q = rotate(layer.heads(layer.q_proj, h), position_ids)
                 k = rotate(layer.heads(layer.k_proj, h), position_ids)
@@ -199,7 +199,7 @@ class StandinVLMWithExpert(nn.Module):
             raise ValueError("the stand-in runs the prefix alone, or the suffix on a cache")
         x = suffix
         p = past_key_values[0]["key_states"].shape[1]
-        for i, layer in enumerate(self.expert_layers):
+        for i, layer in enumerate(cast(list[Layer], list(self.expert_layers))):
             h = layer.input_layernorm(x)
             q = rotate(layer.heads(layer.q_proj, h), position_ids)
             pk, pv = past_key_values[i]["key_states"], past_key_values[i]["value_states"]
