@@ -310,6 +310,11 @@ def scan_tags(image: RgbImage, min_glyph_height_px: int = 6) -> TagScan:
         sx, sy = max(px, gx0 - reach), max(py, gy0 - reach)
         sw, sh = min(px + pw, gx1 + reach) - sx, min(py + ph, gy1 + reach) - sy
         region = paper_labels[sy : sy + sh, sx : sx + sw] == sticker
+        # The sticker is one evenly lit sheet: a light-grey occluder joined to its paper (it
+        # passes the paper test) is much darker than the sheet and stays out of the tag.
+        v = hsv[sy : sy + sh, sx : sx + sw, 2]
+        if region.any():
+            region &= v >= 0.8 * float(np.percentile(v[region], 90))
         mask = np.zeros((h, w), dtype=np.uint8)
         # The sticker with its ink: fill the holes the glyphs leave in the paper.
         filled = region.astype(np.uint8)

@@ -248,8 +248,7 @@ class OfflineBackend:
             inner = cv2.dilate(sticker, np.ones((3, 3), np.uint8))
             seed = cv2.dilate(sticker, np.ones((k, k), np.uint8)) > 0
             ring = seed & (inner == 0)
-            ref = np.median(chroma[ring], axis=0)
-            ref_total = float(np.median(total[ring]))
+            ref, ref_total = _surrounding_colour(chroma, total, ring, (tx - x0, ty - y0), cfg)
             d = chroma - ref
             bag_like = (
                 (d[..., 0] ** 2 + d[..., 1] ** 2 < cfg.bag_chromaticity_tolerance**2)
@@ -284,6 +283,41 @@ class OfflineBackend:
             full[y0:y1, x0:x1] = (region > 0) | (sticker > 0)
             out.append(full)
         return out
+
+
+def _surrounding_colour(
+    chroma: npt.NDArray[np.float32],
+    total: npt.NDArray[np.float32],
+    ring: BoolMask,
+    centre: tuple[float, float],
+    cfg: OfflineConfig,
+) -> tuple[npt.NDArray[np.float32], float]:
+    """Chromaticity and brightness of what surrounds a sticker: the bag it is stuck on. An
+    occluder (the arm) can fill part of the ring; the bag is what lies around the sticker on the
+    most sides. The ring's pixels are split in two by colour; when the two differ, the one that
+    covers more of the directions around the sticker is the bag."""
+    pixels = chroma[ring]
+    bright = total[ring]
+    ref = np.median(pixels, axis=0)
+    if len(pixels) < 16:
+        return np.asarray(ref, dtype=np.float32), float(np.median(bright))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1e-4)
+    _, labels, centres = cv2.kmeans(
+        np.ascontiguousarray(pixels, dtype=np.float32), 2, None, criteria, 1, cv2.KMEANS_PP_CENTERS
+    )
+    if float(np.linalg.norm(centres[0] - centres[1])) < cfg.bag_chromaticity_tolerance:
+        return np.asarray(ref, dtype=np.float32), float(np.median(bright))
+    ys, xs = np.nonzero(ring)
+    angle = np.arctan2(ys - centre[1], xs - centre[0])
+    sector = ((angle + np.pi) / (2 * np.pi) * 12).astype(np.int64) % 12
+    labels = labels.reshape(-1)
+    cover = [len(np.unique(sector[labels == c])) for c in (0, 1)]
+    best = int(np.argmax(cover)) if cover[0] != cover[1] else int(np.bincount(labels).argmax())
+    mine = labels == best
+    return (
+        np.asarray(np.median(pixels[mine], axis=0), dtype=np.float32),
+        float(np.median(bright[mine])),
+    )
 
 
 def _in_boxes(hsv: npt.NDArray[np.uint8], boxes: tuple[HsvBox, ...]) -> npt.NDArray[np.uint8]:
