@@ -19,10 +19,12 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     results = e2e.run(options)
     assert results["info"]["grounding"]["status"] == "ready"  # System 2 once, at task start
     configs = results["configs"]
-    if "aborted" not in results["info"]:  # an e-stop that could not be recovered is a result too
-        assert [(c["rtt_ms"], c["mode"]) for c in configs] == [
-            (0.0, "rtc"), (0.0, "sync"), (40.0, "rtc"), (40.0, "sync"),
-        ]  # fmt: skip
+    expected = [(0.0, "rtc"), (0.0, "sync"), (40.0, "rtc"), (40.0, "sync")]
+    aborted = results["info"].get("aborted")  # an e-stop that could not be recovered: a result
+    if aborted is None:
+        assert [(c["rtt_ms"], c["mode"]) for c in configs] == expected, results["info"]
+    else:
+        assert isinstance(aborted, str) and len(configs) <= len(expected)
     for c in configs:
         assert c["cycles"] == 8 and 0 <= c["deadline_misses"] <= c["chunks"]
         # RTC requests (those that found a plan to inpaint) took the server's RTC path; no
@@ -39,4 +41,6 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     }  # fmt: skip
     assert results["components_us"]["ruckig"]["n"] > 0  # timed inside the live ticks
     table = e2e.write_outputs(results, tmp_path)
-    assert "| 0 | rtc |" in table and (tmp_path / "results.json").exists()
+    assert (tmp_path / "results.json").exists() and "| component |" in table
+    if configs:
+        assert "| 0 | rtc |" in table

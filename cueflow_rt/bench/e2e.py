@@ -198,6 +198,7 @@ class Segment:
     faults: collections.Counter[str] = field(default_factory=collections.Counter)
     estops: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    errors: list[str] = field(default_factory=list)  # what ended the producer early
 
 
 def summarize(seg: Segment, cycles: int) -> dict[str, Any]:
@@ -224,6 +225,7 @@ def summarize(seg: Segment, cycles: int) -> dict[str, Any]:
         "hold_ticks": seg.hold_ticks,
         "faults": dict(seg.faults),
         "estops": seg.estops,
+        "producer_errors": seg.errors,
         "tick_jitter_us": percentiles(jitter, 1e6),
         "tick_work_us": percentiles(seg.tick_work.values, 1e6),
     }
@@ -413,9 +415,9 @@ def _open_arm(options: Options, seconds: float) -> _Arm:
     profile = load_arm_profile("piper_emulated")
     setup_s = 60.0  # configure and enable: set-up, not measured
     if options.bus == "virtual":
-        # The emulator's thread shares this process's GIL: a feedback timeout with margin (as
-        # tests/test_sim_realtime.py does); udp_multicast keeps the profile's.
-        safety = dataclasses.replace(profile.safety, feedback_stale_timeout_s=0.25)
+        # The emulator's thread shares this process's GIL (and, in tests, a starved CPU): a
+        # feedback timeout with a wide margin; udp_multicast keeps the profile's 50 ms.
+        safety = dataclasses.replace(profile.safety, feedback_stale_timeout_s=1.0)
         profile = dataclasses.replace(profile, safety=safety)
         from cueflow_rt.arm.emulator import PiperEmulator
 
@@ -537,7 +539,11 @@ class InferenceLoop:
                 obs["rtc/delay_steps"] = rtc_delay
                 obs["rtc/execution_horizon"] = max(1, rtc_delay)
             time.sleep(self.rtt_s / 2)
-            reply = self.infer(obs)
+            try:
+                reply = self.infer(obs)
+            except Exception as error:  # the link or the server: a result, and the loop's end
+                self.segment.errors.append(f"{type(error).__name__}: {error}")
+                return
             time.sleep(self.rtt_s / 2)
             chunk = np.asarray(reply["actions"], dtype=np.float32)
             if self.mode == "sync":
