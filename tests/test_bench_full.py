@@ -187,7 +187,9 @@ def test_report_structure_table_and_plots(tmp_path: Path) -> None:
     }  # fmt: skip
     assert (tmp_path / "out" / "table.md").read_text() == table
     assert "| 40 | rtc | 5 (5, 0) |" in table and "| limits | 0 | - |" in table
-    assert "40 ms, rtc: 0 underruns (0): met" in table
+    assert "40 ms, rtc: 0 steps with nothing planned (underruns + idle) (0): met" in table
+    assert "| 7 (+0) |" in table  # sync's underruns, no idle steps
+    assert e2e.main(["--render", str(tmp_path / "out")]) == 0  # from the saved files alone
     for png in ("latency_hist.png", "tick_jitter_hist.png"):
         assert (tmp_path / "out" / png).stat().st_size > 0
 

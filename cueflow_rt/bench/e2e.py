@@ -812,7 +812,7 @@ def markdown(results: dict[str, Any]) -> str:
         f"H = {results['info'].get('horizon', '?')}.",
         "",
         "| RTT ms | mode | chunks (RTC, expired) | obs→chunk p50 / p99 / max ms | server infer p50 / p99 ms "
-        "| deadline misses | delay steps p50 / max | underruns | stale dropped | hold ticks "
+        "| deadline misses | delay steps p50 / max | underruns (+ idle) | stale dropped | hold ticks "
         "| tick jitter p50 / p99 / max µs | tick work p50 / p99 µs | e-stops |",
         "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -824,11 +824,18 @@ def markdown(results: dict[str, Any]) -> str:
             f"{r['chunks'] - r['chunks_accepted']}) | "
             f"{_f(lat['p50'])} / {_f(lat['p99'])} / {_f(lat['max'])} | "
             f"{_f(inf['p50'])} / {_f(inf['p99'])} | {r['deadline_misses']} / {r['chunks']} | "
-            f"{_f(dl['p50'], 0)} / {_f(dl['max'], 0)} | {r['underruns']} | "
+            f"{_f(dl['p50'], 0)} / {_f(dl['max'], 0)} | {r['underruns']} "
+            f"(+{r['queue'].get('idle_steps', 0)}) | "
             f"{r['queue'].get('stale_steps_dropped', 0)} | {r['hold_ticks']} | "
             f"{_f(jit['p50'], 0)} / {_f(jit['p99'], 0)} / {_f(jit['max'], 0)} | "
             f"{_f(work['p50'], 0)} / {_f(work['p99'], 0)} | {len(r['estops'])} |"
         )
+    lines += [
+        "",
+        "Underruns: steps that passed with nothing planned; (+ idle): steps held after the "
+        "queue was reset (an e-stop's recovery) until a chunk was accepted again, which are "
+        "late steps too. Expired: chunks whose every action was for a step already run.",
+    ]
     first = results["info"].get("first_request_ms")
     if first is not None:
         lines += ["", f"First request of the task (System 2 grounding + first chunk, over the "
@@ -855,9 +862,11 @@ def targets(results: dict[str, Any]) -> list[str]:
     for rtt in (40.0, 80.0):
         r = by.get((rtt, "rtc"))
         if r is not None:
-            ok = r["underruns"] == 0
+            late = r["underruns"] + r["queue"].get("idle_steps", 0)
+            ok = late == 0
             out.append(
-                f"{rtt:g} ms, rtc: {r['underruns']} underruns (0): {'met' if ok else 'NOT met'}"
+                f"{rtt:g} ms, rtc: {late} steps with nothing planned (underruns + idle) (0): "
+                f"{'met' if ok else 'NOT met'}"
             )
     if results["configs"]:
         worst = max(r["tick_jitter_us"]["p99"] for r in results["configs"])
@@ -922,7 +931,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--component-reps", type=int, default=50)
     parser.add_argument("--component-budget-s", type=float, default=180.0)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_e2e"))
+    parser.add_argument(
+        "--render", type=Path, metavar="DIR", help="re-render DIR's table and plots, run nothing"
+    )
     args = parser.parse_args(argv)
+    if args.render is not None:
+        saved = json.loads((args.render / "results.json").read_text())
+        saved["_raw"] = json.loads((args.render / "raw.json").read_text())
+        print(write_outputs(saved, args.render))
+        return 0
     options = Options(
         cycles=args.cycles, rtt_ms=tuple(args.rtt_ms), modes=tuple(args.modes),
         execution_horizon=args.execution_horizon, base=args.base, adapter=args.adapter,
