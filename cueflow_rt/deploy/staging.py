@@ -27,7 +27,7 @@ that sequence as a state machine with one :meth:`StagingSequencer.update` per co
 * Every resume after the base moved requests a re-ground first: the first frame the cue was
   grounded on shows a scene the robot has left.
 
-The cycle never raises: it returns a :class:`StagingStatus` (state, this cycle's event, the
+The cycle never raises: it returns a :class:`StagingStatus` (state, this cycle's events, the
 grasp detector's status). The operator's calls raise typed errors when they cannot do what was
 asked.
 """
@@ -127,8 +127,13 @@ class StagingEvent(enum.Enum):
 @dataclass(frozen=True, slots=True)
 class StagingStatus:
     state: StagingState  # after this cycle
-    event: StagingEvent  # what this cycle did
+    events: tuple[StagingEvent, ...]  # what this cycle did, in order (usually none)
     grasp: GraspStatus
+
+    @property
+    def event(self) -> StagingEvent:
+        """The last event of this cycle, or NONE."""
+        return self.events[-1] if self.events else StagingEvent.NONE
 
 
 _MANIPULATION = (StagingState.MANIPULATING, StagingState.PLACING)
@@ -173,6 +178,12 @@ class StagingSequencer:
         self._max_age = arm_profile.staging.feedback_max_age_s
         steps = max(2, int(np.ceil(KEEPALIVE_S * arm_profile.rates.action_hz)))
         self._keepalive_steps = steps
+        # The bridge holds when no fresh plan arrived for command_timeout_s; a scripted move is
+        # re-asserted well inside that, so a move longer than the timeout is not braked midway.
+        timeout_cycles = arm_profile.safety.command_timeout_s * arm_profile.rates.command_hz
+        self._refresh_cycles = max(1, int(timeout_cycles // 4))
+        self._since_push = 0
+        self._stow_actions: npt.NDArray[np.float32] | None = None
 
     # --- operator calls -------------------------------------------------------------------------
 
@@ -198,6 +209,8 @@ class StagingSequencer:
         """INTERRUPTED -> where it was, after a re-ground (the base moved)."""
         self._require(StagingState.INTERRUPTED, "resume")
         self._require_still("resume")
+        # Judge the grip afresh: a grasp confirmed while interrupted must still start the stow.
+        self.detector.reset()
         self.inference.request_reground()
         self.inference.resume_inference()
         self.state = self._resume_to
@@ -216,44 +229,57 @@ class StagingSequencer:
     def update(self, feedback: ArmFeedback) -> StagingStatus:
         state = self.state
         if state is StagingState.IDLE:
-            return StagingStatus(state, StagingEvent.NONE, GraspStatus.STALE)
+            return StagingStatus(state, (), GraspStatus.STALE)
         grasp = self.detector.update(feedback.gripper)
-        event = StagingEvent.NONE
+        events: list[StagingEvent] = []
         if state in _MANIPULATION:
             if self.base.base_moving() is not False:
                 self._halt()
                 self._resume_to = state
                 self.state = StagingState.INTERRUPTED
-                event = StagingEvent.BASE_MOVED
+                events.append(StagingEvent.BASE_MOVED)
             elif state is StagingState.MANIPULATING and grasp is GraspStatus.GRASP_DETECTED:
                 self._begin_stow(feedback)
-                event = StagingEvent.GRASP_DETECTED
+                events.append(StagingEvent.GRASP_DETECTED)
             elif state is StagingState.PLACING and grasp is GraspStatus.GRASP_LOST:
                 self.state = StagingState.DONE
-                event = StagingEvent.PLACED
+                events.append(StagingEvent.PLACED)
         elif state in _CARRYING and grasp is GraspStatus.GRASP_LOST:
             self._planner = None  # a plan still being checked is never queued
             self.state = StagingState.GRASP_LOST
-            event = StagingEvent.GRASP_LOST
+            events.append(StagingEvent.GRASP_LOST)
 
         if self.state is StagingState.PLANNING_STOW:
             checked = self._advance_plan()
-            if checked is not StagingEvent.NONE and event is StagingEvent.NONE:
-                event = checked
+            if checked is not StagingEvent.NONE:
+                events.append(checked)
         elif self.state is StagingState.STOWING and self._at_holding_pose(feedback):
             self.state = StagingState.WAITING_FOR_NAVIGATION
-            event = StagingEvent.HOLDING_POSE_REACHED
+            events.append(StagingEvent.HOLDING_POSE_REACHED)
         self._keep_holding()
-        return StagingStatus(self.state, event, grasp)
+        return StagingStatus(self.state, tuple(events), grasp)
 
     # --- internals ------------------------------------------------------------------------------
 
     def _keep_holding(self) -> None:
-        """Re-queue the holding pose as the plan runs out (while a checked move owns the arm)."""
-        if self._keepalive is None or self.arm.buffered_steps() > 1:
+        """While a checked move owns the arm: re-queue what is left of it every few cycles (the
+        same actions, for the same steps), and the holding pose once it runs out."""
+        if self._keepalive is None or self._stow_actions is None:
             return
-        if self.arm.push_actions(self._keepalive):
+        self._since_push += 1
+        remaining = self.arm.buffered_steps()
+        if remaining > 1 and self._since_push < self._refresh_cycles:
+            return
+        # The queue holds only this plan (inference paused, flushed before it): its last
+        # ``remaining`` actions are the ones still ahead.
+        if 1 < remaining <= len(self._stow_actions):
+            actions = self._stow_actions[-remaining:]
+        else:
+            actions = self._keepalive
+            self._stow_actions = self._keepalive  # from now on the plan is the holding pose
+        if self.arm.push_actions(actions):
             self.keepalive_pushes += 1
+        self._since_push = 0
 
     def _halt(self) -> None:
         """Pause inference, flush the queue, drop the leftover: nothing planned so far runs."""
@@ -290,6 +316,8 @@ class StagingSequencer:
             return self._refuse("the action queue refused the move")
         hold = plan.actions[-1]
         self._keepalive = np.tile(hold, (self._keepalive_steps, 1)).astype(np.float32)
+        self._stow_actions = plan.actions
+        self._since_push = 0
         self.state = StagingState.STOWING
         return StagingEvent.STOW_STARTED
 
