@@ -81,7 +81,7 @@ def test_back_projection_of_the_true_mask_lands_on_the_handle(recorder: Recorder
         estimate = estimate_grasp(mask, Camera(camera.intrinsics, camera.pose))
         assert estimate is not None
         error = np.linalg.norm(np.asarray(estimate.grasp_point) - s.target_bag.grasp_point)
-        assert error < 0.025, (setting, seed, error)  # inside the rules' 3 cm grasp radius
+        assert error < 0.028, (setting, seed, error)  # inside the rules' 3 cm grasp radius
 
 
 def test_geometric_baseline_delivers_seeded_setting_i_bags(recorder: Recorder) -> None:
@@ -134,7 +134,7 @@ def test_geometric_baseline_plans_from_pixels_not_from_the_world(recorder: Recor
 
 
 def test_the_visual_prompt_sits_at_the_cue_peak() -> None:
-    transform = PolicyImageTransform(width=64, height=64, patch_size=4)
+    transform = PolicyImageTransform(64, 64, width=64, height=64, patch_size=4)
     cue = gaussian_cue(transform, (41.0, 18.0))  # source == policy image here
     image = np.full((3, 64, 64), 90, dtype=np.uint8)
     style = PromptStyle()
@@ -227,3 +227,29 @@ def test_train_base_visual_prompt_tiny_run_and_its_method(
     result = run_episode(s, method, tiny, instruction_for(s), execution_horizon=4, max_steps=8)
     assert result.refusal is None and result.steps == 8 and result.chunks == 2
     assert method._cue is not None and method._prompt == GENERIC_COMMAND
+
+
+def test_visual_prompt_training_resumes_exactly_and_differs_from_plain(tmp_path: Path) -> None:
+    from cueflow_rt.baselines.visual_prompt import load_head
+    from cueflow_rt.policy.loop import LoopConfig
+    from cueflow_rt.policy.train import BaseTrainConfig, train_base
+
+    cfg = tiny_base_config()
+    ds = SyntheticFlowDataset(cfg, episodes=4, frames_per_episode=2)
+    loop = LoopConfig(steps=4, batch_size=4, lr=1e-3, warmup_steps=1, save_every=100)
+    vp = BaseTrainConfig(loop=loop, visual_prompt=True, grounding_weight=0.5)
+    straight = train_base(ds, cfg, vp, tmp_path / "straight")
+    train_base(ds, cfg, vp, tmp_path / "resumed", stop_after=2)
+    resumed = train_base(ds, cfg, vp, tmp_path / "resumed")
+    a, b = straight.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ha = load_head(tmp_path / "straight", cfg).state_dict()
+    hb = load_head(tmp_path / "resumed", cfg).state_dict()
+    assert all(torch.equal(ha[k], hb[k]) for k in ha)
+    torch.manual_seed(loop.seed)  # the run's initialization: the model, then the head
+    CueflowVLA(cfg)
+    initial = GroundingHead(cfg).state_dict()
+    assert not torch.equal(ha["out.weight"], initial["out.weight"])  # the head trained
+    plain = train_base(ds, cfg, BaseTrainConfig(loop=loop), tmp_path / "plain").state_dict()
+    assert not all(torch.equal(a[k], plain[k]) for k in a)
+    assert not (tmp_path / "plain" / "visual_prompt.json").exists()

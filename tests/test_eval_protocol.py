@@ -16,7 +16,8 @@ from cueflow_rt.eval.methods import MethodSpec
 from cueflow_rt.eval.protocol import (
     PAPER_TASKS,
     TAG_PROMPTS,
-    Test,
+    EpisodeSpec,
+    EvalTest,
     build_plan,
     fill_prompt,
     paper_protocol,
@@ -119,7 +120,7 @@ def test_ground_truth_rows_must_say_oracle() -> None:
     ]
 
 
-def _expert_plan() -> list[runner.EpisodeSpec]:
+def _expert_plan() -> list[EpisodeSpec]:
     return random_protocol(Setting.I, Viewpoint.TRAINING, 3, seed=1)
 
 
@@ -140,7 +141,9 @@ def test_resuming_skips_finished_episodes_and_gives_the_same_table(
     calls: list[str] = []
     real = runner.run_one
 
-    def counting(method: MethodSpec, episode: runner.EpisodeSpec, cfg: runner.RunSettings) -> dict:  # type: ignore[type-arg]
+    def counting(
+        method: MethodSpec, episode: EpisodeSpec, cfg: runner.RunSettings
+    ) -> runner.Record:
         calls.append(episode.key)
         return real(method, episode, cfg)
 
@@ -184,7 +187,7 @@ def test_the_cue_swap_test_judges_the_cued_bag(tmp_path: Path) -> None:
         protocol="random",
         episodes=2,
         first_seed=4,
-        test=Test.CUE_SWAP,
+        test=EvalTest.CUE_SWAP,
     )
     assert len(plan) == 2
     for e in plan:
@@ -209,7 +212,7 @@ def test_the_reactivity_test_moves_the_target_after_grounding(tmp_path: Path) ->
         protocol="random",
         episodes=2,
         first_seed=1,
-        test=Test.REACTIVITY,
+        test=EvalTest.REACTIVITY,
     )
     records = runner.run_plan(
         [EXPERT], plan, tmp_path, runner.RunSettings(max_steps=200), progress=False

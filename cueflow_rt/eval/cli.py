@@ -19,7 +19,7 @@ import argparse
 from pathlib import Path
 
 from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
-from cueflow_rt.eval.protocol import Test, build_plan
+from cueflow_rt.eval.protocol import EvalTest, build_plan
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
 ABLATION_EPISODES = 48
@@ -123,7 +123,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         p.error("--episodes is for --protocol random (the paper protocol has 24 per cell)")
     if args.ablation and episodes < ABLATION_EPISODES:
         print(f"note: ablation cells of {episodes} episodes (the protocol asks for >= 48)")
-    test = Test(args.test.replace("-", "_"))
+    test = EvalTest(args.test.replace("-", "_"))
     plan = build_plan(
         [Setting(s) for s in args.settings],
         [Viewpoint(v) for v in args.viewpoints],

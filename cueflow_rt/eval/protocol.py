@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from cueflow_rt.sim.setup import CameraSetup
 
 
-class Test(enum.Enum):
+class EvalTest(enum.Enum):
     TABLE = "table"  # the instructed bag, delivered or not (Table 2)
     CUE_SWAP = "cue_swap"  # the instruction names bag A, the cue marks bag B
     REACTIVITY = "reactivity"  # the instructed bag moves after System 2 grounded it
@@ -101,7 +101,7 @@ class EpisodeSpec:
     task: int = -1  # paper protocol: task, layout and prompt indices (-1 in random mode)
     layout: int = -1
     prompt: int = -1
-    test: str = Test.TABLE.value
+    test: str = EvalTest.TABLE.value
     cue_target: str | None = None  # cue swap: the bag the cue marks (B)
     cue_instruction: str | None = None  # cue swap: System 2 grounds this for the cue
     move_after_steps: int | None = None  # reactivity: when the target moves
@@ -215,7 +215,7 @@ def cue_swap_variant(spec: EpisodeSpec) -> EpisodeSpec | None:
     template = CUE_SWAP_TAG_TEMPLATE if partner.spec.tag_value is not None else CUE_SWAP_TEMPLATE
     return replace(
         spec,
-        test=Test.CUE_SWAP.value,
+        test=EvalTest.CUE_SWAP.value,
         cue_target=partner.name,
         cue_instruction=fill_prompt(template, bag_value(partner)),
     )
@@ -228,7 +228,7 @@ def reactivity_variant(
 ) -> EpisodeSpec:
     return replace(
         spec,
-        test=Test.REACTIVITY.value,
+        test=EvalTest.REACTIVITY.value,
         move_after_steps=after_steps,
         move_distance_m=distance_m,
     )
@@ -241,7 +241,7 @@ def build_plan(
     protocol: str,
     episodes: int,
     first_seed: int,
-    test: Test = Test.TABLE,
+    test: EvalTest = EvalTest.TABLE,
 ) -> list[EpisodeSpec]:
     """Every episode of an evaluation, per viewpoint and setting, for one test."""
     plan: list[EpisodeSpec] = []
@@ -253,9 +253,9 @@ def build_plan(
                 base = random_protocol(setting, viewpoint, episodes, first_seed)
             else:
                 raise ValueError(f"unknown protocol {protocol!r} (paper or random)")
-            if test is Test.CUE_SWAP:
+            if test is EvalTest.CUE_SWAP:
                 plan += [s for s in map(cue_swap_variant, base) if s is not None]
-            elif test is Test.REACTIVITY:
+            elif test is EvalTest.REACTIVITY:
                 plan += [reactivity_variant(s) for s in base]
             else:
                 plan += base
