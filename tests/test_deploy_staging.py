@@ -90,6 +90,10 @@ class Frames:
         return GripperFeedback(width, effort, enabled, self.t, age)
 
 
+def state_of(seq: StagingSequencer) -> StagingState:
+    return seq.state  # a call, so the type checker keeps no narrowing across operator calls
+
+
 def run(detector: GraspDetector, frames: list[GripperFeedback]) -> list[GraspStatus]:
     return [detector.update(f) for f in frames]
 
@@ -279,7 +283,7 @@ def test_a_stow_through_a_keep_out_box_is_refused_and_nothing_is_queued(
     # A box around the TCP halfway along the line (a shelf edge in the way, say).
     mid = (GRASP_Q + np.asarray(base.holding_pose)) / 2
     tcp = kin.tcp_pose(mid)[:3, 3]
-    box = KeepOutBox("shelf_edge", tuple(tcp - 0.03), tuple(tcp + 0.03))  # type: ignore[arg-type]
+    box = KeepOutBox("shelf_edge", tuple(tcp - 0.03), tuple(tcp + 0.03))
     blocked = dataclasses.replace(
         arm, safety=dataclasses.replace(arm.safety, keep_out=(*arm.safety.keep_out, box))
     )
@@ -292,7 +296,7 @@ def test_a_stow_through_a_keep_out_box_is_refused_and_nothing_is_queued(
     seq = fakes.sequencer(blocked, base, kin_b)
     seq.start()
     events = fakes.grasp(seq)
-    assert StagingEvent.STOW_REFUSED in events and seq.state is StagingState.STOW_REFUSED
+    assert StagingEvent.STOW_REFUSED in events and state_of(seq) is StagingState.STOW_REFUSED
     assert "shelf_edge" in seq.refusal
     assert fakes.arm.pushes == [] and fakes.arm.flushes == 1  # flushed, then nothing sent
     assert fakes.log[-3:] == ["pause_inference", "flush_queue", "drop_rtc_leftover"]
@@ -419,7 +423,7 @@ def test_the_sequence_pauses_flushes_stows_waits_regrounds_and_places(
     assert len(fakes.arm.pushes) == 2 and np.allclose(fakes.arm.pushes[1][:, :6], base.holding_pose)
     fakes.q = np.asarray(base.holding_pose) + 0.5 * arm.staging.holding_tolerance
     assert seq.update(fakes.feedback()).event is StagingEvent.HOLDING_POSE_REACHED
-    assert seq.state is StagingState.WAITING_FOR_NAVIGATION
+    assert state_of(seq) is StagingState.WAITING_FOR_NAVIGATION
 
     fakes.base.drive(30)
     n_log = len(fakes.log)
@@ -433,14 +437,14 @@ def test_the_sequence_pauses_flushes_stows_waits_regrounds_and_places(
     assert fakes.base.arrivals == 1 and fakes.base.base_moving() is False
     seq.navigation_done()
     assert fakes.log[-2:] == ["request_reground", "resume_inference"]
-    assert seq.state is StagingState.PLACING
+    assert state_of(seq) is StagingState.PLACING
     pushes = len(fakes.arm.pushes)
     fakes.arm.buffered = 0
     seq.update(fakes.feedback())
     assert len(fakes.arm.pushes) == pushes  # the policy owns the queue again
     # The policy opens the gripper at the placement site.
     events = [seq.update(fakes.feedback(width=0.03, effort=0.0)).event for _ in range(30)]
-    assert events.count(StagingEvent.PLACED) == 1 and seq.state is StagingState.DONE
+    assert events.count(StagingEvent.PLACED) == 1 and state_of(seq) is StagingState.DONE
 
 
 def test_manipulation_is_refused_while_the_base_moves(
@@ -454,7 +458,7 @@ def test_manipulation_is_refused_while_the_base_moves(
     fakes.base.report_lost()
     with pytest.raises(BaseMovingError, match="does not report"):
         seq.start()
-    assert fakes.log == [] and seq.state is StagingState.IDLE
+    assert fakes.log == [] and state_of(seq) is StagingState.IDLE
     with pytest.raises(StagingStateError):
         seq.navigation_done()
 
@@ -476,10 +480,10 @@ def test_manipulation_is_refused_while_the_base_moves(
         fakes.base.step()
     seq.resume()
     assert fakes.log[-2:] == ["request_reground", "resume_inference"]
-    assert seq.state is StagingState.MANIPULATING
+    assert state_of(seq) is StagingState.MANIPULATING
     # The grip it still has is confirmed afresh and starts the stow.
     assert StagingEvent.GRASP_DETECTED in fakes.grasp(seq)
-    assert seq.state is StagingState.STOWING
+    assert state_of(seq) is StagingState.STOWING
 
 
 # --- the whole sequence on the emulated arm -----------------------------------------------------------
@@ -630,7 +634,7 @@ def test_the_sequence_on_the_emulated_arm(lockstep: Lockstep, base: BaseProfile)
             sent.append((status.state, res.sent))
         if status.event is StagingEvent.HOLDING_POSE_REACHED:
             moving_base.drive(60)  # the operator drives to the placement site
-        if seq.state is StagingState.WAITING_FOR_NAVIGATION and moving_base.drives:
+        if state_of(seq) is StagingState.WAITING_FOR_NAVIGATION and moving_base.drives:
             moving_base.step()
             try:
                 seq.navigation_done()
@@ -640,7 +644,7 @@ def test_the_sequence_on_the_emulated_arm(lockstep: Lockstep, base: BaseProfile)
         if seq.state in finished:
             break
 
-    assert seq.state is StagingState.DONE, (seq.state, seq.refusal, events)
+    assert state_of(seq) is StagingState.DONE, (seq.state, seq.refusal, events)
     assert events == [
         StagingEvent.GRASP_DETECTED,
         StagingEvent.STOW_STARTED,

@@ -222,6 +222,7 @@ class StagingSequencer:
             self._halt()
         self._planner = None
         self._keepalive = None
+        self._stow_actions = None
         self.state = StagingState.IDLE
 
     # --- the cycle ------------------------------------------------------------------------------
