@@ -73,6 +73,7 @@ class DemoOptions:
     snapshot_every: int = 5  # observations between the frames kept for the strip and video
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
     request_timeout_s: float = 0.5  # a later reply is a stall: reconnect
+    first_request_timeout_s: float = 20.0  # the first reply grounds the task
 
 
 @dataclass
@@ -157,6 +158,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
                 f"demo-{stamp}",
                 action_hz=profile.rates.action_hz,
                 request_timeout_s=options.request_timeout_s,
+                first_request_timeout_s=options.first_request_timeout_s,
                 episode_time_limit_s=options.time_limit_s,
             )
             try:
