@@ -684,3 +684,22 @@ def test_the_sequence_on_the_emulated_arm(lockstep: Lockstep, base: BaseProfile)
         assert np.all(q <= np.asarray(arm.limits.upper) + JOINT_LSB)
     grips = [decode(i, d) for _, i, d in frames if i == 0x159]
     assert grips and all(g["enable"] == "enable" for g in grips)
+
+
+def test_abort_stops_the_scripted_move_and_hands_the_arm_back(
+    arm: ArmProfile, base: BaseProfile, kin: PiperKinematics
+) -> None:
+    fakes = Fakes(arm)
+    seq = fakes.sequencer(arm, base, kin)
+    seq.start()
+    fakes.grasp(seq)
+    assert state_of(seq) is StagingState.STOWING and len(fakes.arm.pushes) == 1
+    seq.abort()
+    assert state_of(seq) is StagingState.IDLE
+    assert fakes.log[-3:] == ["pause_inference", "flush_queue", "drop_rtc_leftover"]
+    fakes.arm.buffered = 0
+    for _ in range(50):  # nothing re-queued once aborted
+        assert seq.update(fakes.feedback()).state is StagingState.IDLE
+    assert len(fakes.arm.pushes) == 1
+    seq.start()  # and it can start over
+    assert state_of(seq) is StagingState.MANIPULATING and fakes.log[-1] == "resume_inference"
