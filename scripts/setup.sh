@@ -20,7 +20,7 @@ source .venv/bin/activate
 python -m pip install --quiet --upgrade pip
 python -m pip install --quiet "maturin>=1.8,<2"
 # Builds the extension (release) and installs the package editable with its extras.
-maturin develop --release --quiet --extras dev
+maturin develop --release --quiet --extras dev,lerobot
 # openpi's unmodified websocket client, for the interoperability tests. Without its
 # dependencies: its numpy<2 pin is metadata only (the client runs on numpy 2), and dm-tree is
 # not used by the websocket client.
