@@ -231,3 +231,52 @@ def test_the_reactivity_test_moves_the_target_after_grounding(tmp_path: Path) ->
         assert not move(world, 1) and move(world, e.move_after_steps or 0)
         after = scene.target_bag.pose.position
         assert np.isclose(np.linalg.norm(after - before), e.move_distance_m)
+
+
+def _record(
+    method: str, vp: str, setting: str, i: int, success: bool, first: str | None
+) -> runner.Record:
+    episode = {
+        "viewpoint": vp,
+        "setting": setting,
+        "index": i,
+        "target": "bag_a",
+        "cue_target": "bag_b",
+    }
+    return {
+        "key": f"{method}|{vp}/{setting}/{i}",
+        "method": method,
+        "episode": episode,
+        "success": success,
+        "outcome": "success" if success else "wrong_bag",
+        "first_grasp": first,
+    }
+
+
+def test_reports_have_the_table_2_shape(tmp_path: Path) -> None:
+    from cueflow_rt.eval.report import write_report
+
+    records = []
+    for vp in ("mobile_base", "training"):  # the tabletop half comes first anyway
+        for setting in ("III", "I", "II"):
+            for i in range(4):
+                ours = i < (3 if vp == "training" else 2)
+                records.append(_record("Ours", vp, setting, i, ours, "bag_b" if ours else "bag_a"))
+                records.append(_record("Base", vp, setting, i, i == 0, "bag_a"))
+    text = write_report(records, tmp_path / "t", "table")
+    header = text.splitlines()[2]
+    assert header.startswith("| method | Tabletop (training viewpoint): setting I |")
+    assert header.count("Average") == 2 and header.index("Mobile base") > header.index("Tabletop")
+    row = next(line for line in text.splitlines() if line.startswith("| Ours |"))
+    assert row.count("75.0 [") == 4 and row.count("50.0 [") == 4  # 3/4 and 2/4, and averages
+    report = json.loads((tmp_path / "t" / "results.json").read_text())
+    average = report["success"]["training"]["Ours"]["Average"]
+    assert (average["successes"], average["trials"]) == (9, 12)
+    assert report["outcomes"]["Base"]["training/I"] == {"success": 1, "wrong_bag": 3}
+    assert (tmp_path / "t" / "success.png").stat().st_size > 0
+    swap = write_report(records, tmp_path / "s", "cue_swap")
+    assert "the cued bag B delivered" in swap and "the named bag A grasped first" in swap
+    words = json.loads((tmp_path / "s" / "results.json").read_text())["language_followed"]
+    assert words["training"]["Base"]["I"]["successes"] == 4
+    assert words["training"]["Ours"]["I"]["successes"] == 1
+    assert "reactivity" in write_report(records, tmp_path / "r", "reactivity")
