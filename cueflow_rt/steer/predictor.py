@@ -80,6 +80,25 @@ class ChunkPredictor:
         """images (cameras, 3, S, S) uint8 (or (cameras, S, S, 3) with ``layout="hwc"``), state
         (state_dim,), the instruction, the cue (rows, cols) on the policy's patch grid (None:
         unsteered, or the zero cue for "no target") -> (H, action_dim) float32 in raw units."""
+        obs, cue_t = self.model_inputs(images, state, instruction, cue, layout=layout)
+        options = SteerOptions(
+            strength=strength,
+            mask=None if rtc_mask is None else torch.as_tensor(np.asarray(rtc_mask, np.float32)),
+        )
+        normalized = self.sampler.sample(obs, cue_t, self.next_noise(), self.num_steps, options)
+        return self.to_raw(normalized)
+
+    def model_inputs(
+        self,
+        images: npt.ArrayLike,
+        state: npt.ArrayLike,
+        instruction: str,
+        cue: npt.ArrayLike | None,
+        *,
+        layout: ImageLayout = "chw",
+    ) -> tuple[Observation, torch.Tensor | None]:
+        """The batch-of-one observation and cue the sampler takes; ValueError on bad shapes or a
+        steered predictor without a cue."""
         c = self.base.config
         img = torch.as_tensor(np.asarray(images, dtype=np.uint8))
         if layout == "hwc":
@@ -95,12 +114,16 @@ class ChunkPredictor:
             if cue is None:
                 raise ValueError("a steered predictor needs a cue (the zero cue for none)")
             cue_t = torch.as_tensor(np.asarray(cue, dtype=np.float32))[None].to(self.device)
+        return obs, cue_t
+
+    def next_noise(self) -> torch.Tensor:
+        """The next chunk's (1, H, D) noise from the seeded generator, on the model's device."""
+        c = self.base.config
         noise = torch.randn(1, c.horizon, c.action_dim, generator=self._generator)
-        options = SteerOptions(
-            strength=strength,
-            mask=None if rtc_mask is None else torch.as_tensor(np.asarray(rtc_mask, np.float32)),
-        )
-        normalized = self.sampler.sample(obs, cue_t, noise.to(self.device), self.num_steps, options)
+        return noise.to(self.device)
+
+    def to_raw(self, normalized: torch.Tensor) -> npt.NDArray[np.float32]:
+        """A sampled (1, H, D) chunk in the normalized space -> (H, D) float32 in raw units."""
         with torch.no_grad():
             actions = self.base.unnormalize_actions(normalized.to(self.device))
         out: npt.NDArray[np.float32] = actions[0].cpu().numpy().astype(np.float32)

@@ -14,7 +14,6 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from cueflow_rt.policy.protocol import Observation
 from cueflow_rt.steer.predictor import ChunkPredictor, ImageLayout
 from cueflow_rt.steer.rtc import RtcInputs, pad_leftover
 from cueflow_rt.steer.sampling import SteerOptions
@@ -61,29 +60,15 @@ def predict_rtc(
     if not np.isfinite(real).all():
         raise RtcRequestError("the leftover contains NaN or infinity")
     s = rtc_bounds(c.horizon, int(delay_steps), int(execution_horizon))
-    img = torch.as_tensor(np.asarray(images, dtype=np.uint8))
-    if layout == "hwc":
-        img = img.permute(0, 3, 1, 2)
-    want = (c.num_cameras, 3, c.image_size, c.image_size)
-    if tuple(img.shape) != want:
-        raise RtcRequestError(f"images {tuple(img.shape)} (as CHW), the policy expects {want}")
-    tokens, mask = predictor.tokenizer([instruction])
-    st = torch.as_tensor(np.asarray(state, dtype=np.float32))[None]
-    obs = Observation(img[None].contiguous(), st, tokens, mask).to(predictor.device)
-    cue_t = None
-    if predictor.adapter is not None:
-        if cue is None:
-            raise RtcRequestError("a steered predictor needs a cue (the zero cue for none)")
-        cue_t = torch.as_tensor(np.asarray(cue, dtype=np.float32))[None].to(predictor.device)
+    try:
+        obs, cue_t = predictor.model_inputs(images, state, instruction, cue, layout=layout)
+    except ValueError as error:
+        raise RtcRequestError(str(error)) from error
     padded = torch.as_tensor(pad_leftover(real, c.horizon))[None].to(predictor.device)
     with torch.no_grad():
         target = predictor.base.normalize_actions(padded)
     rtc = RtcInputs(target, int(delay_steps), s, max_guidance)
-    noise = torch.randn(1, c.horizon, c.action_dim, generator=predictor._generator)
     normalized = predictor.sampler.sample(
-        obs, cue_t, noise.to(predictor.device), predictor.num_steps, SteerOptions(strength), rtc
+        obs, cue_t, predictor.next_noise(), predictor.num_steps, SteerOptions(strength), rtc
     )
-    with torch.no_grad():
-        actions = predictor.base.unnormalize_actions(normalized.to(predictor.device))
-    out: npt.NDArray[np.float32] = actions[0].cpu().numpy().astype(np.float32)
-    return out
+    return predictor.to_raw(normalized)
