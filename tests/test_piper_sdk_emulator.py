@@ -149,7 +149,10 @@ def test_piper_sdk_drives_the_emulator_across_processes(tmp_path: Path) -> None:
         {sys.executable} -m cueflow_rt.arm.emulator --interface udp_multicast \\
             --channel {GROUP} --seconds 30 > {tmp_path}/emulator.log 2>&1 &
         emulator=$!
-        for i in $(seq 100); do grep -q emulated {tmp_path}/emulator.log && break; sleep 0.05; done
+        # Wait for the emulator to say it is up (its imports take seconds on a loaded machine);
+        # starting the SDK client earlier makes it talk to nobody.
+        for i in $(seq 600); do grep -q emulated {tmp_path}/emulator.log && break; sleep 0.05; done
+        grep -q emulated {tmp_path}/emulator.log || {{ echo "emulator did not start" >&2; exit 1; }}
         {sys.executable} {client}
         kill -TERM $emulator
         wait $emulator
