@@ -59,7 +59,7 @@ def plan_return(
     phase = np.arange(1, steps + 1, dtype=np.float64) / steps
     ease = 0.5 - 0.5 * np.cos(np.pi * phase)
     joints = s[:N_JOINTS] + ease[:, None] * (goal - s[:N_JOINTS])
-    gripper = min(max(float(s[N_JOINTS]), profile.gripper.width_min), profile.gripper.width_max)
+    gripper = kinematics.limits.clamp_gripper(float(s[N_JOINTS]))
     for k, q in enumerate(joints):
         outside = (q < lower - 1e-9) | (q > upper + 1e-9)
         if np.any(outside):

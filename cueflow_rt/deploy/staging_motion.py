@@ -123,7 +123,7 @@ class StowPlanner:
         # The bridge holds goals inside the safe range, so a measured pose just outside it
         # (tracking lag at the margin) starts from the nearest safe pose.
         start = np.clip(start, profile.limits.safe_lower, profile.limits.safe_upper)
-        grip = min(max(grip_width, profile.gripper.width_min), profile.gripper.width_max)
+        grip = kinematics.limits.clamp_gripper(grip_width)
         scale = profile.staging.stow_speed_scale
         action_hz = profile.rates.action_hz
         duration = max(minimum_jerk_duration(goal - start, profile, scale), 1.0 / action_hz)
