@@ -9,6 +9,7 @@ from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import ArmProfile, load_arm_profile
 from cueflow_rt.sim.expert import ScriptedExpert, grasp_rotation
 from cueflow_rt.sim.expert_eval import run_expert
+from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.rules import GraspRules
 from cueflow_rt.sim.scene import Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
@@ -80,3 +81,21 @@ def test_every_waiting_pose_is_one_the_arm_profile_accepts(
         q = build_scene(setting, seed, Viewpoint.TRAINING, cameras).world.arm.q
         assert kinematics.limits.within(q), (seed, q)
         assert not kinematics.keep_out_hits(q), (seed, q, kinematics.keep_out_hits(q))
+
+
+@pytest.mark.parametrize("viewpoint", list(Viewpoint))
+def test_the_waiting_arm_hides_no_bag_from_the_mounted_camera(
+    viewpoint: Viewpoint, kinematics: PiperKinematics, cameras: CameraSetup
+) -> None:
+    """System 2 reads tags and colours from the first frame, where the arm is in its waiting pose:
+    every bag must be as visible there as with no arm at all."""
+    renderer = Renderer(kinematics)
+    for seed in range(12):
+        scene = build_scene(Setting.III, seed, viewpoint, cameras)
+        camera = scene.third_person.camera(0)
+        with_arm = renderer.render(scene.world, camera, with_ids=True)
+        without = renderer.render(scene.world, camera, with_ids=True, draw_arm=False)
+        for bag in scene.world.bags:
+            seen = without.object_mask(bag.name)
+            hidden = seen & ~with_arm.object_mask(bag.name)
+            assert hidden.sum() <= 0.005 * seen.sum(), (seed, bag.name, hidden.sum(), seen.sum())

@@ -123,10 +123,10 @@ def record_seed(
 _WORKER: tuple[Recorder, CameraSetup] | None = None
 
 
-def _init_worker() -> None:
+def _init_worker(config: RecordConfig) -> None:
     global _WORKER
     profile = load_arm_profile("piper")
-    _WORKER = (Recorder(PiperKinematics(profile), profile), CameraSetup.from_profiles())
+    _WORKER = (Recorder(PiperKinematics(profile), profile, config), CameraSetup.from_profiles())
 
 
 def _worker_record(job: tuple[str, int]) -> Demonstration | str:
@@ -148,7 +148,8 @@ def _results(
         while True:
             yield record_seed(corpus, seed, recorder, cameras)
             seed += 1
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers, initializer=_init_worker, initargs=(recorder.config,)) as pool:
         while True:
             batch = [(corpus, s) for s in range(seed, seed + 2 * workers)]
             yield from pool.imap(_worker_record, batch)
@@ -202,11 +203,12 @@ def write_corpus(
     first_seed: int | None = None,
     progress: bool = True,
     workers: int = 1,
+    action_noise_rad: float = 0.0,
 ) -> GenerationReport:
     profile = load_arm_profile("piper")
     kinematics = PiperKinematics(profile)
     cameras = CameraSetup.from_profiles()
-    recorder = Recorder(kinematics, profile, RecordConfig())
+    recorder = Recorder(kinematics, profile, RecordConfig(action_noise_rad=action_noise_rad))
     report = GenerationReport(corpus)
     writer = DatasetWriter(root, fps=profile.rates.action_hz, corpus=corpus)
     for demo in generate(
@@ -226,6 +228,7 @@ def write_corpus(
         "expert_failures": report.failed,
         "seconds": round(report.seconds, 1),
         "seconds_per_episode": round(report.seconds_per_episode, 3),
+        "action_noise_rad": action_noise_rad,
     }
     writer.close()
     return report
@@ -241,6 +244,12 @@ def corpora_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=None)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--workers", type=int, default=1, help="processes (same output for any)")
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="corrective (DART-style) demonstrations: joint offset std in rad on free moves",
+    )
     args = parser.parse_args(argv)
     names = CORPORA if args.corpus == "all" else (args.corpus,)
     for name in names:
@@ -253,6 +262,7 @@ def corpora_main(argv: list[str] | None = None) -> int:
             first_seed=args.first_seed,
             progress=not args.no_progress,
             workers=args.workers,
+            action_noise_rad=args.action_noise,
         )
         print(
             f"{name}: {report.episodes} episodes, {report.frames} frames in {report.seconds:.1f} s "

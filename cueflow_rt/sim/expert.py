@@ -266,6 +266,13 @@ class ScriptedExpert:
             return Phase.DONE
         return self.plan.segments[self._segment].phase
 
+    @property
+    def holding(self) -> bool:
+        """Whether the current segment's targets are out and the expert waits for the arm."""
+        if self.plan is None or self._segment >= len(self.plan.segments):
+            return True
+        return self._index >= len(self.plan.segments[self._segment].targets)
+
     def act(self, arm_position: FloatArray) -> FloatArray:
         """The next 7-value joint target, given the arm's measured state (7,)."""
         if self.plan is None:

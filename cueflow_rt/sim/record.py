@@ -18,7 +18,7 @@ from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.grounding.cue import CueConfig, make_cue
 from cueflow_rt.policy.config import BaseConfig
-from cueflow_rt.sim.expert import ExpertConfig, PlanError, ScriptedExpert
+from cueflow_rt.sim.expert import ExpertConfig, Phase, PlanError, ScriptedExpert
 from cueflow_rt.sim.render import Renderer, render_policy_view
 from cueflow_rt.sim.rules import GraspRules, Outcome
 from cueflow_rt.sim.scene import Scene, wrist_camera
@@ -35,6 +35,13 @@ class RecordConfig:
     max_steps: int = 400  # 26.7 s at 15 Hz; the expert needs about 8 s
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     rules: GraspRules = field(default_factory=GraspRules)
+    # DART-style corrective demonstrations (Laskey et al. 2017): the arm executes the expert's
+    # target plus a slowly varying joint offset while the label stays the expert's clean target,
+    # so the data shows how to come back from the small errors a policy makes. Offsets act only
+    # on free moves (reach, carry) and fade while the expert waits for the arm; 0 disables.
+    action_noise_rad: float = 0.0  # stationary standard deviation per joint
+    action_noise_correlation: float = 0.9  # per step (an AR(1) process: about 0.7 s)
+    noise_seed: int = 0
 
     def policy_config(self) -> BaseConfig:
         return BaseConfig(image_size=self.image_size, cue_patch=self.cue_patch)
@@ -116,13 +123,15 @@ class Recorder:
         world = SimWorld(scene, self.kinematics, self.profile, target=bag, rules=self.config.rules)
         plan = self.expert.reset(scene.world, bag)
         images, states, actions = [], [], []
+        noise = _JointNoise(self.config, scene.seed)
         for _ in range(self.config.max_steps):
             position = world.arm_position
             images.append(self.observe(scene, world.step_index))
             states.append(position)
             target = self.expert.act(position)
             actions.append(target)
-            if world.step(target).done:
+            free_move = self.expert.phase in _NOISY_PHASES and not self.expert.holding
+            if world.step(target + noise.next(free_move)).done:
                 break
         info = dict(meta or {})
         info.update(go_to=bag, named_target=scene.target, pitch_deg=plan.pitch_deg)
@@ -139,3 +148,26 @@ class Recorder:
             meta=info,
             paraphrases=paraphrases,
         )
+
+
+_NOISY_PHASES = (Phase.REACH, Phase.CARRY)
+
+
+class _JointNoise:
+    """The executed-action offset of corrective demonstrations: AR(1) per joint, gripper none."""
+
+    def __init__(self, config: RecordConfig, scene_seed: int) -> None:
+        self.std = config.action_noise_rad
+        self.rho = config.action_noise_correlation
+        self.rng = np.random.default_rng([config.noise_seed, scene_seed, 31])
+        self.value = np.zeros(7)
+
+    def next(self, active: bool) -> npt.NDArray[np.float64]:
+        if self.std <= 0:
+            return self.value
+        if active:
+            innovation = self.rng.normal(0.0, self.std * np.sqrt(1 - self.rho**2), 6)
+            self.value[:6] = self.rho * self.value[:6] + innovation
+        else:
+            self.value[:6] *= 0.5  # fade out: the expert waits for the arm to settle
+        return self.value

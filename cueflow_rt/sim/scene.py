@@ -97,14 +97,13 @@ class SceneConfig:
     max_clutter: int = 2
     drop_box_xy_yaw: tuple[float, float, float] = (0.13, 0.34, 0.0)
     plastic_translucency: float = 0.22
-    # The arm waits folded in front of its base with the gripper pointing down. Every jittered
-    # draw is a pose the real arm's profile accepts (inside the joint margins, the TCP clear of
-    # the base housing's keep-out box), so the bridge can start an episode from it; a test
-    # checks this. Known flaw: from the mounted camera this pose often hides part of a bag (in
-    # setting III the tag of the target in about 40 % of first frames, docs/grounding.md); a
-    # legal pose out of the camera's view is the fix, with the corpora regenerated after it.
-    ready_q: tuple[float, ...] = (0.0, 0.25, -0.35, 0.0, 0.9, 0.0)
-    q_jitter_rad: tuple[float, ...] = (0.5, 0.06, 0.06, 0.3, 0.15, 0.5)
+    # The arm waits raised and turned to the crate's side, behind its own base, where the mounted
+    # camera sees none of it in front of a bag (a pose folded in front of the base hid the
+    # target's tag in 37-49 % of setting-III first frames). Every jittered draw is a pose the real
+    # arm's profile accepts (inside the joint margins, the TCP clear of every keep-out box,
+    # the camera mast included), so the bridge can start an episode from it; tests check both.
+    ready_q: tuple[float, ...] = (-0.8, 0.3, -1.5, 0.0, 0.0, 0.0)
+    q_jitter_rad: tuple[float, ...] = (0.2, 0.06, 0.15, 0.3, 0.3, 0.5)
 
 
 @dataclass(frozen=True, eq=False)
