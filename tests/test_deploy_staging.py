@@ -123,6 +123,7 @@ def test_staging_table_loads_with_the_arm_profile(arm: ArmProfile) -> None:
     ("old", "new", "field", "detail"),
     [
         ("samples_on = 5\n", "", "staging.samples_on", "missing"),
+        ("\nenabled = false", "\nenabled = 1", "staging.enabled", "true or false"),
         ("grasp_effort_off = 0.25", "grasp_effort_off = 0.6", "staging.grasp_effort_off", "below"),
         ("grasp_effort_on = 0.5", "grasp_effort_on = 1.5", "staging.grasp_effort_on", "grip"),
         ("width_hysteresis = 0.002", "width_hysteresis = 0.02", "staging.width_hysteresis", "band"),
@@ -146,14 +147,22 @@ def test_a_wrong_staging_field_is_a_profile_error(
     assert info.value.field == field and detail in info.value.detail
 
 
-def test_a_profile_without_a_staging_table_is_a_profile_error(tmp_path: Path) -> None:
+def test_a_profile_without_a_staging_table_does_not_stage(tmp_path: Path) -> None:
     path = _copy_piper(tmp_path)
     text = path.read_text()
     start, end = text.index("[staging]"), text.index("[safety]")
     path.write_text(text[:start] + text[end:])
-    with pytest.raises(ProfileError) as info:
-        load_arm_profile(path)
-    assert info.value.field == "staging" and info.value.detail == "missing"
+    profile = load_arm_profile(path)
+    assert profile.staging is None
+    with pytest.raises(ProfileError) as info:  # staging asked for anyway: a typed refusal
+        GraspDetector(profile)
+    assert info.value.field == "staging" and "missing" in info.value.detail
+
+
+def test_the_shipped_profiles_keep_staging_off(arm: ArmProfile) -> None:
+    # The arm on a fixed mount (and the embedded demo, which has no base) must never stage.
+    assert arm.staging is not None and not arm.staging.enabled
+    assert load_base_profile(arm.staging.base).name == "lynx_m20"
 
 
 def test_the_holding_pose_must_suit_the_arm(arm: ArmProfile, base: BaseProfile) -> None:

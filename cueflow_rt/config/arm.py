@@ -129,8 +129,11 @@ class GripperSpec:
 class StagingSettings:
     """Mobile-base staging (``[staging]``): grasp detection from 0x2A8 and the scripted move to
     the holding pose. The width band's edges are :class:`GripperSpec`'s ``empty_close_width``
-    and ``grasp_width_below``."""
+    and ``grasp_width_below``. A profile without the table, or with ``enabled = false``, runs
+    the bridge without staging (a fixed arm)."""
 
+    enabled: bool  # the bridge runs the staging sequence in its loop
+    base: str  # the base profile (hw_profiles/bases/<base>.toml) the arm is mounted on
     feedback_max_age_s: float  # older gripper feedback is ignored
     width_hysteresis: float  # m, released only this far outside the width band
     grasp_effort_on: float  # N·m, |effort| at least this to count as squeezing
@@ -232,7 +235,7 @@ class ArmProfile:
     limits: JointLimits
     gripper: GripperSpec
     safety: SafetySettings
-    staging: StagingSettings
+    staging: StagingSettings | None  # None: the profile has no [staging] table
 
     @property
     def urdf_path(self) -> Path:
@@ -253,7 +256,7 @@ def load_arm_profile(name_or_path: str | os.PathLike[str]) -> ArmProfile:
     firmware_limits = _parse_firmware_limits(root.table("firmware_limits"), limits)
     gripper = _parse_gripper(root.table("gripper"))
     safety = _parse_safety(root.table("safety"), limits, gripper, rates)
-    staging = _parse_staging(root.table("staging"), gripper)
+    staging = _parse_staging(root.table("staging"), gripper) if root.has("staging") else None
     root.done()
     return ArmProfile(
         name,
@@ -400,6 +403,8 @@ def _parse_gripper(t: Table) -> GripperSpec:
 
 def _parse_staging(t: Table, gripper: GripperSpec) -> StagingSettings:
     out = StagingSettings(
+        enabled=t.flag("enabled"),
+        base=t.string("base"),
         feedback_max_age_s=t.number("feedback_max_age_s", positive=True),
         width_hysteresis=t.number("width_hysteresis", lo=0.0),
         grasp_effort_on=t.number("grasp_effort_on", positive=True, hi=5.0),

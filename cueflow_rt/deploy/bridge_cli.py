@@ -34,6 +34,7 @@ from cueflow_rt.deploy.link import Backoff
 from cueflow_rt.deploy.loop import LoopConfig, TaskJudge
 from cueflow_rt.deploy.runner import StateBoard
 from cueflow_rt.deploy.session import ServerChecker, TaskSession, connect_checked
+from cueflow_rt.deploy.staging_ports import SimulatedBase
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
@@ -69,6 +70,8 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
     p.add_argument("--request-timeout", type=float, default=0.5,
                    help="a reply later than this is a stall: reconnect")  # fmt: skip
     p.add_argument("--reconnect-attempts", type=int, default=8)
+    p.add_argument("--base-drive", type=float, default=5.0,
+                   help="staging on an emulated profile: seconds the simulated base drives")  # fmt: skip
     return p
 
 
@@ -99,6 +102,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.emulate and is_real_arm(profile):
         print("cueflow bridge: --emulate needs an emulated profile", file=sys.stderr)
         return 2
+    staging = profile.staging is not None and profile.staging.enabled
+    if staging and is_real_arm(profile):
+        # The staging sequence needs the base's motion flag and a drive to the placement site
+        # (staging_ports.Navigation); no driver for a real base ships yet.
+        print("cueflow bridge: the profile enables [staging], but no interface to a real base "
+              "is available; set [staging] enabled = false", file=sys.stderr)  # fmt: skip
+        return 2
+    base = SimulatedBase(max(1, round(args.base_drive * profile.rates.command_hz)))
     checker = ServerChecker(
         profile,
         RobotExpectation(horizon=args.horizon),
@@ -149,7 +160,7 @@ def _run(args: argparse.Namespace) -> int:
         )
         session = TaskSession(arm, link, checker, contract, cameras, config, judge,
                               stall_timeout_s=args.stall_timeout, backoff=backoff,
-                              board=board)  # fmt: skip
+                              board=board, base=base if staging else None)  # fmt: skip
         session.run()
         return report(session)
     return 1
@@ -164,6 +175,8 @@ def report(session: TaskSession) -> int:
         "reconnects": loop.stats.reconnects,
         "observations": len(loop.stats.exchanges),
     }
+    if session.staging is not None:
+        summary["staging"] = session.staging.events()
     print("  ".join(f"{k}: {v}" for k, v in summary.items()))
     if loop.judge is None:  # a real arm: no success detector; the time limit is the end
         return 0 if loop.outcome == "time_limit" else 1

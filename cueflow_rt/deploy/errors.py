@@ -13,6 +13,7 @@ __all__ = [
     "ServerRefusedError",
     "ServerSpecMismatchError",
     "SimCheckpointRefusedError",
+    "StagingFailedError",
     "TaskRefusedError",
 ]
 
@@ -57,3 +58,9 @@ class RunInterruptedError(DeployError):
 class ReturnMotionError(DeployError):
     """The scripted return to the waiting pose would leave the joint limits or enter a keep-out
     box; the arm holds where it is. Move it back by hand (or jog it) and retry."""
+
+
+class StagingFailedError(DeployError):
+    """Mobile-base staging could not go on: the move to the holding pose failed a check, or the
+    object was lost on the way. Inference was paused and the arm stopped where it was, powered;
+    take it over by hand (the message says what happened)."""

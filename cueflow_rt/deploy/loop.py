@@ -31,7 +31,9 @@ Staging hook: the loop is the staging sequencer's ``InferenceControl``
 (``pause_inference``, ``resume_inference``, ``drop_rtc_leftover``, ``request_reground``): paused,
 it sends no observations and drops a reply that was in flight; ``pause`` (a callable) also stops
 observations while it returns True. Either way the stall guard holds the arm unless something
-else (the staging motion) keeps the queue fresh.
+else (the staging motion) keeps the queue fresh. ``watch`` (a callable) runs at every update
+until the task ends and may raise the typed error that ends it (staging that cannot go on,
+:mod:`cueflow_rt.deploy.staging_driver`).
 """
 
 from __future__ import annotations
@@ -168,6 +170,7 @@ class ObservationLoop:
         clock: Callable[[], float] = time.monotonic,
         pause: Callable[[], bool] | None = None,
         on_capture: Callable[[Capture, float], None] | None = None,
+        watch: Callable[[], None] | None = None,
     ) -> None:
         self.link, self.arm, self.guard = link, arm, guard
         self.cameras, self.states, self.judge = cameras, states, judge
@@ -176,6 +179,7 @@ class ObservationLoop:
         self.backoff = backoff or Backoff()
         self.clock = clock
         self._pause, self._on_capture = pause, on_capture
+        self.watch = watch
         self.period = 1.0 / config.action_hz
         self.phase = Phase.STARTING
         self.stats = LoopStats()
@@ -261,6 +265,8 @@ class ObservationLoop:
     def _update(self, now: float) -> float:
         if self.phase is Phase.RETURNING:
             return self._returning(now)
+        if self.watch is not None:
+            self.watch()
         ended = self._task_ended(now)
         if ended is not None:
             self._end_task(now, ended)

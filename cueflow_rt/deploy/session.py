@@ -21,6 +21,8 @@ from cueflow_rt.deploy.link import Backoff, PolicyLink, StallGuard
 from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, TaskJudge
 from cueflow_rt.deploy.motion import plan_return
 from cueflow_rt.deploy.runner import StateBoard, TickLog, measured_state, run_task
+from cueflow_rt.deploy.staging_driver import StagingDriver, build_staging
+from cueflow_rt.deploy.staging_ports import Navigation
 from cueflow_rt.runtime.client import LinkError
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
 
@@ -79,7 +81,8 @@ def connect_checked(
 @dataclass
 class TaskSession:
     """One task: activate the arm (its measured pose is the waiting pose), run the observation
-    loop against the 200 Hz tick, end stopped and held."""
+    loop against the 200 Hz tick, end stopped and held. When the arm profile enables
+    ``[staging]``, the mobile-base staging sequence runs on the tick (``base`` is required then)."""
 
     arm: ArmBridge
     link: PolicyLink
@@ -98,11 +101,21 @@ class TaskSession:
     loop: ObservationLoop | None = None
     guard: StallGuard | None = None
     waiting_pose: F32 | None = None
+    base: Navigation | None = None  # the mobile base, for staging
+    staging: StagingDriver | None = None
 
     def __post_init__(self) -> None:
         timeout = self.arm.profile.safety.command_timeout_s
         if not 0 < self.stall_timeout_s < timeout:
             raise ValueError(f"stall_timeout_s must be in (0, command_timeout_s = {timeout})")
+        if self.stages and self.base is None:
+            raise ValueError(f"profile {self.arm.profile.name!r} enables [staging]: pass the base")
+
+    @property
+    def stages(self) -> bool:
+        """The profile's ``[staging]`` is there and enabled."""
+        settings = self.arm.profile.staging
+        return settings is not None and settings.enabled
 
     def run(self, *, max_seconds: float | None = None, handle_signals: bool = True) -> None:
         """Start (unless :meth:`start` was called), then run the task on this thread's tick."""
@@ -115,6 +128,7 @@ class TaskSession:
             self.guard,
             self.board,
             log=self.log,
+            on_tick=self.staging,
             max_seconds=max_seconds,
             handle_signals=handle_signals,
         )
@@ -154,4 +168,7 @@ class TaskSession:
             pause=self.pause,
             on_capture=self.on_capture,
         )
+        if self.stages:
+            assert self.base is not None  # __post_init__
+            self.staging = build_staging(arm, self.loop, self.guard, self.base)
         return self.loop

@@ -48,6 +48,7 @@ from cueflow_rt.deploy.staging_grasp import (
     GraspStatus,
     GripperFeedback,
     gripper_feedback,
+    staging_settings,
 )
 from cueflow_rt.deploy.staging_motion import StowPlan, StowPlanner, plan_stow
 from cueflow_rt.deploy.staging_ports import (
@@ -174,8 +175,9 @@ class StagingSequencer:
         self._planner: StowPlanner | None = None
         self._keepalive: npt.NDArray[np.float32] | None = None
         self._resume_to = StagingState.MANIPULATING
-        self._tolerance = arm_profile.staging.holding_tolerance
-        self._max_age = arm_profile.staging.feedback_max_age_s
+        settings = staging_settings(arm_profile)
+        self._tolerance = settings.holding_tolerance
+        self._max_age = settings.feedback_max_age_s
         steps = max(2, int(np.ceil(KEEPALIVE_S * arm_profile.rates.action_hz)))
         self._keepalive_steps = steps
         # The bridge holds when no fresh plan arrived for command_timeout_s; a scripted move is

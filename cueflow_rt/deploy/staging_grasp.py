@@ -22,9 +22,16 @@ import enum
 from dataclasses import dataclass
 
 from cueflow_rt._rust import ArmState
-from cueflow_rt.config.arm import ArmProfile
+from cueflow_rt.config import ProfileError
+from cueflow_rt.config.arm import ArmProfile, StagingSettings
 
-__all__ = ["GraspDetector", "GraspStatus", "GripperFeedback", "gripper_feedback"]
+__all__ = [
+    "GraspDetector",
+    "GraspStatus",
+    "GripperFeedback",
+    "gripper_feedback",
+    "staging_settings",
+]
 
 # Two readings whose receive times differ by less than this are the same frame (the time is
 # recovered as now - age, which is exact only to rounding).
@@ -55,6 +62,13 @@ def gripper_feedback(state: ArmState, now: float) -> GripperFeedback | None:
     return GripperFeedback(width, effort, enabled is True, now - age, age)
 
 
+def staging_settings(profile: ArmProfile) -> StagingSettings:
+    """The profile's ``[staging]`` table; ProfileError when it has none (a fixed arm)."""
+    if profile.staging is None:
+        raise ProfileError(profile.source, "staging", "missing: the profile defines no staging")
+    return profile.staging
+
+
 class GraspStatus(enum.Enum):
     NO_GRASP = "no_grasp"  # nothing held (a run toward a grasp may be under way)
     GRASP_DETECTED = "grasp_detected"  # this frame confirmed a grasp
@@ -67,7 +81,7 @@ class GraspDetector:
     """Hysteresis over fresh gripper frames; thresholds from the arm profile."""
 
     def __init__(self, profile: ArmProfile) -> None:
-        s, g = profile.staging, profile.gripper
+        s, g = staging_settings(profile), profile.gripper
         self.max_age_s = s.feedback_max_age_s
         # The on-band is strictly inside the off-band by the hysteresis on both edges.
         self.on_width_min = g.empty_close_width + s.width_hysteresis  # exclusive

@@ -6,11 +6,12 @@ by a minimum-jerk profile whose peak velocity, acceleration and jerk stay inside
 gripper keeps the width it was commanded to grip with (never wider than it measures now), so
 the move neither drops the object nor lets go of its squeeze.
 
-Everything is checked before anything is commanded: the start, every waypoint, and what the
-bridge would command for them (the waypoints interpolated at the command rate as the queue
-samples them, through a :class:`~cueflow_rt.arm.smoothing.Smoother` with the profile's limits,
-starting at rest), each inside the safe joint range (vendor limits less the margin) and clear of
-every keep-out box.
+The line and the pose check are :mod:`cueflow_rt.deploy.motion`'s (the return to the waiting
+pose uses the same ones). Everything is checked before anything is commanded: the start, every
+waypoint, and what the bridge would command for them (the waypoints interpolated at the command
+rate as the queue samples them, through a :class:`~cueflow_rt.arm.smoothing.Smoother` with the
+profile's limits, starting at rest), each inside the safe joint range (vendor limits less the
+margin) and clear of every keep-out box.
 
 A plan that fails a check is refused whole, with the reason (a status value, not an exception):
 the caller then sends nothing and the arm holds where it is. The bridge checks every command
@@ -28,6 +29,8 @@ import numpy.typing as npt
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.arm.smoothing import Smoother, SmootherStatus
 from cueflow_rt.config import ArmProfile
+from cueflow_rt.deploy.motion import PoseCheck, joint_line
+from cueflow_rt.deploy.staging_grasp import staging_settings
 
 __all__ = ["StowPlan", "StowPlanner", "minimum_jerk_duration", "plan_stow"]
 
@@ -75,25 +78,6 @@ def minimum_jerk_duration(distance: npt.ArrayLike, profile: ArmProfile, scale: f
     return float(np.max(t))
 
 
-class _Checker:
-    def __init__(self, profile: ArmProfile, kinematics: PiperKinematics) -> None:
-        self.lower = profile.limits.safe_lower - 1e-9
-        self.upper = profile.limits.safe_upper + 1e-9
-        self.kinematics = kinematics
-        self.count = 0
-
-    def problem(self, q: FloatArray) -> str:
-        self.count += 1
-        inside = (q >= self.lower) & (q <= self.upper)  # NaN: outside
-        if not inside.all():
-            names = ", ".join(f"joint{j + 1}" for j in np.flatnonzero(~inside))
-            return f"leaves the safe joint range at {names}"
-        hits = self.kinematics.keep_out_hits(q)
-        if hits:
-            return f"puts {hits[0].point} into keep-out box {hits[0].box}"
-        return ""
-
-
 class StowPlanner:
     """The plan, checked a bounded number of commands per call so that the checks can run inside
     a 200 Hz cycle (one check is a kinematics pass and a keep-out test, tens of microseconds):
@@ -108,7 +92,7 @@ class StowPlanner:
         kinematics: PiperKinematics,
     ) -> None:
         self.profile = profile
-        self._check = _Checker(profile, kinematics)
+        self._check = PoseCheck(profile, kinematics)
         self.result: StowPlan | None = None
         self.actions = np.zeros((0, N_JOINTS + 1))
         self.duration_s = 0.0
@@ -124,14 +108,12 @@ class StowPlanner:
         # (tracking lag at the margin) starts from the nearest safe pose.
         start = np.clip(start, profile.limits.safe_lower, profile.limits.safe_upper)
         grip = kinematics.limits.clamp_gripper(grip_width)
-        scale = profile.staging.stow_speed_scale
+        scale = staging_settings(profile).stow_speed_scale
         action_hz = profile.rates.action_hz
         duration = max(minimum_jerk_duration(goal - start, profile, scale), 1.0 / action_hz)
         steps = math.ceil(duration * action_hz - 1e-9)
         self.duration_s = steps / action_hz
-        u = np.arange(1, steps + 1, dtype=np.float64) / steps
-        joints = start + _min_jerk(u)[:, None] * (goal - start)
-        joints[-1] = goal  # exactly
+        joints = joint_line(start, goal, steps, _min_jerk)
         self.actions = np.concatenate([joints, np.full((steps, 1), grip)], axis=1)
         self._steps = steps
         # The queue samples the hold (the start, one action step before waypoint 0) and the

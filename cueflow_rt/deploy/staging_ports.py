@@ -6,6 +6,8 @@ demo.
   real-time-chunking leftover, re-ground on the next first frame).
 * :class:`ArmPort`: the bridge's action queue (flush, push a scripted plan, what is left of it).
 * :class:`BaseMotionSource`: the mobile base's motion flag.
+* :class:`Navigation`: that flag plus the drive to the placement site, as the bridge's loop
+  (:mod:`cueflow_rt.deploy.staging_driver`) asks for it and waits for it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ __all__ = [
     "BaseMotionSource",
     "BridgeArmPort",
     "InferenceControl",
+    "Navigation",
     "SimulatedBase",
 ]
 
@@ -72,6 +75,20 @@ class BaseMotionSource(Protocol):
     def base_moving(self) -> bool | None:
         """True while the base moves, False while it stands still, None when unknown (no
         fresh report): staging treats unknown as moving."""
+
+
+class Navigation(BaseMotionSource, Protocol):
+    """The base as the bridge's loop drives staging with it (called on the tick thread)."""
+
+    def poll(self) -> None:
+        """Once per control cycle: take in the base's newest report."""
+
+    def navigate_to_placement(self) -> None:
+        """The object is at the holding pose: start the drive to the placement site (a
+        navigation goal, or a prompt to the operator who drives)."""
+
+    def arrived(self) -> bool:
+        """The drive the last :meth:`navigate_to_placement` started is over."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -124,7 +141,10 @@ class SimulatedBase:
     teleoperated or map-based drive to the placement site would. ``report_lost`` makes its
     motion flag unknown (a base that stopped reporting)."""
 
-    def __init__(self) -> None:
+    def __init__(self, drive_cycles: int = 200) -> None:
+        if drive_cycles < 1:
+            raise ValueError(f"a drive lasts at least one cycle, got {drive_cycles}")
+        self.drive_cycles = drive_cycles  # how long navigate_to_placement() drives
         self._remaining = 0
         self._lost = False
         self.drives = 0
@@ -141,6 +161,17 @@ class SimulatedBase:
             self._remaining -= 1
             if self._remaining == 0:
                 self.arrivals += 1
+
+    # Navigation: one cycle per poll, a drive of drive_cycles to the placement site.
+
+    def poll(self) -> None:
+        self.step()
+
+    def navigate_to_placement(self) -> None:
+        self.drive(self.drive_cycles)
+
+    def arrived(self) -> bool:
+        return self.drives > 0 and self.arrivals >= self.drives
 
     def report_lost(self, lost: bool = True) -> None:
         self._lost = lost
