@@ -4,11 +4,11 @@
 steered policy on loopback (a free port) with torch on one thread and prints one JSON line,
 ``{"port": N}``, once it listens; it serves until stdin closes or SIGTERM.
 
-On top of ``cueflow serve``'s protocol it accepts real-time chunking per observation:
-``rtc/leftover`` ((n, 7) float32, raw units: the robot's plan from the observation's step on),
-``rtc/delay_steps`` and ``rtc/execution_horizon`` (ints). With them the chunk is inpainted onto
-the leftover (:func:`cueflow_rt.steer.rtc_predict.predict_rtc`); the reply says
-``rtc: true``.
+It serves ``cueflow serve``'s policy (:class:`~cueflow_rt.runtime.service.CueSteeredPolicy`),
+real-time chunking included: ``rtc/leftover`` ((n, 7) float32, raw units: the robot's plan from
+the observation's step on), ``rtc/delay_steps`` and ``rtc/execution_horizon`` (ints; see
+:mod:`cueflow_rt.runtime.rtc_fields`). With them the chunk is inpainted onto the leftover
+(:func:`cueflow_rt.steer.rtc_predict.predict_rtc`); the reply says ``rtc: true``.
 
 Without checkpoints the models are randomly initialized at the default size (timing does not
 depend on the weights) with action statistics centred on the arm's rest pose and a small
@@ -24,78 +24,13 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
-from typing import Any
-
-import numpy as np
 
 from cueflow_rt.runtime.service import CueSteeredPolicy
-from cueflow_rt.runtime.spec import FieldSpec, ObservationError, ObservationSpec
 from cueflow_rt.steer.predictor import ChunkPredictor
-from cueflow_rt.steer.rtc_predict import RtcRequestError, predict_rtc
 
 # The rest pose of the PiPER profile and a small open gripper: where untrained chunks land.
 SAFE_CENTRE = (0.0, 0.04, -0.04, 0.0, 0.0, 0.0, 0.02)
 SAFE_SPREAD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.002)
-
-
-class RtcSteeredPolicy(CueSteeredPolicy):
-    """:class:`CueSteeredPolicy` that also takes the ``rtc/*`` fields (see the module doc)."""
-
-    def __init__(self, predictor: ChunkPredictor, *args: Any, **kwargs: Any) -> None:
-        super().__init__(predictor, *args, **kwargs)
-        spec = self.observation_spec
-        self.observation_spec = ObservationSpec(
-            arrays={**spec.arrays, "rtc/leftover": FieldSpec((-1, 7), "float32")},
-            text=spec.text,
-            optional=(*spec.optional, "rtc/leftover"),
-        )
-        self.rtc_chunks = 0
-
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        if "rtc/leftover" not in obs:
-            return {**super().infer(obs), "rtc": False}
-        delay, horizon = (
-            _int_field(obs, "rtc/delay_steps"),
-            _int_field(obs, "rtc/execution_horizon"),
-        )
-        task_id = str(obs["task/id"])
-        if "task/first_frame" in obs:
-            refusal = self._ground(task_id, obs["task/first_frame"], str(obs["prompt"]))
-            if refusal is not None:
-                return {**refusal, "rtc": False}
-        task = self._tasks.get(task_id)
-        if task is None:
-            raise ObservationError(f"task {task_id!r} has no grounding yet: send task/first_frame")
-        cue = np.zeros_like(task.cue) if task.done else task.cue
-        images, state = np.array(obs["observation/images"]), np.array(obs["observation/state"])
-        try:
-            actions = predict_rtc(
-                self.predictor,
-                images,
-                state,
-                task.prompt,
-                cue,
-                np.array(obs["rtc/leftover"]),
-                delay,
-                horizon,
-                layout="hwc",
-            )
-        except RtcRequestError as error:
-            raise ObservationError(str(error)) from error
-        self.rtc_chunks += 1
-        return {
-            "actions": actions,
-            "cue": cue,
-            "grounding": {"status": "ready", "prompt": task.prompt, "label": task.label},
-            "rtc": True,
-        }
-
-
-def _int_field(obs: dict[str, Any], key: str) -> int:
-    value = obs.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ObservationError(f"{key}: expected an integer, got {type(value).__name__}")
-    return int(value)
 
 
 def build_predictor(
@@ -133,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # the policy on one core, as the budget says
     predictor = build_predictor(args.base, args.adapter, tiny=args.tiny)
-    policy = RtcSteeredPolicy(predictor, OfflineBackend())
+    policy = CueSteeredPolicy(predictor, OfflineBackend())
     stop = threading.Event()
 
     def on_term(signum: int, frame: FrameType | None) -> None:

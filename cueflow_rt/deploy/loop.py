@@ -11,7 +11,7 @@ observation of a task carries the raw instruction and the third-person camera's 
 the server's protocol wants (docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every
 observation also carries what real-time chunking needs: the queue's leftover plan from
 ``k_obs`` (padded to the horizon with its last action, never zeros) and the inference delay in
-steps (the max over the queue's recent delays).
+steps (the max over the queue's recent delays, at most half the horizon), once there is a plan.
 
 Faults of the link: a reply later than ``request_timeout_s`` or a dropped connection makes the
 loop reconnect with bounded backoff (:class:`~cueflow_rt.deploy.link.Backoff`); meanwhile the
@@ -48,7 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from cueflow_rt._rust import CueflowError
+from cueflow_rt._rust import ChunkQueue, CueflowError
 from cueflow_rt.deploy.cameras import CameraRig, Capture
 from cueflow_rt.deploy.check import ServerContract
 from cueflow_rt.deploy.errors import (
@@ -321,10 +321,7 @@ class ObservationLoop:
         if self.config.rtc and self._skip_rtc:
             self._skip_rtc = False
         elif self.config.rtc:
-            leftover = queue.leftover(pad_to=self.contract.horizon)
-            obs["rtc/leftover"] = np.asarray(leftover.actions, dtype=np.float32)
-            obs["rtc/real_steps"] = np.int64(leftover.real_steps)
-            obs["rtc/delay_steps"] = np.int64(queue.max_recent_delay or 0)
+            self._add_rtc(obs, queue)
         if self._on_capture is not None:
             self._on_capture(capture, now)
         timeout = self.config.first_request_timeout_s if first else self.config.request_timeout_s
@@ -340,6 +337,17 @@ class ObservationLoop:
             return self._next_obs
         self._deliver(reply, k_obs, epoch, now, first)
         return self._next_obs
+
+    def _add_rtc(self, obs: dict[str, Any], queue: ChunkQueue) -> None:
+        leftover = queue.leftover(pad_to=self.contract.horizon)
+        if leftover.real_steps == 0:  # nothing planned (the first chunk): nothing to inpaint
+            return
+        obs["rtc/leftover"] = np.asarray(leftover.actions, dtype=np.float32)
+        obs["rtc/real_steps"] = np.int64(leftover.real_steps)
+        # RTC needs d <= s <= H - d, so d <= H / 2: a longer delay freezes only H / 2 steps (the
+        # queue still drops the actions for steps consumed meanwhile), rather than no chunk.
+        delay = min(queue.max_recent_delay or 0, self.contract.horizon // 2)
+        obs["rtc/delay_steps"] = np.int64(delay)
 
     def _deliver(
         self, reply: dict[str, Any], k_obs: int, epoch: int, t_capture: float, first: bool

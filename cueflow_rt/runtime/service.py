@@ -6,6 +6,12 @@ the raw instruction (``prompt``) in it once, as in the paper, and keeps the cue 
 standardized prompt for the task. Every observation after that only needs the policy's images
 and state. ``task/done`` switches the cue to the zero cue (the paper's termination signal).
 
+Real-time chunking, when the observation carries the ``rtc/*`` fields
+(:mod:`cueflow_rt.runtime.rtc_fields`): the chunk is inpainted onto the robot's leftover plan
+with the given delay (:func:`~cueflow_rt.steer.rtc_predict.predict_rtc`), composed with the cue
+as ``ref/flow_policies.md`` §5.1 says: steer, then guide; no modulation on the frozen steps;
+the leftover padded with its last real action. The reply says ``rtc: true`` then.
+
 Replies carry ``actions`` (H, 7) in raw units, the ``cue`` in use (for the bridge to show) and a
 ``grounding`` status. An instruction that grounds to nothing, or to several bags, gets no
 actions (an empty (0, 7) chunk) and the typed reason, never an invented cue: the bridge holds and
@@ -23,6 +29,7 @@ import numpy.typing as npt
 
 from cueflow_rt.grounding.system2 import CueReady, NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
+from cueflow_rt.runtime.rtc_fields import RTC_ARRAYS, RTC_KEYS, RtcRequest, rtc_request
 from cueflow_rt.runtime.spec import (
     PIPER_JOINT_NAMES,
     ActionSpec,
@@ -31,6 +38,7 @@ from cueflow_rt.runtime.spec import (
     ObservationSpec,
 )
 from cueflow_rt.steer.predictor import ChunkPredictor
+from cueflow_rt.steer.rtc_predict import RtcRequestError, predict_rtc
 
 
 @dataclass
@@ -65,10 +73,12 @@ class CueSteeredPolicy:
                 "observation/images": FieldSpec((cameras, side, side, 3), "uint8"),
                 "observation/state": FieldSpec((self._config.state_dim,), "float32"),
                 "task/first_frame": FieldSpec((-1, -1, 3), "uint8"),
+                **RTC_ARRAYS,
             },
             text=("prompt", "task/id"),
-            optional=("task/first_frame",),
+            optional=("task/first_frame", *RTC_ARRAYS),
         )
+        self.rtc_chunks = 0  # chunks inpainted with real-time chunking
         self.action_spec = ActionSpec(
             joint_names=PIPER_JOINT_NAMES,
             units=("rad",) * 6 + ("m",),
@@ -80,29 +90,44 @@ class CueSteeredPolicy:
                 "image_size": side,
                 "cameras": cameras,
                 "cue_grid": list(self._config.cue_grid),
+                "rtc_inputs": list(RTC_KEYS),  # accepted, optional: see runtime.rtc_fields
             },
         )
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        rtc = rtc_request(obs)  # checked before System 2 runs: a bad request costs nothing
         task_id = str(obs["task/id"])
         if "task/first_frame" in obs:
             grounding = self._ground(task_id, obs["task/first_frame"], str(obs["prompt"]))
             if grounding is not None:
-                return grounding
+                return {**grounding, "rtc": False}
         task = self._tasks.get(task_id)
         if task is None:
             raise ObservationError(f"task {task_id!r} has no grounding yet: send task/first_frame")
         if bool(obs.get("task/done", False)):
             task.done = True
         cue = np.zeros_like(task.cue) if task.done else task.cue
-        # Arrays off the wire are read-only views of the message; torch wants its own memory.
-        images, state = np.array(obs["observation/images"]), np.array(obs["observation/state"])
-        actions = self.predictor.predict(images, state, task.prompt, cue, layout="hwc")
         return {
-            "actions": actions,
+            "actions": self._chunk(obs, task.prompt, cue, rtc),
             "cue": cue,
             "grounding": {"status": "ready", "prompt": task.prompt, "label": task.label},
+            "rtc": rtc is not None,
         }
+
+    def _chunk(
+        self, obs: dict[str, Any], prompt: str, cue: npt.NDArray[np.float32], rtc: RtcRequest | None
+    ) -> npt.NDArray[np.float32]:
+        # Arrays off the wire are read-only views of the message; torch wants its own memory.
+        images, state = np.array(obs["observation/images"]), np.array(obs["observation/state"])
+        if rtc is None:
+            return self.predictor.predict(images, state, prompt, cue, layout="hwc")
+        try:
+            actions = predict_rtc(self.predictor, images, state, prompt, cue, rtc.leftover,
+                                  rtc.delay_steps, rtc.execution_horizon, layout="hwc")  # fmt: skip
+        except RtcRequestError as error:
+            raise ObservationError(str(error)) from error
+        self.rtc_chunks += 1
+        return actions
 
     def _ground(
         self, task_id: str, frame: npt.NDArray[np.uint8], instruction: str
