@@ -145,8 +145,8 @@ def test_wrong_length_names_file_table_and_field(tmp_path: Path) -> None:
             "expected one of",
         ),
         (
-            "command_timeout_s = 0.5",
-            "command_timeout_s = 0.5\ncomand_timeout = 1.0",
+            "command_timeout_s = 0.8",
+            "command_timeout_s = 0.8\ncomand_timeout = 1.0",
             "safety.comand_timeout",
             "unknown field",
         ),

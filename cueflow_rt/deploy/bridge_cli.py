@@ -30,7 +30,7 @@ from cueflow_rt.deploy.cameras import CameraRig, OpenCVCamera, RealCameras
 from cueflow_rt.deploy.check import RobotExpectation, is_real_arm
 from cueflow_rt.deploy.client_link import ClientLink
 from cueflow_rt.deploy.errors import DeployError
-from cueflow_rt.deploy.link import Backoff
+from cueflow_rt.deploy.link import DEFAULT_STALL_TIMEOUT_S, Backoff
 from cueflow_rt.deploy.loop import LoopConfig, TaskJudge
 from cueflow_rt.deploy.runner import StateBoard
 from cueflow_rt.deploy.session import ServerChecker, TaskSession, connect_checked
@@ -65,7 +65,7 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
     p.add_argument("--rtc", action="store_true", help="send real-time chunking inputs")
     p.add_argument("--task-id", help="default: a fresh one")
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
-    p.add_argument("--stall-timeout", type=float, default=0.2,
+    p.add_argument("--stall-timeout", type=float, default=DEFAULT_STALL_TIMEOUT_S,
                    help="no fresh chunk for this long: brake and hold (< command timeout)")  # fmt: skip
     p.add_argument("--request-timeout", type=float, default=0.5,
                    help="a reply later than this is a stall: reconnect")  # fmt: skip

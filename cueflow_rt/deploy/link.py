@@ -20,7 +20,11 @@ import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, PushResult
 
-__all__ = ["ArmPort", "Backoff", "PolicyLink", "StallGuard"]
+__all__ = ["DEFAULT_STALL_TIMEOUT_S", "ArmPort", "Backoff", "PolicyLink", "StallGuard"]
+
+# No fresh chunk for this long: the guard brakes. Three missed 15 Hz chunks, not jitter. The
+# profile's command timeout must cover it plus a stop from full speed (tests/test_stop_time.py).
+DEFAULT_STALL_TIMEOUT_S = 0.2
 
 
 class PolicyLink(Protocol):

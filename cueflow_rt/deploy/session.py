@@ -17,7 +17,7 @@ from cueflow_rt.config import ArmProfile
 from cueflow_rt.deploy.cameras import CameraRig, Capture
 from cueflow_rt.deploy.check import RobotExpectation, ServerContract, check_server
 from cueflow_rt.deploy.errors import LinkLostError, ServerSpecMismatchError
-from cueflow_rt.deploy.link import Backoff, PolicyLink, StallGuard
+from cueflow_rt.deploy.link import DEFAULT_STALL_TIMEOUT_S, Backoff, PolicyLink, StallGuard
 from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, TaskJudge
 from cueflow_rt.deploy.motion import plan_return
 from cueflow_rt.deploy.runner import StateBoard, TickLog, measured_state, run_task
@@ -91,7 +91,7 @@ class TaskSession:
     cameras: CameraRig
     config: LoopConfig
     judge: TaskJudge | None = None
-    stall_timeout_s: float = 0.2
+    stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S
     backoff: Backoff = field(default_factory=Backoff)
     return_speed_fraction: float = 0.4
     on_capture: Callable[[Capture, float], None] | None = None

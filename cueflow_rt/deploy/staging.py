@@ -159,6 +159,7 @@ class StagingSequencer:
         base: BaseMotionSource,
         kinematics: PiperKinematics | None = None,
         checks_per_update: int = 16,
+        refresh_s: float | None = None,
     ) -> None:
         self.profile = arm_profile
         self.kinematics = kinematics or PiperKinematics(arm_profile)
@@ -182,8 +183,12 @@ class StagingSequencer:
         self._keepalive_steps = steps
         # The bridge holds when no fresh plan arrived for command_timeout_s; a scripted move is
         # re-asserted well inside that, so a move longer than the timeout is not braked midway.
-        timeout_cycles = arm_profile.safety.command_timeout_s * arm_profile.rates.command_hz
-        self._refresh_cycles = max(1, int(timeout_cycles // 4))
+        # A caller with a shorter watchdog of its own (the bridge loop's stall guard) passes
+        # ``refresh_s`` inside it.
+        refresh = arm_profile.safety.command_timeout_s / 4
+        if refresh_s is not None:
+            refresh = min(refresh, refresh_s)
+        self._refresh_cycles = max(1, int(refresh * arm_profile.rates.command_hz))
         self._since_push = 0
         self._stow_actions: npt.NDArray[np.float32] | None = None
 

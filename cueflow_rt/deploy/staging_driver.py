@@ -142,6 +142,7 @@ def build_staging(
         inference=loop,
         base=base,
         kinematics=arm.kinematics,
+        refresh_s=guard.stall_timeout_s / 2,  # re-queued long before the guard would brake
     )
     driver = StagingDriver(sequencer, port, base, loop)
     loop.watch = driver.check
