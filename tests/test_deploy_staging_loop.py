@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import can
@@ -50,17 +50,18 @@ def staging_profile(*, enabled: bool = True, extra_box: KeepOutBox | None = None
 
 class GraspAndPlace:
     """The server stand-in: each chunk moves from the observed state toward a goal. First the
-    handle with the jaws open, then (there) the jaws closed on it; after a re-ground (a second
-    first frame) the jaws open where the arm is: the placement."""
+    handle with the jaws open, then (there) the jaws closed on it; after a re-ground away from
+    the handle (the placement site) the jaws open where the arm is: the placement."""
 
     def __init__(self, clock: Any) -> None:
         self.clock = clock
         self.requests: list[tuple[float, dict[str, Any]]] = []
         self.metadata: dict[str, Any] = {}
         self.first_frames = 0
+        self.placing = False
 
     def goal(self, state: F64) -> F64:
-        if self.first_frames >= 2:
+        if self.placing:
             return np.array([*state[:6], 0.05])
         if np.max(np.abs(state[:6] - GRASP_Q)) < 0.02:
             return np.array([*GRASP_Q, 0.0])
@@ -68,8 +69,10 @@ class GraspAndPlace:
 
     def infer(self, obs: dict[str, Any], timeout_s: float) -> dict[str, Any]:
         self.requests.append((self.clock(), obs))
-        self.first_frames += "task/first_frame" in obs
         state = np.asarray(obs["observation/state"], np.float64)
+        if "task/first_frame" in obs:
+            self.first_frames += 1
+            self.placing = bool(np.max(np.abs(state[:6] - GRASP_Q)) > 0.3)
         goal = self.goal(state)
         step = np.clip(goal - state, -0.03, 0.03)  # per action step
         chunk = state + step * np.arange(1, HORIZON + 1)[:, None]
@@ -129,8 +132,9 @@ def start(profile: ArmProfile, *, rtc: bool = True) -> Iterator[Run]:
         rig.close()
 
 
-def drive(run: Run, seconds: float) -> None:
-    """Tick bridge, emulator, staging and loop in lockstep until the loop ends (or raises)."""
+def drive(run: Run, seconds: float, during: Callable[[int], None] | None = None) -> None:
+    """Tick bridge, emulator, staging and loop in lockstep until the loop ends (or raises);
+    ``during(tick)`` runs before each tick."""
     s = run.session
     assert s.guard is not None
     t0 = run.rig.clock()
@@ -138,7 +142,9 @@ def drive(run: Run, seconds: float) -> None:
     tick_side = TickSide(run.rig.bridge, s.guard, s.board, s.log, t0, on_tick=run.driver)
     tick_side(run.rig.step())
     wake = run.loop.update()
-    for _ in range(int(seconds * 200)):
+    for tick in range(int(seconds * 200)):
+        if during is not None:
+            during(tick)
         tick_side(run.rig.step())
         if run.rig.clock() >= wake:
             wake = run.loop.update()
@@ -210,6 +216,28 @@ def test_grasp_stow_navigation_reground_and_placement_through_the_loop() -> None
         assert joints is not None
         np.testing.assert_allclose(joints[0], START_Q, atol=0.03)
         assert count(rig.frames(), 0x150) == 0  # never an e-stop
+
+
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_a_base_moving_during_manipulation_pauses_it_until_it_stands_still() -> None:
+    with start(staging_profile()) as run:
+
+        def push_the_base(tick: int) -> None:
+            if tick == 40:  # early in the reach, someone drives the base
+                run.base.drive(60)
+
+        drive(run, 40.0, push_the_base)
+        driver = run.driver
+        assert phase_of(run.loop) is Phase.DONE and run.loop.outcome == "success", driver.events()
+        assert driver.events()[:4] == ["started", "base_moved", "resumed", "grasp_detected"]
+        t = [r.t for r in driver.records]
+        moved, resumed = t[1], t[2]
+        assert resumed - moved >= 59 * run.session.arm.profile.rates.command_dt - 1e-9
+        # Nothing was asked while the base moved; the first request after it re-grounds.
+        assert not [tr for tr, _ in run.server.requests if moved < tr < resumed]
+        after = [o for tr, o in run.server.requests if tr > resumed]
+        assert "task/first_frame" in after[0] and "rtc/leftover" not in after[0]
+        assert state_of(run.rig.bridge) is BridgeState.ACTIVE
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
