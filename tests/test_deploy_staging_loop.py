@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import shutil
 import uuid
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import can
@@ -22,6 +24,7 @@ from test_bridge import count, fast_profile
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import ArmProfile, KeepOutBox, load_base_profile
+from cueflow_rt.deploy.bridge_cli import bridge_main
 from cueflow_rt.deploy.check import ServerContract
 from cueflow_rt.deploy.errors import StagingFailedError
 from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, Phase
@@ -36,6 +39,7 @@ START_Q = GRASP_Q + np.array([-0.15, -0.1, 0.1, 0.0, 0.0, 0.0])  # the waiting p
 HANDLE_WIDTH = 0.012  # inside the grasp band of the profile's gripper
 DRIVE_CYCLES = 100  # ticks the simulated base drives to the placement site
 F64 = npt.NDArray[np.float64]
+PROFILES = Path(__file__).resolve().parents[1] / "hw_profiles"
 
 
 def staging_profile(*, enabled: bool = True, extra_box: KeepOutBox | None = None) -> ArmProfile:
@@ -282,3 +286,16 @@ def test_staging_runs_only_when_the_profile_enables_it() -> None:
         for bridge, bus in buses:
             bridge.close()
             bus.shutdown()
+
+
+def test_the_bridge_command_refuses_staging_on_a_real_arm_without_a_base_driver(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "piper"
+    shutil.copytree(PROFILES / "piper", target)
+    arm_toml = target / "arm.toml"
+    text = arm_toml.read_text()
+    assert "\nenabled = false\n" in text
+    arm_toml.write_text(text.replace("\nenabled = false\n", "\nenabled = true\n", 1))
+    assert bridge_main(["--profile", str(arm_toml), "--server", "ws://127.0.0.1:9"]) == 2
+    assert "[staging]" in capsys.readouterr().err
