@@ -17,10 +17,14 @@ DS=cueflow_rt.sim.dataset
 want() { [[ $STAGE == all || $STAGE == "$1" ]]; }
 
 if want data; then
-    [[ -f $DATA/pretrain/meta/info.json ]] || cueflow gen-data pretrain -o "$DATA/pretrain" --episodes 600
-    [[ -f $DATA/finetune/meta/info.json ]] || cueflow gen-data finetune -o "$DATA/finetune"
+    # Corrective (DART-style) demonstrations: the arm is pushed off the plan by a slowly varying
+    # joint offset of 0.04 rad (std) on free moves while the labels stay the expert's targets.
+    NOISE=(--action-noise 0.04 --workers "$THREADS")
+    [[ -f $DATA/pretrain/meta/info.json ]] ||
+        cueflow gen-data pretrain -o "$DATA/pretrain" --episodes 1000 "${NOISE[@]}"
+    [[ -f $DATA/finetune/meta/info.json ]] || cueflow gen-data finetune -o "$DATA/finetune" "${NOISE[@]}"
     [[ -f $DATA/counterfactual/meta/info.json ]] ||
-        cueflow gen-data counterfactual -o "$DATA/counterfactual"
+        cueflow gen-data counterfactual -o "$DATA/counterfactual" "${NOISE[@]}"
 fi
 
 if want pretrain; then
