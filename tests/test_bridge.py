@@ -34,6 +34,7 @@ from cueflow_rt.arm.errors import (
     NotAtRestError,
 )
 from cueflow_rt.arm.fields import number, numbers, text
+from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
 
 FloatArray = npt.NDArray[np.float64]
@@ -430,3 +431,34 @@ def test_a_bridge_that_opens_its_bus_reads_only_what_it_needs() -> None:
         assert all(h is None for h in state.driver_high)  # and 0x251-0x256
         assert bridge.state is BridgeState.ACTIVE
     emulator.bus.shutdown()
+
+
+def test_a_drain_reads_past_the_frames_that_python_side_filters_reject() -> None:
+    # On interfaces that filter in Python (virtual here), recv(0.0) returns None at a rejected
+    # frame with more queued behind it; a drain that stopped there fell behind the arm by
+    # 9 frames a period and read old feedback as new. One drain takes everything queued.
+    channel = f"link_filters_{uuid.uuid4().hex[:10]}"
+    arm_end = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="virtual", channel=channel, can_filters=BRIDGE_FEEDBACK_FILTERS)
+    link = ArmLink(bus)
+    try:
+        periods = 4
+        for k in range(periods):  # as the arm sends them: end pose (not read), then the joints
+            frames: list[tuple[int, dict[str, object]]] = [
+                (0x2A2, {"x_m": 0.1, "y_m": 0.2}),
+                (0x2A3, {"z_m": 0.3, "rx_rad": 0.0}),
+                (0x2A4, {"ry_rad": 0.0, "rz_rad": 0.0}),
+            ]
+            frames += [(0x2A5 + p, {"q_rad": (0.01 * k, 0.02 * k)}) for p in range(3)]
+            for can_id, fields in frames:
+                data = r.encode_frame(can_id, fields)
+                arm_end.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        assert link.drain() == 6 * periods  # the rejected frames are received, then dropped
+        assert link.drain() == 0
+        state = link.state()
+        last = periods - 1
+        assert state.joints_rad == pytest.approx([0.01 * last, 0.02 * last] * 3, abs=JOINT_LSB)
+        assert state.end_pose is None  # the filters still hold
+    finally:
+        bus.shutdown()
+        arm_end.shutdown()

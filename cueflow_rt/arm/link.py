@@ -6,6 +6,15 @@ thread competes with the tick for the GIL. (A reader thread was tried: with the 
 frames/s it did not make the tick cheaper on a 2-core machine, it only moved the cost and added
 contention.) The price is python-can's per-frame receive cost inside the tick, about 5-15 us a
 frame depending on the interface, for ~15 feedback frames per tick.
+
+Receive filters: a drain is ``recv(0.0)`` until it returns None. Where python-can filters in
+Python (every interface that does not set them in the kernel or the driver: virtual,
+udp_multicast, slcan, ...), ``recv(0.0)`` also returns None at the first frame the filters
+reject, with frames still queued behind it: a drain would stop there, the tick would fall
+further behind the arm every period (9 of the 15 feedback frames per tick are rejected) and the
+backlog would be stamped as new when it finally came through. So the link takes such filters
+over and applies them itself after receiving; filters the kernel or the driver applies stay
+where they are.
 """
 
 from __future__ import annotations
@@ -14,6 +23,7 @@ import time
 from collections.abc import Callable, Mapping
 
 import can
+from can.typechecking import CanFilters
 
 from cueflow_rt._rust import (
     ArmState,
@@ -54,6 +64,7 @@ class ArmLink:
     ) -> None:
         self.bus = bus
         self.clock = clock
+        self._accepts = _software_filters(bus)  # None: every frame that recv() returns
         self.aggregator = ArmStateAggregator(protocol)
         self.max_frames_per_drain = max_frames_per_drain
         # The raw bytes of the latest status and driver frames: the tick re-decodes them only
@@ -91,6 +102,8 @@ class ArmLink:
         if msg.is_extended_id or msg.is_remote_frame:
             return
         can_id = msg.arbitration_id
+        if self._accepts is not None and not self._accepts(can_id):
+            return
         data = bytes(msg.data)
         try:
             self.aggregator.feed(can_id, data, now)
@@ -144,3 +157,34 @@ class ArmLink:
             if self.clock() >= deadline:
                 return None
             time.sleep(poll)
+
+
+def _software_filters(bus: can.BusABC) -> Callable[[int], bool] | None:
+    """Take over receive filters that python-can would apply in Python (see the module
+    docstring): clear them on the bus and return the same test on a standard ID, or None when
+    the bus has no filters or the kernel or driver applies them (python-can's ``_is_filtered``,
+    set by SocketCAN, Kvaser and Vector when their own filtering took the filters)."""
+    filters = bus.filters
+    if not filters or getattr(bus, "_is_filtered", False) is True:
+        return None
+    bus.set_filters(None)
+    return _standard_id_matcher(filters)
+
+
+def _standard_id_matcher(filters: CanFilters) -> Callable[[int], bool]:
+    """python-can's filter semantics for standard (11-bit) frames: ``id & mask == can_id &
+    mask`` for any filter not restricted to extended IDs."""
+    masks = [
+        (f["can_id"] & f["can_mask"], f["can_mask"])
+        for f in filters
+        if not f.get("extended", False)
+    ]
+    exact = frozenset(can_id for can_id, mask in masks if mask & 0x7FF == 0x7FF)
+    partial = [(can_id, mask) for can_id, mask in masks if mask & 0x7FF != 0x7FF]
+
+    def accepts(arbitration_id: int) -> bool:
+        if arbitration_id in exact:
+            return True
+        return any(arbitration_id & mask == can_id for can_id, mask in partial)
+
+    return accepts
