@@ -5,12 +5,18 @@ ablation tests. See docs/eval.md.
     cueflow eval --base CKPT [--base-l CKPT] [--adapter CKPT] [--vp CKPT] [--geometric] \\
         [--oracle-cue] [--expert] [--protocol paper|random --episodes N] \\
         [--viewpoints training mobile_base] [--test table|cue-swap|reactivity] \\
-        [--ablation LABEL=ADAPTER ...] --workers 2 --out runs/eval/table2
+        [--strength constant phase] [--ablation LABEL=ADAPTER[:phase] ...] \\
+        --workers 2 --out runs/eval/table2
 
 Every method gets the same raw user instruction and the same scenes. The paper protocol runs
 24 episodes per setting and viewpoint (6 prompts x 2 layouts x 2 tasks); the random one
 ``--episodes`` seeded draws. Results are appended per episode to ``OUT/episodes.jsonl``: a rerun
 with the same ``--out`` skips what is done, and ``--workers`` processes give the same table.
+
+Steering strength (Ours rows): ``--strength constant`` (default: 1.0 at every chunk, the rows
+as before), ``phase`` (lowered as the gripper nears the cue's target on the patch grid, from the
+joint state and the nominal camera calibration; rows "Ours [phase]"), or both to compare them.
+An ablation row takes one as ``LABEL=ADAPTER:phase`` (``:constant`` or nothing: constant).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import argparse
 from pathlib import Path
 
 from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
+from cueflow_rt.eval.phase import STRENGTH_NAMES
 from cueflow_rt.eval.protocol import EvalTest, build_plan
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
@@ -40,21 +47,39 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
     if args.adapter is not None:
         if base is None:
             raise SystemExit("cueflow eval: --adapter needs --base (the frozen base)")
-        specs.append(MethodSpec("Ours", policy, base, str(args.adapter)))
-        if args.oracle_cue:
-            specs.append(
-                MethodSpec(f"Ours {ORACLE_TAG}", policy, base, str(args.adapter), oracle_cue=True)
-            )
+        adapter = str(args.adapter)
+        for strength in dict.fromkeys(args.strength):  # in order, once each
+            suffix = "" if strength == "constant" else f" [{strength}]"
+            specs.append(MethodSpec(f"Ours{suffix}", policy, base, adapter, strength=strength))
+            if args.oracle_cue:
+                label = f"Ours {ORACLE_TAG}{suffix}"
+                specs.append(
+                    MethodSpec(label, policy, base, adapter, oracle_cue=True, strength=strength)
+                )
     for item in args.ablation:
-        label, sep, path = item.partition("=")
-        if not sep or not label or not path:
-            raise SystemExit(f"cueflow eval: --ablation expects LABEL=ADAPTER, got {item!r}")
+        label, path, strength = parse_ablation(item)
         if base is None:
             raise SystemExit("cueflow eval: --ablation needs --base (the frozen base)")
-        specs.append(MethodSpec(f"Ours [{label}]", policy, base, path))
+        specs.append(MethodSpec(f"Ours [{label}]", policy, base, path, strength=strength))
     if args.expert:
         specs.append(MethodSpec(f"expert {ORACLE_TAG}", MethodKind.EXPERT.value))
+    labels = [s.label for s in specs]
+    if len(set(labels)) != len(labels):
+        # Records are keyed by label: two rows of one label would share (and skip) episodes.
+        raise SystemExit(f"cueflow eval: rows of the same label: {labels}")
     return specs
+
+
+def parse_ablation(item: str) -> tuple[str, str, str]:
+    """``LABEL=ADAPTER[:STRENGTH]`` -> (label, adapter path, strength rule name). Only a known
+    rule name after the last colon is one, so a path with a colon in it still works."""
+    label, sep, path = item.partition("=")
+    if not sep or not label or not path:
+        raise SystemExit(f"cueflow eval: --ablation expects LABEL=ADAPTER, got {item!r}")
+    head, colon, tail = path.rpartition(":")
+    if colon and head and tail in STRENGTH_NAMES:
+        return label, head, tail
+    return label, path, "constant"
 
 
 def parser() -> argparse.ArgumentParser:
@@ -75,9 +100,17 @@ def parser() -> argparse.ArgumentParser:
         "--ablation",
         action="append",
         default=[],
-        metavar="LABEL=ADAPTER",
+        metavar="LABEL=ADAPTER[:phase]",
         help="an adapter to compare (repeat); rows 'Ours [LABEL]' on --base, random protocol,\n"
-        f"--episodes per cell (default {ABLATION_EPISODES})",
+        f"--episodes per cell (default {ABLATION_EPISODES}); ':phase' steers it at phase strength",
+    )
+    m.add_argument(
+        "--strength",
+        nargs="+",
+        default=["constant"],
+        choices=STRENGTH_NAMES,
+        help="steering strength of the Ours rows: constant (1.0, the default) and/or phase\n"
+        "(lowered near the cue's target, from joint state + nominal camera): 'Ours [phase]'",
     )
     e = p.add_argument_group("episodes (columns)")
     e.add_argument("--protocol", choices=["paper", "random"], help="default: paper")

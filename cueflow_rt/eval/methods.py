@@ -5,7 +5,10 @@
   standardized (generic) prompt and the adapter the cue. Without one it is *Base* (or *Base-L*,
   the same class on a base fine-tuned with paraphrased prompts): the raw instruction goes to the
   base as its prompt. With ``oracle=True`` the cue comes from the simulator's ground truth (the
-  renderer's id buffer) instead of pixels: only ever in a row labelled "(oracle)".
+  renderer's id buffer) instead of pixels: only ever in a row labelled "(oracle)". Its
+  steering strength per chunk comes from a :class:`~cueflow_rt.eval.phase.StrengthRule`:
+  constant 1.0 by default (the results before phase strength existed), or from the rollout's
+  phase (``strength="phase"`` in a spec; joint state and nominal calibration only).
 - :class:`ExpertMethod`: the scripted expert behind the same interface, reading the simulator's
   ground truth: an oracle row, and the check that the harness itself can succeed.
 - ``cueflow_rt.baselines``: :class:`GeometricMethod` (MOKA-like) and
@@ -24,9 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt.eval.phase import STRENGTH_NAMES, ConstantRule, StrengthRule, strength_rule
 from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
 from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
+from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import GroundingBackend
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
@@ -44,6 +49,7 @@ class PolicyMethod:
         backend: GroundingBackend | None = None,
         *,
         oracle_renderer: Renderer | None = None,
+        strength: StrengthRule | None = None,
     ) -> None:
         steered = predictor.adapter is not None
         if steered and backend is None and oracle_renderer is None:
@@ -53,8 +59,11 @@ class PolicyMethod:
         self.predictor = predictor
         self.backend = backend
         self.oracle_renderer = oracle_renderer
+        self.strength: StrengthRule = strength or ConstantRule()
+        self.strengths: list[float] = []  # this episode's, one per chunk (diagnostics)
         self._prompt = ""
         self._cue: npt.NDArray[np.float32] | None = None
+        self._transform: PolicyImageTransform | None = None
 
     @property
     def reads_ground_truth(self) -> bool:
@@ -72,6 +81,7 @@ class PolicyMethod:
         cue_instruction: str | None = None,
     ) -> str | None:
         self.predictor.reset()
+        self.strengths, self._transform = [], None
         if self.predictor.adapter is None:
             self._prompt, self._cue = instruction, None
             return None
@@ -87,6 +97,7 @@ class PolicyMethod:
         result = ground_instruction(first_frame, cue_instruction or instruction, backend, transform)
         if isinstance(result, NoCue):
             return f"{result.kind.value}: {result.reason}"
+        self._transform = transform  # the phase is measured on the cue's own grid
         self._prompt, self._cue = result.prompt, np.asarray(result.cue, dtype=np.float32)
         if cue_instruction is not None:
             # Cue swap: the base is told bag A in words (the standardized command naming it),
@@ -100,7 +111,16 @@ class PolicyMethod:
     def chunk(
         self, images: npt.NDArray[np.uint8], state: npt.NDArray[np.float32]
     ) -> npt.NDArray[np.float32]:
-        return self.predictor.predict(images, state, self._prompt, self._cue)
+        strength = self._strength(state)
+        return self.predictor.predict(images, state, self._prompt, self._cue, strength=strength)
+
+    def _strength(self, state: npt.NDArray[np.float32]) -> float | None:
+        """None (unsteered: the predictor ignores it) or the rule's strength for this chunk."""
+        if self._cue is None or self._transform is None:
+            return None
+        value = float(self.strength(state, self._cue, self._transform))
+        self.strengths.append(value)
+        return value
 
 
 class ExpertMethod:
@@ -163,6 +183,7 @@ class MethodSpec:
     base: str | None = None
     adapter: str | None = None
     oracle_cue: bool = False  # ground-truth cue instead of System 2 (labelled rows only)
+    strength: str = "constant"  # steering strength rule (eval.phase): "constant" or "phase"
 
     def __post_init__(self) -> None:
         kind = MethodKind(self.kind)
@@ -170,6 +191,10 @@ class MethodSpec:
             raise ValueError(f"{self.label}: a {kind.value} method needs a base checkpoint")
         if self.oracle_cue and (kind is not MethodKind.POLICY or self.adapter is None):
             raise ValueError(f"{self.label}: only a steered policy takes an oracle cue")
+        if self.strength not in STRENGTH_NAMES:
+            raise ValueError(f"{self.label}: unknown strength {self.strength!r}")
+        if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):
+            raise ValueError(f"{self.label}: only a steered policy takes a strength rule")
         if self.reads_ground_truth and ORACLE_TAG not in self.label:
             raise ValueError(
                 f"{self.label!r} reads the simulator's ground truth: label it {ORACLE_TAG}"
@@ -214,8 +239,9 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
     predictor = ChunkPredictor.from_checkpoints(spec.base, spec.adapter)
     if spec.adapter is None:
         return PolicyMethod(predictor)
+    strength = strength_rule(spec.strength)
     if spec.oracle_cue:
         if renderer is None:
             raise ValueError("an oracle cue needs the evaluation's renderer")
-        return PolicyMethod(predictor, oracle_renderer=renderer)
-    return PolicyMethod(predictor, OfflineBackend())
+        return PolicyMethod(predictor, oracle_renderer=renderer, strength=strength)
+    return PolicyMethod(predictor, OfflineBackend(), strength=strength)
