@@ -275,27 +275,53 @@ def test_firmware_limits_that_do_not_read_back_are_refused(rig: Rig) -> None:
     assert not {i for _, i, _ in rig.frames()} & {0x471, 0x151, 0x155}
 
 
-def test_activation_enables_then_holds_the_measured_pose(rig: Rig) -> None:
-    bridge = rig.bridge
-    bridge.configure()
-    t0 = time.monotonic()
-    bridge.activate()
-    q_act = measured(rig)
-    results = [bridge.tick() for _ in range(20)]
-    frames = rig.frames(t0)
-    ids = [i for _, i, _ in frames]
-    assert count(frames, 0x471, motor=7, action="enable") >= 1
-    assert ids.index(0x471) < ids.index(0x155)  # enabled before the first command
-    gripper_enable = next(decode(i, d) for _, i, d in frames if i == 0x159)
-    assert text(gripper_enable, "enable") == "enable"
-    commands = joint_commands(frames)
-    assert len(commands) == 20
-    for _, q in commands:  # no chunk yet: every command is the pose the arm was in
-        np.testing.assert_allclose(q, q_act, atol=0.002)
-    for res, (_, q) in zip(results, commands, strict=True):  # tick() returns what was sent
-        assert res.sent is not None and res.motion is Motion.TRACKING
-        np.testing.assert_allclose(res.sent[:6], q, atol=JOINT_LSB)
-    assert bridge.state is BridgeState.ACTIVE and not bridge.faults
+# A pose the limp emulated arm keeps (every gravity torque well under the joints' stiction),
+# inside the safe limits and clear of the keep-out boxes: upper arm up, forearm folded back.
+BALANCED_Q = [0.0, 1.4, -2.8, 0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("start", ["folded", "balanced"])
+def test_activation_enables_then_holds_the_measured_pose(bus_kind: str, start: str) -> None:
+    # "folded": the emulator starts at the rest pose and, limp until enabled, joint2/joint3 sink
+    # onto their stops (the vendor limit, inside the 2-degree margin) by a time that depends on
+    # how fast configure ran. "balanced": the arm stays where it starts, inside the safe limits.
+    q0 = BALANCED_Q if start == "balanced" else None
+    rig = make_rig(bus_kind, fast_profile(), q0=q0)
+    try:
+        bridge = rig.bridge
+        bridge.configure()
+        t0 = time.monotonic()
+        bridge.activate()
+        q_act = measured(rig)
+        results = [bridge.tick() for _ in range(20)]
+        frames = rig.frames(t0)
+        ids = [i for _, i, _ in frames]
+        assert count(frames, 0x471, motor=7, action="enable") >= 1
+        assert ids.index(0x471) < ids.index(0x155)  # enabled before the first command
+        gripper_enable = next(decode(i, d) for _, i, d in frames if i == 0x159)
+        assert text(gripper_enable, "enable") == "enable"
+        commands = joint_commands(frames)
+        assert len(commands) == 20
+        # No chunk yet: the first command is the pose the arm is in (no jump), and every joint
+        # inside the safe limits stays there. A joint in the margin is led into the safe limits
+        # (never commanded at the vendor limit for long, piper_sdk#94): only inward, monotonic,
+        # never past the safe limit.
+        profile = rig.profile
+        safe = np.clip(q_act, profile.limits.safe_lower, profile.limits.safe_upper)
+        lo, hi = np.minimum(q_act, safe) - JOINT_LSB, np.maximum(q_act, safe) + JOINT_LSB
+        qs = np.array([q for _, q in commands])
+        np.testing.assert_allclose(qs[0], q_act, atol=JOINT_LSB)
+        assert np.all(qs >= lo) and np.all(qs <= hi), (q_act, qs)
+        assert np.all(np.diff(qs, axis=0) * np.sign(safe - q_act) >= -JOINT_LSB)
+        if start == "balanced":
+            np.testing.assert_allclose(q_act, BALANCED_Q, atol=JOINT_LSB)
+            np.testing.assert_allclose(qs, np.tile(q_act, (20, 1)), atol=JOINT_LSB)
+        for res, (_, q) in zip(results, commands, strict=True):  # tick() returns what was sent
+            assert res.sent is not None and res.motion is Motion.TRACKING
+            np.testing.assert_allclose(res.sent[:6], q, atol=JOINT_LSB)
+        assert bridge.state is BridgeState.ACTIVE and not bridge.faults
+    finally:
+        close_rig(rig)
 
 
 def test_enable_repeats_until_all_six_report_enabled(rig: Rig) -> None:
