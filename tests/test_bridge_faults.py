@@ -42,6 +42,7 @@ from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
 from cueflow_rt.arm.errors import BusOffError, CanSendError, NotAtRestError, SafetyStopError
 from cueflow_rt.arm.fields import number, numbers
 from cueflow_rt.arm.safety import Fault
+from cueflow_rt.config import ArmProfile
 
 GOAL = np.array([0.35, 0.8, -0.7, 0.3, -0.3, 0.4, 0.03])
 AWAY = [0.5, 1.0, -0.8, 0.3, -0.3, 0.4]  # far from the rest pose
@@ -103,11 +104,41 @@ def command_sets_between(frames: list[tuple[float, int, bytes]], a: int, b: int)
 # --- hold tier --------------------------------------------------------------------------------
 
 
+def run_ticks(
+    bridge: ArmBridge, ticks: int, on_tick: Callable[[TickResult], None] | None = None
+) -> None:
+    """``bridge.run`` for a number of ticks, not seconds: the smoother advances one command
+    period a tick however late the tick comes, so motion is measured in ticks."""
+    end = bridge.timer.ticks + ticks
+    bridge.run(on_tick=on_tick, until=lambda: bridge.timer.ticks >= end)
+
+
+def brake_ticks(profile: ArmProfile) -> int:
+    """Ticks a brake takes at most, from any state within the smoothing limits: ramping a full
+    acceleration down (a/j), then the jerk-limited stop from full speed (v/a + a/j)."""
+    lim, g = profile.limits, profile.gripper
+    dofs = [*zip(lim.velocity, lim.acceleration, lim.jerk, strict=True)]
+    dofs.append((g.velocity, g.acceleration, g.jerk))
+    worst = max(v / a + 2 * a / j for v, a, j in dofs)
+    return math.ceil(worst / profile.rates.command_dt)
+
+
 def test_no_fresh_chunk_decelerates_and_holds_then_resumes(rig: Rig) -> None:
     bridge = rig.bridge
     bridge.run(0.6, on_tick=policy(bridge, GOAL))  # moving toward GOAL
     assert motion_of(bridge) is Motion.TRACKING
-    bridge.run(0.8)  # the policy stalls: past the 0.3 s command timeout
+    # The policy stalls: past the 0.3 s command timeout the bridge brakes, and after at most
+    # brake_ticks ticks of braking it holds still. Tick until 20 ticks past that bound.
+    holding = 0
+    limit = bridge.timer.ticks + 4000  # a hold that never comes fails below, not by hanging
+
+    def count_holding(res: TickResult) -> None:
+        nonlocal holding
+        holding += res.motion is Motion.HOLDING
+
+    bound = brake_ticks(rig.profile) + 20
+    bridge.run(on_tick=count_holding, until=lambda: holding >= bound or bridge.timer.ticks >= limit)
+    assert holding >= bound
     assert motion_of(bridge) is Motion.HOLDING and Fault.NO_FRESH_CHUNK in bridge.faults
     frames = rig.frames()
     commands = np.array([q for _, q in joint_commands(frames)])
@@ -117,7 +148,7 @@ def test_no_fresh_chunk_decelerates_and_holds_then_resumes(rig: Rig) -> None:
     assert count(frames, 0x150) == 0 and bridge.state is BridgeState.ACTIVE
     no_power_cut(frames)
     held = commands[-1]
-    bridge.run(0.5, on_tick=policy(bridge, GOAL))  # fresh chunks again: it moves on
+    run_ticks(bridge, 100, policy(bridge, GOAL))  # fresh chunks again: it moves on
     assert motion_of(bridge) is Motion.TRACKING
     later = np.array([q for _, q in joint_commands(rig.frames())])[-1]
     assert np.abs(later - held).max() > 0.02
@@ -132,12 +163,19 @@ def test_non_finite_and_over_limit_targets_never_reach_the_bus(rig: Rig) -> None
         bridge.push_chunk(bad, bridge.queue.next_step)
     wild = np.tile([4.0, 4.0, 2.0, -3.0, 3.0, 9.0, 1.0], (30, 1)).astype(np.float32)
     bridge.push_chunk(wild, bridge.queue.next_step)
+    start = np.asarray(bridge.queue.hold_target[:6], dtype=np.float64)  # the activation pose
     bridge.run(1.0)
     frames = rig.frames()
     lower, upper = rig.profile.limits.safe_lower, rig.profile.limits.safe_upper
-    for _, q in joint_commands(frames):
-        assert np.all(np.isfinite(q))
-        assert np.all(q >= lower - 1e-5) and np.all(q <= upper + 1e-5)
+    qs = np.array([q for _, q in joint_commands(frames)])
+    assert np.all(np.isfinite(qs))
+    # Inside the safe limits, except where the arm was activated in the margin (the limp arm's
+    # joint2/joint3 sink onto their stops before the enable): from there it is only led inward,
+    # and a joint inside the safe limits never leaves them again.
+    assert np.all(qs >= np.minimum(lower, start) - 1e-5), (start, qs)
+    assert np.all(qs <= np.maximum(upper, start) + 1e-5), (start, qs)
+    outside = (qs < lower - 1e-5) | (qs > upper + 1e-5)
+    assert not np.any(outside[1:] & ~outside[:-1])
     widths = [number(f, "stroke_m") for f in gripper_commands(frames)]
     assert max(widths) <= rig.profile.gripper.width_max + 1e-6
 
