@@ -14,9 +14,10 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, PushResult
-from cueflow_rt.arm.bridge import ArmBridge, TickResult
+from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
 from cueflow_rt.arm.can_bus import BusRecorder
 from cueflow_rt.arm.emulator import PiperEmulator
+from cueflow_rt.arm.emulator_dynamics import DynamicsParams
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.deploy.cameras import Capture
 from cueflow_rt.deploy.check import ServerContract
@@ -28,6 +29,7 @@ F32 = npt.NDArray[np.float32]
 HORIZON = 8
 SIZE = 16
 REST = np.array([0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.05], np.float32)
+LIMP_BRAKE_NM = 1e3  # Lockstep's limp joints: stiction far above any gravity torque of the arm
 
 
 class FakeClock:
@@ -190,8 +192,9 @@ class SwitchClock:
     def __call__(self) -> float:
         return time.monotonic() if self.fake is None else self.fake
 
-    def freeze(self) -> None:
-        self.fake = time.monotonic()
+    def freeze(self, at: float | None = None) -> None:
+        """Stop at ``at`` (a moment already past) or now."""
+        self.fake = time.monotonic() if at is None else at
 
     def advance(self, dt: float) -> None:
         assert self.fake is not None
@@ -206,14 +209,26 @@ class Lockstep:
     ``step`` is one 5 ms period for both: the emulator takes the host frames sent so far, steps
     its dynamics and sends its feedback, then the bridge ticks. Nothing depends on how fast this
     machine is: a test counts ticks, never seconds.
+
+    Two things the real-time start would otherwise leave to the machine's speed: the emulated
+    arm's joints are braked while limp (a limp arm sags under gravity until the enable, so the
+    activation pose would depend on how long configure took: here it is ``q0``), and ``lock``
+    freezes the clock half a tick after the activation, not when it is called (the queue
+    samples its action-step axis on the clock and the command timeout counts from the
+    activation: the real time between the two would shift every later sample and timeout).
     """
 
     def __init__(self, profile: ArmProfile, q0: list[float] | None = None) -> None:
         self.profile = profile
         self.clock = SwitchClock()
         channel = f"lockstep_{uuid.uuid4().hex[:10]}"
+        braked = DynamicsParams(stiction=(LIMP_BRAKE_NM,) * 6)
         self.emulator = PiperEmulator(
-            can.Bus(interface="virtual", channel=channel), profile, q0=q0, clock=self.clock
+            can.Bus(interface="virtual", channel=channel),
+            profile,
+            q0=q0,
+            clock=self.clock,
+            params=braked,
         )
         self.bridge_bus = can.Bus(interface="virtual", channel=channel)
         self.bridge = ArmBridge(profile, self.bridge_bus, clock=self.clock)
@@ -229,6 +244,12 @@ class Lockstep:
     def lock(self) -> None:
         self.emulator.stop()
         self.clock.freeze()
+        bridge = self.bridge
+        if bridge.state is BridgeState.ACTIVE:
+            # Half a tick after the activation, as if the ticks had followed it at once: the
+            # real time the start took since then does not count (nothing drained feedback in
+            # it, so no stamp is later). Half a tick: never on an action-step boundary.
+            self.clock.freeze(at=bridge._t_activated + self.dt / 2)
 
     def step(self) -> TickResult:
         self.clock.advance(self.dt)
