@@ -13,7 +13,7 @@ import os
 import socket
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -207,6 +207,15 @@ def idle(bridge: ArmBridge, seconds: float) -> None:
         time.sleep(0.005)
 
 
+def run_ticks(
+    bridge: ArmBridge, ticks: int, on_tick: Callable[[TickResult], None] | None = None
+) -> None:
+    """``bridge.run`` for a number of ticks, not seconds: the smoother advances one command
+    period a tick however late the tick comes, so motion is measured in ticks."""
+    end = bridge.timer.ticks + ticks
+    bridge.run(on_tick=on_tick, until=lambda: bridge.timer.ticks >= end)
+
+
 def measured(rig: Rig) -> FloatArray:
     joints = rig.bridge.link.joints()
     assert joints is not None
@@ -366,10 +375,11 @@ def test_tracks_chunks_within_the_step_clamp_and_reactivates_without_a_jump(rig:
     def produce(res: TickResult) -> None:  # a policy at 15 Hz: re-sends its plan, fresh stamps
         assert bridge.queue is not None
         k = bridge.queue.next_step
-        if k - k0 < len(plan) and res.sent is not None and bridge.timer.ticks % 13 == 0:
-            bridge.push_chunk(plan[k - k0 :], k)
+        if res.sent is not None and bridge.timer.ticks % 13 == 0:  # then holds at the goal
+            bridge.push_chunk(plan[min(k - k0, len(plan) - 1) :], k)
 
-    bridge.run(3.5, on_tick=produce)
+    # 3.5 s of ticks (the smoother moves one period a tick, however late the tick comes).
+    run_ticks(bridge, 700, produce)
     np.testing.assert_allclose(measured(rig), goal[:6], atol=0.02)
     commands = joint_commands(rig.frames())
     steps = np.abs(np.diff(np.array([q for _, q in commands]), axis=0))
@@ -390,8 +400,16 @@ def test_disable_is_refused_away_from_rest_and_allowed_at_rest(rig: Rig) -> None
     bridge = rig.bridge
     start = np.array([*measured(rig), 0.0])
     away = np.array([0.3, 0.6, -0.5, 0.0, 0.0, 0.0, 0.0])
-    bridge.push_chunk(chunk_toward(start, away, 20), bridge.queue.next_step if bridge.queue else 0)
-    bridge.run(1.5)
+    plan = chunk_toward(start, away, 20)
+    k0 = bridge.queue.next_step if bridge.queue else 0
+
+    def produce(res: TickResult) -> None:  # the plan, re-sent at 15 Hz, then held at its end
+        assert bridge.queue is not None
+        k = bridge.queue.next_step
+        if bridge.timer.ticks % 13 == 0:
+            bridge.push_chunk(plan[min(k - k0, len(plan) - 1) :], k)
+
+    run_ticks(bridge, 300, produce)  # 1.5 s of ticks
     bridge.deactivate()
     with pytest.raises(NotAtRestError):
         bridge.disable()
@@ -432,7 +450,11 @@ def test_an_arm_stopped_elsewhere_must_be_recovered_at_rest_before_activation(ri
     bridge.configure()
     estop = r.encode_frame(0x150, {"estop": "quick_stop"})  # someone else's e-stop button
     rig.host.send(can.Message(arbitration_id=0x150, data=estop, is_extended_id=False))
-    idle(bridge, 0.05)
+    # Once the arm reports it (the emulator's thread may take a while to act on a loaded host).
+    reported = bridge.link.wait(
+        lambda s: s.status is not None and text(s.status, "arm_status") != "normal", 2.0
+    )
+    assert reported is not None
     with pytest.raises(LifecycleError, match="arm_error"):
         bridge.activate()
     assert count(rig.frames(), 0x471) == 0  # nothing enabled

@@ -34,6 +34,7 @@ from test_bridge import (
     make_rig,
     measured,
     motion_of,
+    run_ticks,
     state_of,
 )
 
@@ -102,15 +103,6 @@ def command_sets_between(frames: list[tuple[float, int, bytes]], a: int, b: int)
 
 
 # --- hold tier --------------------------------------------------------------------------------
-
-
-def run_ticks(
-    bridge: ArmBridge, ticks: int, on_tick: Callable[[TickResult], None] | None = None
-) -> None:
-    """``bridge.run`` for a number of ticks, not seconds: the smoother advances one command
-    period a tick however late the tick comes, so motion is measured in ticks."""
-    end = bridge.timer.ticks + ticks
-    bridge.run(on_tick=on_tick, until=lambda: bridge.timer.ticks >= end)
 
 
 def brake_ticks(profile: ArmProfile) -> int:
