@@ -45,7 +45,7 @@ DRIVER_LOW_IDS = range(0x261, 0x267)
 # What the bridge reads: status, joints, gripper, the drivers' enable and fault bits, and the
 # configuration replies. Passed as python-can ``can_filters``, SocketCAN applies them in the
 # kernel, so the 9 frames per tick it does not need (end pose 0x2A2-0x2A4, high-speed driver
-# 0x251-0x256) never reach Python; other interfaces filter in python-can, after receiving.
+# 0x251-0x256) never reach Python; elsewhere the link drops them after receiving (see above).
 _BRIDGE_IDS = (STATUS_ID, *JOINT_IDS, GRIPPER_ID, *DRIVER_LOW_IDS,
                0x473, 0x476, 0x47B, 0x47C, 0x47E, 0x4AF)  # fmt: skip
 BRIDGE_FEEDBACK_FILTERS = [
