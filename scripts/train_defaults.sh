@@ -30,7 +30,7 @@ fi
 if want pretrain; then
     # Pretraining: the broad corpus (many colours, never the fine-tuning bags or tags).
     cueflow train base --dataset $DS:load_demo_dataset --dataset-arg root="$DATA/pretrain" \
-        --out "$TRAIN/base_pretrain" --steps 12000 --save-every 200 --threads "$THREADS" --seed 0
+        --out "$TRAIN/base_pretrain" --steps 8000 --save-every 200 --threads "$THREADS" --seed 0
 fi
 
 if want finetune; then
