@@ -32,6 +32,17 @@ REST = np.array([0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.05], np.float32)
 LIMP_BRAKE_NM = 1e3  # Lockstep's limp joints: stiction far above any gravity torque of the arm
 
 
+def toward_goal_reply(state: npt.ArrayLike, goal: npt.ArrayLike, horizon: int) -> dict[str, Any]:
+    """A server stand-in's reply: a chunk that walks from ``state`` toward ``goal`` by at most
+    0.03 per value and action step, and stays there once reached."""
+    state, goal = np.asarray(state, np.float64), np.asarray(goal, np.float64)
+    step = np.clip(goal - state, -0.03, 0.03)
+    chunk = state + step * np.arange(1, horizon + 1)[:, None]
+    chunk = np.where(np.abs(chunk - state) > np.abs(goal - state), goal, chunk)
+    return {"actions": chunk.astype(np.float32),
+            "grounding": {"status": "ready", "prompt": "p", "label": "bag"}}  # fmt: skip
+
+
 class FakeClock:
     def __init__(self, t: float = 100.0) -> None:
         self.t = t

@@ -18,7 +18,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 import pytest
-from deploy_fakes import FakeCameras, Lockstep
+from deploy_fakes import FakeCameras, Lockstep, toward_goal_reply
 from test_bridge import count, fast_profile
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState
@@ -77,12 +77,7 @@ class GraspAndPlace:
         if "task/first_frame" in obs:
             self.first_frames += 1
             self.placing = bool(np.max(np.abs(state[:6] - GRASP_Q)) > 0.3)
-        goal = self.goal(state)
-        step = np.clip(goal - state, -0.03, 0.03)  # per action step
-        chunk = state + step * np.arange(1, HORIZON + 1)[:, None]
-        chunk = np.where(np.abs(chunk - state) > np.abs(goal - state), goal, chunk)
-        return {"actions": chunk.astype(np.float32),
-                "grounding": {"status": "ready", "prompt": "p", "label": "bag"}}  # fmt: skip
+        return toward_goal_reply(state, self.goal(state), HORIZON)
 
     def reconnect(self) -> None:
         pass

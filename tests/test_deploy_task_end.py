@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from deploy_fakes import FakeCameras, Lockstep
+from deploy_fakes import FakeCameras, Lockstep, toward_goal_reply
 from test_bridge import count, fast_profile, joint_commands
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState
@@ -33,12 +33,7 @@ class TowardGoal:
 
     def infer(self, obs: dict[str, Any], timeout_s: float) -> dict[str, Any]:
         self.requests.append(obs)
-        state = np.asarray(obs["observation/state"], np.float64)
-        step = np.clip(self.goal - state, -0.03, 0.03)  # per action step
-        chunk = state + step * np.arange(1, HORIZON + 1)[:, None]
-        chunk = np.where(np.abs(chunk - state) > np.abs(self.goal - state), self.goal, chunk)
-        return {"actions": chunk.astype(np.float32),
-                "grounding": {"status": "ready", "prompt": "p", "label": "bag"}}  # fmt: skip
+        return toward_goal_reply(obs["observation/state"], self.goal, HORIZON)
 
     def reconnect(self) -> None:
         pass
