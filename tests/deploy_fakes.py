@@ -174,14 +174,19 @@ class Harness:
 
 
 def harness(
-    *, rtc: bool = False, time_limit: float = 60.0, backoff: Backoff | None = None
+    *,
+    rtc: bool = False,
+    time_limit: float = 60.0,
+    backoff: Backoff | None = None,
+    execution_horizon: int = 1,
 ) -> Harness:
+    """A loop over the fakes; by default it asks every action step (``execution_horizon`` 1)."""
     clock = FakeClock()
     arm = FakeArm()
     link = FakeLink(arm, clock)
     cameras, states, judge = FakeCameras(), FakeStates(arm), FakeJudge()
     guard = StallGuard(arm, 0.2, clock())
-    contract = ServerContract(SIZE, HORIZON, "sim")
+    contract = ServerContract(SIZE, HORIZON, "sim", execution_horizon)
     config = LoopConfig(
         "Give me the bag with order number 2", "t1", rtc=rtc, episode_time_limit_s=time_limit
     )

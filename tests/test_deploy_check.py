@@ -54,6 +54,17 @@ def test_a_matching_server_is_accepted() -> None:
     assert (contract.image_size, contract.horizon, contract.trained_in) == (64, 16, "sim")
 
 
+def test_the_execution_horizon_is_the_servers_or_half_the_horizon() -> None:
+    declared = dataclasses.replace(GOOD_ACTIONS, execution_horizon=6)
+    assert check_server(declared, GOOD_OBS, EMULATED).execution_horizon == 6
+    assert check_server(GOOD_ACTIONS, GOOD_OBS, EMULATED).execution_horizon == 8  # undeclared
+    # It travels in the metadata: a spec that went through the wire keeps it.
+    assert ActionSpec.from_dict(declared.to_dict()).execution_horizon == 6
+    assert ActionSpec.from_dict(GOOD_ACTIONS.to_dict()).execution_horizon is None
+    with pytest.raises(ServerSpecMismatchError, match="execution_horizon: server declares 17"):
+        check_server(dataclasses.replace(GOOD_ACTIONS, execution_horizon=17), GOOD_OBS, EMULATED)
+
+
 @pytest.mark.parametrize(
     ("change", "words"),
     [

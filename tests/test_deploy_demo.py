@@ -19,6 +19,7 @@ from cueflow_rt import _rust as r
 from cueflow_rt.arm.can_bus import BusRecorder
 from cueflow_rt.config import load_arm_profile
 from cueflow_rt.deploy.demo import DEFAULT_SEED, DemoOptions, demo_main, run_demo
+from cueflow_rt.deploy.embedded import SimTask
 from cueflow_rt.policy.checkpoint import save_base
 from cueflow_rt.policy.config import tiny_base_config
 from cueflow_rt.policy.model import CueflowVLA
@@ -130,3 +131,18 @@ def test_the_demo_names_a_missing_checkpoint(
     assert demo_main(["--base", str(missing), "--adapter", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "no base checkpoint" in err and str(missing) in err
+
+
+def test_the_emulated_arm_starts_as_every_demonstration_does() -> None:
+    """Joints at the scene's waiting pose and the gripper at its opening (not closed): the
+    policy's first state is one it was trained from."""
+    profile = load_arm_profile("piper_emulated")
+    sim = SimTask.build("Give me the bag with order number 2", "III", DEFAULT_SEED, profile, 64)
+    emulator = sim.start_emulator(profile, channel=f"start_{uuid.uuid4().hex[:8]}")
+    try:
+        opening = sim.scene.world.arm.gripper_opening
+        assert opening > 0.05  # open, as the scripted expert starts
+        assert emulator.dynamics.gripper_width == pytest.approx(opening)
+        np.testing.assert_allclose(emulator.dynamics.q, sim.waiting_q, atol=2e-3)  # unpowered sag
+    finally:
+        sim.stop_emulator()

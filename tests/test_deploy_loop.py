@@ -73,6 +73,33 @@ def test_replies_are_stamped_with_the_step_of_their_observation() -> None:
     assert before.shape[0] >= 0
 
 
+def test_the_loop_executes_s_steps_of_each_chunk_before_asking_again() -> None:
+    h = harness(execution_horizon=4)
+    wake = h.loop.update()  # accepted at once (no step ran while it was out)
+    assert wake == pytest.approx(100.0 + 4 / 15) and len(h.link.requests) == 1
+    for n in range(1, 4):  # three action steps pass: nothing is sent, the guard does not brake
+        h.clock.t = 100.0 + n / 15
+        h.arm.consume(1)
+        assert h.loop.update() == pytest.approx(wake)
+        assert h.guard.update(h.clock.t) is False
+    assert len(h.link.requests) == 1 and h.arm.holds == []
+    # Two steps run while the next request is out: the one after it goes out two steps sooner,
+    # so that its chunk lands as the arm reaches the fourth step of this one.
+    h.clock.t = wake
+    h.link.during = lambda: h.arm.consume(2)
+    again = h.loop.update()
+    assert len(h.link.requests) == 2 and h.loop.stats.exchanges[-1].delay_steps == 2
+    assert again == pytest.approx(wake + (4 - 2) / 15)
+
+
+def test_a_reply_late_past_the_planned_gap_is_a_stall() -> None:
+    h = harness(execution_horizon=4)
+    due = h.loop.update()
+    assert h.guard.update(due + 0.19) is False  # the planned gap plus the guard's window
+    assert h.guard.update(due + 0.21) is True and h.arm.holds == [True]
+    assert h.arm.queue.buffered_steps == 0  # flushed: the old plan is never resumed
+
+
 def test_rtc_inputs_are_the_leftover_and_the_recent_delay() -> None:
     h = harness(rtc=True)
     h.link.during = lambda: h.arm.consume(2)
@@ -86,6 +113,7 @@ def test_rtc_inputs_are_the_leftover_and_the_recent_delay() -> None:
     assert obs["rtc/leftover"].shape == (HORIZON, 7)
     assert int(obs["rtc/real_steps"]) == expected.real_steps
     assert int(obs["rtc/delay_steps"]) == 2
+    assert int(obs["rtc/execution_horizon"]) == 2  # s = 1 here, and RTC needs d <= s
 
 
 def test_an_ungrounded_instruction_moves_nothing() -> None:
@@ -178,9 +206,12 @@ def test_stall_guard_holds_flushes_and_drops_replies_from_before_the_stall() -> 
     assert h.guard.update(t_fresh + 0.19) is False and h.arm.holds == []
     planned = h.arm.queue.buffered_steps
     assert planned > 0
-    # The next request is out when the stall timeout passes: the tick's guard holds the arm,
-    # flushes the queue, and the reply, captured before the flush, is dropped on arrival.
-    h.link.during = lambda: h.guard.update(t_fresh + 0.21)
+    # The next request (due one action step later) is out when the stall timeout passes: the
+    # tick's guard holds the arm, flushes the queue, and the reply, captured before the flush, is
+    # dropped on arrival.
+    due = t_fresh - 0.01 + 1 / 15  # the fake link's reply takes 10 ms
+    assert h.guard.update(due + 0.19) is False
+    h.link.during = lambda: h.guard.update(due + 0.21)
     h.clock.t += 1 / 15
     h.loop.update()
     assert h.arm.holds == [True] and h.guard.stalls == 1 and h.guard.flushed_steps == planned

@@ -87,6 +87,7 @@ class PiperEmulator:
         firmware: str = DEFAULT_FIRMWARE,
         params: DynamicsParams | None = None,
         q0: Iterable[float] | None = None,
+        gripper_width: float = 0.0,  # m, the fingers' opening at power-up
         seed: int = 0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -95,7 +96,10 @@ class PiperEmulator:
         self.firmware = firmware
         self._firmware_frames = firmware_reply(firmware)
         self.dynamics = PiperDynamics(
-            PiperKinematics(profile), params, q0=None if q0 is None else list(q0)
+            PiperKinematics(profile),
+            params,
+            q0=None if q0 is None else list(q0),
+            gripper_width=gripper_width,
         )
         self.faults = EmulatorFaults()
         self.counters = EmulatorCounters()

@@ -4,8 +4,11 @@ The actions: joint order, units, zero convention, gripper unit, normalization an
 must be what this arm's profile executes (:func:`cueflow_rt.runtime.action_check`'s expected
 spec); the horizon must cover at least ``min_horizon`` steps (a chunk has to outlast the stall
 timeout, or the queue runs dry before the bridge notices a stall) and equal ``horizon`` when the
-operator pins one. The observations: the server must accept what this bridge sends (its cameras
-as ``(cameras, S, S, 3)`` uint8, the 7-value state, the prompt and the task id).
+operator pins one. The execution horizon ``s`` (steps of each chunk executed before the next
+observation) is the one the server declares, the one its checkpoint was trained and evaluated
+with, or ``horizon // 2`` from a server that declares none. The observations: the server must
+accept what this bridge sends (its cameras as ``(cameras, S, S, 3)`` uint8, the 7-value state,
+the prompt and the task id).
 
 A checkpoint trained in simulation is refused on a real arm unless the operator overrides it.
 A profile counts as emulated only when its name says so *and* its CAN interface reaches no
@@ -40,11 +43,12 @@ class RobotExpectation:
 
 @dataclass(frozen=True)
 class ServerContract:
-    """What the checks established: the policy's image side and its horizon."""
+    """What the checks established: the policy's image side, its horizon and ``s``."""
 
     image_size: int
     horizon: int
     trained_in: str
+    execution_horizon: int = 1  # 1: a new observation every action step
 
 
 def is_real_arm(profile: ArmProfile) -> bool:
@@ -71,6 +75,10 @@ def check_server(
         )
     if want.horizon is not None and action.horizon != want.horizon:
         problems.append(f"horizon: server sends {action.horizon}, robot expects {want.horizon}")
+    execution_horizon = action.execution_horizon or max(1, action.horizon // 2)
+    if not 1 <= execution_horizon <= action.horizon:
+        problems.append(f"execution_horizon: server declares {execution_horizon}, "
+                        f"outside 1..{action.horizon}")  # fmt: skip
     image_size = _check_observation(observation, want, problems)
     if problems:
         raise ServerSpecMismatchError(
@@ -82,7 +90,7 @@ def check_server(
             f"drives a real arm ({profile.can.interface}/{profile.can.channel}); pass "
             "--allow-sim-checkpoint to run it anyway"
         )
-    return ServerContract(image_size, action.horizon, action.trained_in)
+    return ServerContract(image_size, action.horizon, action.trained_in, execution_horizon)
 
 
 def _check_observation(spec: ObservationSpec, want: RobotExpectation, problems: list[str]) -> int:

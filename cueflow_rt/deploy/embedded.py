@@ -77,11 +77,13 @@ class SimTask:
         return np.asarray(self.scene.world.arm.q, dtype=np.float64).copy()
 
     def start_emulator(self, profile: ArmProfile, channel: str | None = None) -> PiperEmulator:
-        """An emulated PiPER on python-can's virtual bus, standing in the scene's waiting pose."""
+        """An emulated PiPER on python-can's virtual bus, standing in the scene's waiting pose
+        with the scene's gripper opening (the state every demonstration starts from)."""
         if self.emulator is not None:
             raise RuntimeError("the emulator is already running")
         bus = can.Bus(interface="virtual", channel=channel or profile.can.channel)
-        self.emulator = PiperEmulator(bus, profile, q0=self.waiting_q)
+        opening = float(self.scene.world.arm.gripper_opening)
+        self.emulator = PiperEmulator(bus, profile, q0=self.waiting_q, gripper_width=opening)
         self.emulator.start()
         return self.emulator
 

@@ -2,8 +2,8 @@
 
 :class:`Backoff` spaces reconnection attempts exponentially up to a cap and gives up after a
 bounded number of them. :class:`StallGuard` runs inside the 200 Hz tick: when no fresh chunk has
-been accepted for ``stall_timeout_s`` (shorter than the profile's command timeout, which stays
-the arm bridge's own backstop) it asks the arm bridge to brake and hold, and flushes the chunk
+been accepted for ``stall_timeout_s`` past the time the next one was due (shorter than the
+profile's command timeout, which stays the arm bridge's own backstop) it asks the arm bridge to brake and hold, and flushes the chunk
 queue, so a chunk computed before the stall (from a pose the arm has left while braking) can never
 be applied afterwards: the queue refuses observations stamped before a flush, and the guard's
 ``epoch`` lets the observation loop drop replies captured before it in the same action step.
@@ -95,23 +95,25 @@ class StallGuard:
         self.arm = arm
         self.stall_timeout_s = stall_timeout_s
         self._lock = threading.Lock()
-        self._last_fresh = now
+        self._fresh_until = now  # the next chunk is due then; a stall is stall_timeout_s later
         self._armed = False  # only after the first accepted chunk: before it the arm holds anyway
         self.holding = False
         self.epoch = 0  # incremented at every stall flush
         self.stalls = 0
         self.flushed_steps = 0
 
-    def fresh(self, now: float) -> None:
-        """A chunk was accepted by the queue."""
+    def fresh(self, now: float, next_due: float | None = None) -> None:
+        """A chunk was accepted by the queue; the next one is due at ``next_due`` (default: now,
+        as for a client that asks every action step). A loop that executes ``s`` steps of each
+        chunk passes the time of its next request, so the planned gap is no stall."""
         with self._lock:
-            self._last_fresh = now
+            self._fresh_until = now if next_due is None else max(now, next_due)
             self._armed = True
 
     def update(self, now: float) -> bool:
         """One tick: start or end a stall hold; returns whether the arm is held for a stall."""
         with self._lock:
-            stale = now - self._last_fresh > self.stall_timeout_s
+            stale = now - self._fresh_until > self.stall_timeout_s
             if self._armed and stale and not self.holding:
                 self.holding = True
                 self.stalls += 1

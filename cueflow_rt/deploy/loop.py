@@ -3,10 +3,16 @@
 Plain state, one :meth:`ObservationLoop.update` per call, reading time from an injected clock and
 never sleeping: a thread calls it (``runner``), tests drive it step by step with a fake clock.
 
-Each action step (the profile's 15 Hz) it captures the cameras and the measured state, stamps the
-observation with the queue's ``next_step`` (``k_obs``) and asks the server; the reply's chunk goes
-into the queue with that stamp, so the queue drops the actions for steps consumed while the
-request was out (counted from steps actually consumed, not from a latency estimate). The first
+It captures the cameras and the measured state, stamps the observation with the queue's
+``next_step`` (``k_obs``) and asks the server; the reply's chunk goes into the queue with that
+stamp, so the queue drops the actions for steps consumed while the request was out (counted from
+steps actually consumed, not from a latency estimate). After an accepted chunk the next
+observation goes out ``s - d`` action steps later, where ``s`` is the execution horizon the
+checkpoint was trained and evaluated with (the server's action spec; ``LoopConfig`` may override
+it) and ``d`` the queue's recent delay in steps: the arm executes about ``s`` actions of each
+chunk, as in the evaluation, rather than the first one or two of a fresh sample every step (which
+a chunked policy was never trained for, and which lets consecutive samples disagree). Until a
+chunk is accepted (and after a refused one) it asks every action step (the profile's 15 Hz). The first
 observation of a task carries the raw instruction and the third-person camera's full frame, as
 the server's protocol wants (docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every
 observation also carries what real-time chunking needs: the queue's leftover plan from
@@ -104,6 +110,7 @@ class LoopConfig:
     first_request_timeout_s: float = 20.0  # grounding and a cold policy
     episode_time_limit_s: float = 60.0
     rtc: bool = False
+    execution_horizon: int | None = None  # s; None: the server's (its checkpoint's) value
     arrive_tolerance_rad: float = 0.03
     settle_timeout_s: float = 3.0  # after the return path ends
     done_timeout_s: float = 2.0
@@ -117,6 +124,9 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be positive and finite, got {value}")
         if not self.task_id:
             raise ValueError("LoopConfig.task_id must not be empty")
+        if self.execution_horizon is not None and self.execution_horizon < 1:
+            raise ValueError(f"LoopConfig.execution_horizon must be at least 1, "
+                             f"got {self.execution_horizon}")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -223,6 +233,11 @@ class ObservationLoop:
     @property
     def elapsed_s(self) -> float:
         return 0.0 if self._t0 is None else self.clock() - self._t0
+
+    @property
+    def execution_horizon(self) -> int:
+        """``s``: actions executed from each chunk before the next one is asked for."""
+        return self.config.execution_horizon or self.contract.execution_horizon
 
     def reground(self) -> None:
         """The next observation carries a newly captured full frame (the base moved)."""
@@ -348,6 +363,7 @@ class ObservationLoop:
         # queue still drops the actions for steps consumed meanwhile), rather than no chunk.
         delay = min(queue.max_recent_delay or 0, self.contract.horizon // 2)
         obs["rtc/delay_steps"] = np.int64(delay)
+        obs["rtc/execution_horizon"] = np.int64(max(delay, self.execution_horizon))
 
     def _deliver(
         self, reply: dict[str, Any], k_obs: int, epoch: int, t_capture: float, first: bool
@@ -385,10 +401,18 @@ class ObservationLoop:
             self._record(k_obs, t_capture, t_reply, "rejected_invalid", 0, 0, infer_ms)
             return
         if result.accepted:
-            self.guard.fresh(t_reply)
+            self._next_obs = self._next_request(t_capture)
+            self.guard.fresh(t_reply, next_due=self._next_obs)
             self.phase = Phase.RUNNING
         self._record(k_obs, t_capture, t_reply, result.status, result.delay_steps,
                      result.stale_dropped, infer_ms)  # fmt: skip
+
+    def _next_request(self, t_capture: float) -> float:
+        """When to send the observation after one captured at ``t_capture`` was accepted: ``s``
+        steps later, less the recent delay, so the next chunk lands as the arm reaches step s."""
+        s = self.execution_horizon
+        delay = min(self.arm.queue.max_recent_delay or 0, s - 1) if self.arm.queue else 0
+        return t_capture + (s - delay) * self.period
 
     def _record(self, k: int, t0: float, t1: float, status: str, d: int, stale: int,
                 infer_ms: float | None) -> None:  # fmt: skip

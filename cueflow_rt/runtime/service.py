@@ -86,6 +86,7 @@ class CueSteeredPolicy:
             horizon=int(self._config.horizon),
             zero_convention=zero_convention,
             trained_in=trained_in,
+            execution_horizon=int(self._config.execution_horizon),
             extras={
                 "image_size": side,
                 "cameras": cameras,

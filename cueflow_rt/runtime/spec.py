@@ -104,6 +104,9 @@ class ActionSpec:
     gripper_unit: str = "m_stroke"  # opening between the fingers, metres
     normalization: str = "none"  # the server un-normalizes: actions leave it in `units`
     trained_in: str = "sim"  # "sim" or "real": a sim checkpoint on a real arm needs an override
+    # s: steps of each chunk the checkpoint was trained and evaluated to execute before the next
+    # observation; None when the server does not say (a bridge then uses horizon // 2).
+    execution_horizon: int | None = None
     extras: dict[str, Any] = field(default_factory=dict)
 
     def mismatches(self, expected: ActionSpec) -> list[str]:
@@ -135,5 +138,10 @@ class ActionSpec:
             gripper_unit=str(d["gripper_unit"]),
             normalization=str(d["normalization"]),
             trained_in=str(d["trained_in"]),
+            execution_horizon=_optional_int(d.get("execution_horizon")),
             extras=dict(d.get("extras", {})),
         )
+
+
+def _optional_int(value: Any) -> int | None:
+    return None if value is None else int(value)
