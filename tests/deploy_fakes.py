@@ -58,11 +58,15 @@ class FakeArm:
     queue: ChunkQueue = field(default_factory=lambda: ChunkQueue(REST.copy()))
     holds: list[bool] = field(default_factory=list)
     pushes: list[tuple[int, F32, PushResult]] = field(default_factory=list)
+    next_dues: list[float | None] = field(default_factory=list)
 
-    def push_chunk(self, chunk: npt.ArrayLike, k_obs: int) -> PushResult:
+    def push_chunk(
+        self, chunk: npt.ArrayLike, k_obs: int, *, next_due: float | None = None
+    ) -> PushResult:
         array = np.asarray(chunk, dtype=np.float32)
         result = self.queue.push(array, k_obs)
         self.pushes.append((k_obs, array, result))
+        self.next_dues.append(next_due)
         return result
 
     def request_hold(self, hold: bool = True) -> None:

@@ -77,6 +77,7 @@ def test_the_loop_executes_s_steps_of_each_chunk_before_asking_again() -> None:
     h = harness(execution_horizon=4)
     wake = h.loop.update()  # accepted at once (no step ran while it was out)
     assert wake == pytest.approx(100.0 + 4 / 15) and len(h.link.requests) == 1
+    assert h.arm.next_dues == [pytest.approx(wake)]  # the arm's command timeout counts from it
     for n in range(1, 4):  # three action steps pass: nothing is sent, the guard does not brake
         h.clock.t = 100.0 + n / 15
         h.arm.consume(1)
@@ -90,6 +91,7 @@ def test_the_loop_executes_s_steps_of_each_chunk_before_asking_again() -> None:
     again = h.loop.update()
     assert len(h.link.requests) == 2 and h.loop.stats.exchanges[-1].delay_steps == 2
     assert again == pytest.approx(wake + (4 - 2) / 15)
+    assert h.arm.next_dues[-1] == pytest.approx(wake + 4 / 15)  # due s steps after its capture
 
 
 def test_a_reply_late_past_the_planned_gap_is_a_stall() -> None:

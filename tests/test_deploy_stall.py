@@ -100,3 +100,64 @@ def test_stall_holds_then_stops_within_the_command_timeout_and_resumes_without_a
         assert count(frames, 0x150) == 0 and count(frames, 0x471, action="disable") == 0
     finally:
         rig.close()
+
+
+def serve_every(rig: Lockstep, trace: Trace, ticks: int, every: int, *, due_s: float | None,
+                stop_after: int | None = None) -> None:  # fmt: skip
+    """A producer that pushes a chunk every ``every`` ticks (``stop_after`` chunks at most),
+    announcing its next one ``due_s`` after each push (None: announcing nothing)."""
+    bridge = rig.bridge
+    for _ in range(ticks):
+        n = len(trace.sent)
+        pushed = len(trace.accepted_at)
+        if n % every == 0 and (stop_after is None or pushed < stop_after):
+            assert bridge.queue is not None
+            chunk = chunk_toward(bridge.queue.hold_target, GOAL, 30)
+            due = None if due_s is None else bridge.clock() + due_s
+            if bridge.push_chunk(chunk, bridge.queue.next_step, next_due=due).accepted:
+                trace.accepted_at.append(n)
+        result = rig.step()
+        trace.sent.append(np.full(7, np.nan) if result.sent is None else result.sent)
+        trace.no_fresh.append(Fault.NO_FRESH_CHUNK in result.faults)
+
+
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_the_command_timeout_counts_from_the_producers_next_due_chunk() -> None:
+    """A client that executes 8 steps of each chunk (a push every 107 ticks, 0.53 s) against a
+    0.3 s command timeout: a fault every gap unless it announces its next chunk; announced, the
+    backstop fires 0.3 s after the announced time, and never later than 0.3 s past the end of the
+    plan it was given (a far-off announcement is capped there)."""
+    profile = fast_profile(command_timeout_s=0.3)
+    timeout_ticks = round(0.3 * profile.rates.command_hz)
+    every = round(8 / profile.rates.action_hz * profile.rates.command_hz)  # 107 ticks
+    for due_s, faults_expected in ((None, True), (8 / 15, False)):
+        rig = Lockstep(profile)
+        try:
+            rig.start()
+            rig.lock()
+            trace = Trace()
+            serve_every(rig, trace, 4 * every, every, due_s=due_s)
+            assert any(trace.no_fresh) is faults_expected, due_s
+        finally:
+            rig.close()
+    # Announced, then silent: the backstop fires the timeout after the announced time.
+    rig = Lockstep(profile)
+    try:
+        rig.start()
+        rig.lock()
+        trace = Trace()
+        serve_every(rig, trace, 3 * every, every, due_s=8 / 15, stop_after=1)
+        first_fault = trace.no_fresh.index(True)
+        assert first_fault == pytest.approx(every + timeout_ticks, abs=2)
+        # An announcement far past the plan's end (30 steps: 2 s) is capped at that end.
+        trace = Trace()
+        assert rig.bridge.queue is not None
+        start = len(trace.sent)
+        serve_every(rig, trace, 600, 10**6, due_s=60.0, stop_after=1)
+        plan_ticks = round(30 / profile.rates.action_hz * profile.rates.command_hz)
+        assert trace.no_fresh.index(False) == start  # fresh again after the push
+        # The plan's first step is the next action step: up to one step (13 ticks) from now.
+        fault = trace.no_fresh.index(True)
+        assert plan_ticks + timeout_ticks <= fault <= plan_ticks + timeout_ticks + 14
+    finally:
+        rig.close()

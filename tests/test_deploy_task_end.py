@@ -51,14 +51,15 @@ class AfterSeconds:
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
-def test_task_end_sends_done_and_returns_to_the_waiting_pose() -> None:
+@pytest.mark.parametrize("execution_horizon", [1, 8])
+def test_task_end_sends_done_and_returns_to_the_waiting_pose(execution_horizon: int) -> None:
     profile = fast_profile(command_timeout_s=0.5)
     rig = Lockstep(profile, q0=[0.0, 0.5, -0.5, 0.0, 0.3, 0.0])
     try:
         rig.start(activate=False)
         goal = np.array([0.3, 0.8, -0.8, 0.2, 0.5, 0.2, 0.0])
         server = TowardGoal(goal)
-        contract = ServerContract(16, HORIZON, "sim")
+        contract = ServerContract(16, HORIZON, "sim", execution_horizon)
         session = TaskSession(
             rig.bridge, server, ServerChecker(profile), contract, FakeCameras(),
             LoopConfig("give me the red bag", "task-end", episode_time_limit_s=30.0),
@@ -80,7 +81,12 @@ def test_task_end_sends_done_and_returns_to_the_waiting_pose() -> None:
                 break
         assert phase_of(loop) is Phase.DONE and loop.outcome == "success", loop.error
         assert state_of(rig.bridge) is BridgeState.ACTIVE  # no fault on the way
+        assert session.guard.stalls == 0  # the planned gaps between chunks are no stall
         done = [r for r in server.requests if r.get("task/done")]
+        asked = len(server.requests) - 1
+        assert loop.task_ended_at is not None
+        steps = (loop.task_ended_at - t0) * 15  # action steps the task ran
+        assert asked == pytest.approx(steps / execution_horizon, rel=0.25)  # one per s steps
         assert len(done) == 1 and server.requests[-1] is done[0]  # nothing asked after it
         waiting = session.waiting_pose
         joints = rig.bridge.link.joints()
@@ -99,6 +105,19 @@ def test_task_end_sends_done_and_returns_to_the_waiting_pose() -> None:
         assert np.all(np.abs(after[:, 6] - gripper_at_end) <= profile.safety.step_clamp_gripper)
         frames = rig.frames()
         assert count(frames, 0x150) == 0 and len(joint_commands(frames)) > 100
+    finally:
+        rig.close()
+
+
+def test_a_plan_that_cannot_outlast_the_stall_window_is_refused() -> None:
+    profile = fast_profile(command_timeout_s=0.5)
+    rig = Lockstep(profile)
+    try:
+        contract = ServerContract(16, HORIZON, "sim", 12)  # 12 + 0.3 s (5 steps) >= 16
+        with pytest.raises(ValueError, match="execution horizon 12"):
+            TaskSession(rig.bridge, TowardGoal(np.zeros(7)), ServerChecker(profile), contract,
+                        FakeCameras(), LoopConfig("give me the red bag", "t"),
+                        stall_timeout_s=0.3)  # fmt: skip
     finally:
         rig.close()
 

@@ -301,13 +301,29 @@ class ArmBridge:
 
     # --- chunks -------------------------------------------------------------------------------
 
-    def push_chunk(self, chunk: npt.ArrayLike, k_obs: int) -> PushResult:
-        """Hand a chunk (H, 7: joints rad + gripper m) to the queue; an accepted one is fresh."""
+    def push_chunk(
+        self, chunk: npt.ArrayLike, k_obs: int, *, next_due: float | None = None
+    ) -> PushResult:
+        """Hand a chunk (H, 7: joints rad + gripper m) to the queue; an accepted one is fresh.
+
+        ``next_due``: when the producer plans its next chunk (a client that executes ``s`` steps
+        of each); the command timeout then counts from it rather than from now, so the planned
+        gap is no fault. It is capped at the time this chunk's last step is due: the timeout
+        never waits past the end of the plan it was given."""
         if self.queue is None:
             raise LifecycleError("push_chunk before the first activate()")
-        result = self.queue.push(np.asarray(chunk, dtype=np.float32), k_obs)
+        array = np.asarray(chunk, dtype=np.float32)
+        result = self.queue.push(array, k_obs)
         if result.accepted:
-            self._last_fresh_chunk = self.clock()
+            now = self.clock()
+            fresh = now
+            if next_due is not None:
+                plan_end = (
+                    self._t_activated
+                    + (k_obs + array.shape[0] - self._step0) / self.profile.rates.action_hz
+                )
+                fresh = max(now, min(next_due, plan_end))
+            self._last_fresh_chunk = fresh
             self._goal_step = -1  # the plan changed: check the goal action again
         return result
 

@@ -63,6 +63,9 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
                    help="accept a checkpoint trained in simulation on a real arm")  # fmt: skip
     p.add_argument("--horizon", type=int, help="refuse a server whose horizon differs")
     p.add_argument("--rtc", action="store_true", help="send real-time chunking inputs")
+    p.add_argument("--execution-horizon", type=int,
+                   help="actions executed from each chunk before the next observation "
+                        "(default: the server's, its checkpoint's)")  # fmt: skip
     p.add_argument("--task-id", help="default: a fresh one")
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
     p.add_argument("--stall-timeout", type=float, default=DEFAULT_STALL_TIMEOUT_S,
@@ -157,6 +160,7 @@ def _run(args: argparse.Namespace) -> int:
             request_timeout_s=args.request_timeout,
             episode_time_limit_s=args.time_limit,
             rtc=args.rtc,
+            execution_horizon=args.execution_horizon,
         )
         session = TaskSession(arm, link, checker, contract, cameras, config, judge,
                               stall_timeout_s=args.stall_timeout, backoff=backoff,

@@ -395,14 +395,19 @@ class ObservationLoop:
             self.stats.discarded_stale += 1
             self._record(k_obs, t_capture, t_reply, "discarded_stale", 0, 0, infer_ms)
             return
+        # The next chunk is due s steps after this observation (its request goes out d steps
+        # sooner): the stall guard and the arm's command timeout count from then.
+        next_due = t_capture + self.execution_horizon * self.period
         try:
-            result = self.arm.push_chunk(np.asarray(actions, dtype=np.float32), k_obs)
+            result = self.arm.push_chunk(
+                np.asarray(actions, dtype=np.float32), k_obs, next_due=next_due
+            )
         except CueflowError:  # non-finite or malformed: refused by the queue, never executed
             self._record(k_obs, t_capture, t_reply, "rejected_invalid", 0, 0, infer_ms)
             return
         if result.accepted:
             self._next_obs = self._next_request(t_capture)
-            self.guard.fresh(t_reply, next_due=self._next_obs)
+            self.guard.fresh(t_reply, next_due=next_due)
             self.phase = Phase.RUNNING
         self._record(k_obs, t_capture, t_reply, result.status, result.delay_steps,
                      result.stale_dropped, infer_ms)  # fmt: skip

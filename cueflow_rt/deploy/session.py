@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -108,6 +109,13 @@ class TaskSession:
         timeout = self.arm.profile.safety.command_timeout_s
         if not 0 < self.stall_timeout_s < timeout:
             raise ValueError(f"stall_timeout_s must be in (0, command_timeout_s = {timeout})")
+        s = self.config.execution_horizon or self.contract.execution_horizon
+        stall_steps = math.ceil(self.stall_timeout_s * self.config.action_hz)
+        if s + stall_steps >= self.contract.horizon:
+            # The plan must outlast the planned gap plus the stall window, or the arm reaches
+            # the plan's end before the guard could notice that the next chunk is late.
+            raise ValueError(f"execution horizon {s} + the stall timeout's {stall_steps} steps "
+                             f"must be below the server's horizon {self.contract.horizon}")  # fmt: skip
         if self.stages and self.base is None:
             raise ValueError(f"profile {self.arm.profile.name!r} enables [staging]: pass the base")
 
