@@ -29,6 +29,7 @@ F32 = npt.NDArray[np.float32]
 HORIZON = 8
 SIZE = 16
 REST = np.array([0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.05], np.float32)
+MARKER_ID = 0x7FF  # not a PiPER frame: the arm and the bridge ignore it
 LIMP_BRAKE_NM = 1e3  # Lockstep's limp joints: stiction far above any gravity torque of the arm
 
 
@@ -253,6 +254,8 @@ class Lockstep:
         self.bridge_bus = can.Bus(interface="virtual", channel=channel)
         self.bridge = ArmBridge(profile, self.bridge_bus, clock=self.clock)
         self.recorder = BusRecorder(can.Bus(interface="virtual", channel=channel))
+        self.host = can.Bus(interface="virtual", channel=channel)  # sends the frames() marker
+        self._marker = 0
         self.dt = profile.rates.command_dt
 
     def start(self, *, activate: bool = True) -> None:
@@ -271,24 +274,40 @@ class Lockstep:
             # it, so no stamp is later). Half a tick: never on an action-step boundary.
             self.clock.freeze(at=bridge._t_activated + self.dt / 2)
 
-    def step(self) -> TickResult:
+    def advance(self) -> None:
+        """One 5 ms period of the emulated arm: the clock moves on, the emulator takes the host
+        frames sent so far, sends the delayed feedback now due, steps and sends its feedback."""
         self.clock.advance(self.dt)
         em = self.emulator
         msg = em.bus.recv(0.0)
         while msg is not None:
             em.handle(msg)
             msg = em.bus.recv(0.0)
-        em._tick(self.dt)  # one feedback period of the emulated arm
+        em._send_due_delayed(self.clock())
+        em._tick(self.dt)
+
+    def step(self) -> TickResult:
+        self.advance()
         return self.bridge.tick()
 
     def frames(self) -> list[tuple[float, int, bytes]]:
-        time.sleep(0.05)  # the recorder's thread takes what is already on the bus
-        return self.recorder.frames()
+        """Every frame on the bus so far: a marker frame sent from a spare end arrives behind
+        all of them (bus order), so the recorder has them all once it has the marker."""
+        self._marker += 1
+        tag = self._marker.to_bytes(8, "big")
+        self.host.send(can.Message(arbitration_id=MARKER_ID, data=tag, is_extended_id=False))
+        for _ in range(5000):
+            frames = self.recorder.frames()
+            if any(i == MARKER_ID and d == tag for _, i, d in reversed(frames)):
+                return [f for f in frames if f[1] != MARKER_ID]
+            time.sleep(0.001)
+        raise AssertionError("the recorder did not see the marker frame")
 
     def close(self) -> None:
         self.emulator.stop()
         self.bridge.close()
         self.bridge_bus.shutdown()
         self.recorder.close()
+        self.host.shutdown()
         self.emulator.bus.shutdown()
         assert self.emulator.error is None

@@ -58,7 +58,6 @@ GOAL = np.array([0.35, 0.8, -0.7, 0.3, -0.3, 0.4, 0.03])
 AWAY = [0.5, 1.0, -0.8, 0.3, -0.3, 0.4]  # far from the rest pose
 KEEP_OUT_Q = np.array([0.0, 0.04, -0.04, 0.0, 1.18, 0.0, 0.0])  # wrist folded into the base
 JOINT_LSB = np.pi / 180_000.0  # the codec's joint resolution, 0.001 deg
-MARKER_ID = 0x7FF  # not a PiPER frame: the arm and the bridge ignore it
 Frames = list[tuple[float, int, bytes]]
 
 
@@ -92,9 +91,6 @@ class FaultLockstep(Lockstep):
     * the bridge's own loops (``run``, ``fail_safe``) are paced by the lockstep: before each of
       their ticks the clock and the emulator advance one period (``advance``) instead of a sleep
       to a real deadline, so ``run(0.6)`` is 120 ticks on any machine;
-    * feedback the emulator delays (``faults.feedback_delay_s``) leaves on the shared clock;
-    * ``frames`` waits for a marker frame from a spare end of the bus (it arrives behind all
-      that was sent, in bus order), not for a fixed sleep;
     * ``thaw`` goes back to real time (the emulator's thread again) for the lifecycle calls that
       wait on the arm's replies (``recover``, ``activate``); ``lock`` locks again.
     """
@@ -123,22 +119,6 @@ class FaultLockstep(Lockstep):
         self.dt = profile.rates.command_dt
         self._marker = 0
 
-    def advance(self) -> None:
-        """One 5 ms period of the emulated arm: the clock moves on, the emulator takes the host
-        frames sent so far, sends the delayed feedback now due, steps and sends its feedback."""
-        self.clock.advance(self.dt)
-        em = self.emulator
-        msg = em.bus.recv(0.0)
-        while msg is not None:
-            em.handle(msg)
-            msg = em.bus.recv(0.0)
-        em._send_due_delayed(self.clock())
-        em._tick(self.dt)
-
-    def step(self) -> TickResult:
-        self.advance()
-        return self.bridge.tick()
-
     def steps(self, n: int) -> None:
         for _ in range(n):
             self.step()
@@ -155,27 +135,10 @@ class FaultLockstep(Lockstep):
         self.thaw_clock.thaw()
         self.emulator.start()
 
-    def frames(self) -> Frames:
-        self._marker += 1
-        tag = self._marker.to_bytes(8, "big")
-        self.host.send(can.Message(arbitration_id=MARKER_ID, data=tag, is_extended_id=False))
-        for _ in range(5000):
-            frames = self.recorder.frames()
-            if any(i == MARKER_ID and d == tag for _, i, d in reversed(frames)):
-                return [f for f in frames if f[1] != MARKER_ID]
-            time.sleep(0.001)
-        raise AssertionError("the recorder did not see the marker frame")
-
     def measured(self) -> np.ndarray:
         joints = self.bridge.link.joints()
         assert joints is not None
         return np.asarray(joints[0])
-
-    def close(self) -> None:
-        try:
-            super().close()
-        finally:
-            self.host.shutdown()
 
 
 def locked(profile: ArmProfile, *, gripper_width: float = 0.0) -> Iterator[FaultLockstep]:
