@@ -58,7 +58,7 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
     p.add_argument("--emulate", action="store_true",
                    help="start a PiPER emulator in this process (emulated profiles only)")  # fmt: skip
     p.add_argument("--sim-setting", choices=("I", "II", "III"), default="III")
-    p.add_argument("--sim-seed", type=int, default=6)
+    p.add_argument("--sim-seed", type=int, default=12)  # the demo's default scene
     p.add_argument("--allow-sim-checkpoint", action="store_true",
                    help="accept a checkpoint trained in simulation on a real arm")  # fmt: skip
     p.add_argument("--horizon", type=int, help="refuse a server whose horizon differs")

@@ -12,8 +12,9 @@ cue on the first frame), ``trajectory.png`` (commanded vs measured joints), ``la
 (observation -> chunk round trips), ``strip.png`` (frames over the episode), ``video.mp4`` and
 ``result.json``.
 
-Seeds: the scene is ``--seed`` (default 6: setting III, three tagged bags, order numbers 1-3) of
-the setting the instruction names (order number: III; black/plastic: I; red/brown: II); the
+Seeds: the scene is ``--seed`` (default 12: setting III, three tagged bags, order numbers 1-3;
+chosen as a scene the shipped policy delivers, see the README for how often others are) of the
+setting the instruction names (order number: III; black/plastic: I; red/brown: II); the
 policy's noise generator is seeded with it too. The run itself is real time (threads on a shared
 CPU), so two runs from the same seed see the same scene and noise but not bit-identical timing.
 
@@ -45,7 +46,7 @@ from cueflow_rt.deploy.errors import DeployError
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
-DEFAULT_SEED = 6
+DEFAULT_SEED = 12
 DEFAULT_BASE = Path("checkpoints/base")
 DEFAULT_ADAPTER = Path("checkpoints/adapter")
 # The in-process emulator shares the interpreter (and its GIL) with rendering and inference:
