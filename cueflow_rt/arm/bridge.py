@@ -22,6 +22,14 @@ Lifecycle (as ros2_control's hardware components)::
 The step clamp bounds every command to within ``step_clamp_joint`` of the measured joints, so
 a host that dies at any moment leaves at most one tick of motion commanded.
 
+Stop signals (SIGINT, SIGTERM): inside ``run`` they end the run as a fault of the signal tier
+(hold, then damped e-stop; ``run`` returns). From the first ``configure``/``activate`` on the
+main thread until ``close``, the bridge also handles them everywhere else: one that arrives
+during a call of the bridge's (``configure``, ``activate``, ``deactivate``, ``fail_safe``,
+``tick``, ...) waits for that call to finish or raise, never breaking it off half-way; then an
+active arm gets the same hold and damped e-stop, and only after it the signal has its usual
+effect (KeyboardInterrupt; SIGTERM's default, the process ending, as SystemExit(143)).
+
 Layering: nothing here imports torch, the policy, steering, grounding or the simulator.
 """
 
@@ -29,11 +37,13 @@ from __future__ import annotations
 
 import collections
 import enum
+import functools
 import gc
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
+from typing import Concatenate, ParamSpec, TypeVar
 
 import can
 import numpy as np
@@ -69,6 +79,7 @@ from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.arm.pacing import deadlines, install_stop_signals
 from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for
+from cueflow_rt.arm.signal_guard import SignalGuard
 from cueflow_rt.arm.smoothing import Smoother
 from cueflow_rt.arm.tick_timing import TickTimer
 from cueflow_rt.config import ArmProfile, FaultReaction
@@ -78,6 +89,8 @@ __all__ = ["ArmBridge", "BridgeState", "Motion", "TickResult"]
 FloatArray = npt.NDArray[np.float64]
 N_JOINTS = 6
 ESTOP_RESENDS = 20  # e-stop frames sent until the arm's status confirms it
+P = ParamSpec("P")
+R = TypeVar("R")
 
 
 class BridgeState(enum.Enum):
@@ -104,9 +117,31 @@ class TickResult:
     queue_status: str  # the queue sample's status ("tracking", "holding", ...) or ""
 
 
+def _bridge_call(
+    method: Callable[Concatenate[ArmBridge, P], R],
+) -> Callable[Concatenate[ArmBridge, P], R]:
+    """A call of the bridge's: a stop signal that arrives in it waits until it ends (returns or
+    raises), so that no activation or tick is broken off half-way (``_on_stop_signal``)."""
+
+    @functools.wraps(method)
+    def call(self: ArmBridge, /, *args: P.args, **kwargs: P.kwargs) -> R:
+        self._calls += 1
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self._calls -= 1
+            if self._calls == 0 and self._stop_signal is not None:
+                self._stop_for_signal()
+
+    return call
+
+
 class ArmBridge:
     """One PiPER on one bus. Use from one thread (the tick's); ``push_chunk`` may be called
-    from a producer thread."""
+    from a producer thread.
+
+    ``handle_signals=False``: the bridge installs no SIGINT/SIGTERM handlers of its own outside
+    ``run`` (for a host that owns them, e.g. rclpy); see the module docstring."""
 
     def __init__(
         self,
@@ -117,6 +152,7 @@ class ArmBridge:
         kinematics: PiperKinematics | None = None,
         configure_timeout_s: float = 2.0,
         enable_timeout_s: float = 3.0,
+        handle_signals: bool = True,
     ) -> None:
         self.profile = profile
         self._owns_bus = bus is None
@@ -178,10 +214,18 @@ class ArmBridge:
         self._last_fresh_chunk = 0.0
         self.last_sent: FloatArray | None = None
 
+        # Stop signals outside run() (_on_stop_signal): installed by configure()/activate().
+        self._signals = SignalGuard(self._on_stop_signal)
+        self._handle_signals = handle_signals
+        self._calls = 0  # calls of the bridge's in progress (nested: run -> tick)
+        self._stop_signal: int | None = None  # a stop signal waiting for them to end
+
     # --- lifecycle ------------------------------------------------------------------------------
 
+    @_bridge_call
     def configure(self) -> None:
         """UNCONFIGURED -> INACTIVE: check the arm before anything can move."""
+        self._install_signals()
         self._require(BridgeState.UNCONFIGURED, "configure")
         if self.link.bus_off():
             raise BusOffError("the CAN bus is off: bring the interface up before configuring")
@@ -193,8 +237,10 @@ class ArmBridge:
             )
         self.state = BridgeState.INACTIVE
 
+    @_bridge_call
     def activate(self) -> None:
         """INACTIVE -> ACTIVE: enable, then hold the measured pose."""
+        self._install_signals()
         self._require(BridgeState.INACTIVE, "activate")
         state = wait_for_feedback(self.link, self.profile, self.configure_timeout_s)
         faults = self._arm_reported_faults(state)
@@ -223,6 +269,7 @@ class ArmBridge:
         self.state = BridgeState.ACTIVE
         self.motion = Motion.TRACKING
 
+    @_bridge_call
     def deactivate(self, timeout_s: float = 3.0) -> None:
         """ACTIVE -> INACTIVE: brake to a stop within the smoothing limits and hold it, powered
         (the arm keeps its last target). Use ``disable()`` at rest to power down."""
@@ -236,13 +283,17 @@ class ArmBridge:
                 if self.state is not BridgeState.ACTIVE:
                     return  # a fault e-stopped the arm while braking
                 stopped = bool(np.all(np.abs(self.smoother.velocity) < 1e-9))
-                if stopped or self.clock() > deadline:
+                # A stop signal while braking: hold on until its e-stop (as run() does), rather
+                # than leave an enabled arm behind when the signal ends the program.
+                signalled = Fault.SIGNAL in self._sticky and self._estop_deadline is not None
+                if (stopped or self.clock() > deadline) and not signalled:
                     break
         finally:
             self._hold_requested = False
         self.state = BridgeState.INACTIVE
         self.motion = Motion.IDLE
 
+    @_bridge_call
     def disable(self, timeout_s: float = 1.0) -> None:
         """Power the joints down (0x471 disable): the arm drops, so only at the rest pose."""
         self._require(BridgeState.INACTIVE, "disable")
@@ -255,12 +306,14 @@ class ArmBridge:
         self._require(BridgeState.INACTIVE, "cleanup")
         self.state = BridgeState.UNCONFIGURED
 
+    @_bridge_call
     def estop(self) -> None:
         """Operator e-stop (damped: the motors become dampers), from any state. Tick (or
         ``run``) afterwards: the frame is resent until the arm's status confirms it."""
         self.last_error = None
         self._enter_estop(self.clock(), None)
 
+    @_bridge_call
     def recover(self, timeout_s: float = 2.0) -> None:
         """ESTOPPED (or an arm that reports an error) -> INACTIVE. An operator's call, at rest:
         the reset (0x150 = 2) that clears the e-stop cuts the motor power and drops the arm."""
@@ -281,6 +334,8 @@ class ArmBridge:
         self.motion = Motion.IDLE
 
     def close(self) -> None:
+        """Put the stop signals' previous handlers back, and close the bus if it opened it."""
+        self._signals.restore()
         if self._owns_bus:
             self.link.bus.shutdown()
 
@@ -335,6 +390,7 @@ class ArmBridge:
 
     # --- the tick -------------------------------------------------------------------------------
 
+    @_bridge_call
     def tick(self) -> TickResult:
         """One control cycle. Never raises for a fault; see the module docstring."""
         start = self.clock()
@@ -665,6 +721,34 @@ class ArmBridge:
     def _on_signal(self, signum: int) -> None:
         self._sticky.add(Fault.SIGNAL)  # the next tick holds, then e-stops
 
+    def _install_signals(self) -> None:
+        if self._handle_signals:
+            self._signals.install()
+
+    def _on_stop_signal(self, signum: int) -> None:
+        """SIGINT/SIGTERM outside run()'s own handlers (the lifetime ones, ``_install_signals``).
+        Python runs it on the main thread, between two bytecodes of whatever runs there."""
+        if self.state is BridgeState.ACTIVE:
+            self._on_signal(signum)  # a tick loop in progress (deactivate, fail_safe) reacts
+        self._stop_signal = signum
+        if self._calls == 0:  # no call of the bridge's interrupted: act now
+            self._stop_for_signal()
+        # else the outermost call in progress acts when it ends (_bridge_call)
+
+    def _stop_for_signal(self) -> None:
+        """The end run() gives a stop signal: hold, then the damped e-stop, for an active arm
+        (an e-stop still being resent is finished); then the signal's own effect."""
+        signum, self._stop_signal = self._stop_signal, None
+        assert signum is not None
+        if self.state is BridgeState.ACTIVE and (
+            reaction_for(self._reactions, Fault.SIGNAL) is FaultReaction.HOLD
+        ):
+            self.deactivate()  # a profile whose signal tier is a powered hold (fail_safe: never)
+        elif self.state is BridgeState.ACTIVE or not self._estop_done():
+            self.fail_safe(Fault.SIGNAL)
+        self._signals.pass_on(signum)  # raises KeyboardInterrupt, SystemExit, ... (or not)
+
+    @_bridge_call
     def fail_safe(self, fault: Fault) -> None:
         """Hold, then e-stop, per the fault's tier (user exception, signal): ticks until done."""
         self._sticky.add(fault)
@@ -681,6 +765,7 @@ class ArmBridge:
             or self._estop_attempts >= ESTOP_RESENDS
         )
 
+    @_bridge_call
     def run(
         self,
         seconds: float | None = None,
@@ -692,7 +777,11 @@ class ArmBridge:
         """Tick at the command rate for ``seconds`` (or until ``until()``), calling ``on_tick``
         (user code) after each tick. An exception in ``on_tick``, SIGINT or SIGTERM holds, then
         e-stops (``hold_then_estop``); the exception is re-raised afterwards. An e-stop for a
-        fault ends the run with its typed error (``raise_for_fault``)."""
+        fault ends the run with its typed error (``raise_for_fault``).
+
+        ``handle_signals=False``: no handlers of run's own; with the bridge's lifetime handlers
+        in place (the module docstring) a signal then also holds and e-stops the arm, but is
+        raised afterwards (KeyboardInterrupt, SystemExit) instead of ending the run quietly."""
         self._require(BridgeState.ACTIVE, "run")
         # Everything alive now (modules, the URDF model, profiles) is long-lived: move it out of
         # the collector's sight while the loop runs. A full collection of it takes 10-30 ms
