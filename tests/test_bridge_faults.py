@@ -212,6 +212,13 @@ def ticks(profile: ArmProfile, seconds: float) -> int:
     return round(seconds * profile.rates.command_hz)
 
 
+def ran_for(n: int, profile: ArmProfile, seconds: float) -> bool:
+    """``run(seconds)`` ticked ``n`` times: ``seconds`` of ticks, or one more where the fake
+    clock's sum of 5 ms steps lands a rounding error short of the end (it depends on the real
+    monotonic time the clock was frozen at)."""
+    return n - ticks(profile, seconds) in (0, 1)
+
+
 # --- hold tier --------------------------------------------------------------------------------
 
 
@@ -236,7 +243,7 @@ def test_no_fresh_chunk_decelerates_and_holds_then_resumes(rig: FaultLockstep) -
             pushed.append(bridge.timer.ticks)
 
     bridge.run(0.6, on_tick=moving)  # moving toward GOAL: 120 ticks
-    assert bridge.timer.ticks == ticks(profile, 0.6)
+    assert ran_for(bridge.timer.ticks, profile, 0.6)
     assert motion_of(bridge) is Motion.TRACKING and not bridge.faults
     # The policy stalls: past the 0.3 s command timeout (60 ticks) the bridge brakes, and after
     # at most brake_ticks ticks of braking it holds still. Tick until 20 ticks past that bound.
@@ -305,7 +312,7 @@ def test_non_finite_and_over_limit_targets_never_reach_the_bus(rig: FaultLockste
     bridge.run(2.5, on_tick=wild_policy)
     frames = rig.frames()
     qs = np.array([q for _, q in joint_commands(frames)])
-    assert len(qs) == ticks(rig.profile, 2.5) and np.all(np.isfinite(qs))
+    assert ran_for(len(qs), rig.profile, 2.5) and np.all(np.isfinite(qs))
     assert np.all(qs >= np.asarray(lower) - 1e-5), qs.min(axis=0)
     assert np.all(qs <= np.asarray(upper) + 1e-5), qs.max(axis=0)
     assert not bridge.faults and motion_of(bridge) is Motion.TRACKING
@@ -441,7 +448,7 @@ def test_lost_feedback_frames_are_tolerated(rig_50ms: FaultLockstep) -> None:
     assert rig.emulator.counters.feedback_dropped > 500
     frames = rig.frames()
     assert count(frames, 0x150) == 0
-    assert len(joint_commands(frames)) == ticks(rig.profile, 1.0)  # a command every tick
+    assert ran_for(len(joint_commands(frames)), rig.profile, 1.0)  # a command every tick
 
 
 # --- e-stop tier ------------------------------------------------------------------------------
