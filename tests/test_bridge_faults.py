@@ -637,6 +637,23 @@ def test_exception_in_a_with_block_holds_then_estops(gripping_rig: FaultLockstep
     _held_then_stopped(rig, mark, before=5)
 
 
+def signal_at_tick(bridge: ArmBridge, signum: int, tick: int) -> Callable[[TickResult], None]:
+    """An on_tick that walks toward GOAL and raises ``signum`` at its ``tick``-th call.
+    raise_signal runs the handler before it returns: a timer thread's os.kill could land before
+    run() installed its handler, or after it restored the previous one, and end the process."""
+    calls = 0
+    feed = policy(bridge, GOAL)
+
+    def on_tick(res: TickResult) -> None:
+        nonlocal calls
+        calls += 1
+        if calls == tick:
+            signal.raise_signal(signum)
+        feed(res)
+
+    return on_tick
+
+
 @pytest.mark.skipif(
     threading.current_thread() is not threading.main_thread(), reason="signals need main"
 )
@@ -645,20 +662,7 @@ def test_sigterm_and_sigint_hold_then_estop(gripping_rig: FaultLockstep, signum:
     rig = gripping_rig
     bridge = rig.bridge
     mark = _grip_then(rig)
-    calls = 0
-    feed = policy(bridge, GOAL)
-
-    def on_tick(res: TickResult) -> None:
-        # The signal arrives at the 20th tick (raise_signal runs the handler before it returns:
-        # a timer thread's os.kill could land before run() installed its handler, or after it
-        # restored the previous one, and end the test process).
-        nonlocal calls
-        calls += 1
-        if calls == 20:
-            signal.raise_signal(signum)
-        feed(res)
-
-    bridge.run(5.0, on_tick=on_tick)  # returns after the stop: no error
+    bridge.run(5.0, on_tick=signal_at_tick(bridge, signum, 20))  # returns after the stop
     assert bridge.state is BridgeState.ESTOPPED and bridge.stop_fault is Fault.SIGNAL
     _held_then_stopped(rig, mark, before=20)
     assert signal.getsignal(signum) is not None  # the previous handler is back

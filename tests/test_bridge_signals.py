@@ -31,11 +31,12 @@ from test_bridge_faults import (
     locked,
     no_power_cut,
     policy,
+    signal_at_tick,
     ticks,
 )
 
 from cueflow_rt.arm import bridge as bridge_module
-from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
+from cueflow_rt.arm.bridge import ArmBridge, BridgeState
 from cueflow_rt.arm.configure import check_firmware
 from cueflow_rt.arm.safety import Fault
 from cueflow_rt.config import ArmProfile, FaultReaction
@@ -248,18 +249,8 @@ def test_sigint_in_run_without_its_handlers_holds_estops_then_raises(
     rig = gripping_rig
     bridge = rig.bridge
     mark = _grip_then(rig)
-    calls = 0
-    feed = policy(bridge, GOAL)
-
-    def on_tick(res: TickResult) -> None:
-        nonlocal calls
-        calls += 1
-        if calls == 20:
-            signal.raise_signal(signal.SIGINT)
-        feed(res)
-
     with pytest.raises(KeyboardInterrupt):
-        bridge.run(5.0, on_tick=on_tick, handle_signals=False)
+        bridge.run(5.0, on_tick=signal_at_tick(bridge, signal.SIGINT, 20), handle_signals=False)
     assert bridge.state is BridgeState.ESTOPPED and bridge.stop_fault is Fault.SIGNAL
     _held_then_stopped(rig, mark, before=20)
 
