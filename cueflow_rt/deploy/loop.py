@@ -12,9 +12,9 @@ checkpoint was trained and evaluated with (the server's action spec; ``LoopConfi
 it) and ``d`` the queue's recent delay in steps: the arm executes about ``s`` actions of each
 chunk, as in the evaluation, rather than the first one or two of a fresh sample every step (which
 a chunked policy was never trained for, and which lets consecutive samples disagree). Until a
-chunk is accepted (and after a refused one) it asks every action step (the profile's 15 Hz). The first
-observation of a task carries the raw instruction and the third-person camera's full frame, as
-the server's protocol wants (docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every
+chunk is accepted (and after a refused one) it asks every action step (the profile's 15 Hz).
+The first observation of a task carries the raw instruction and the third-person camera's full
+frame, as the server's protocol wants (docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every
 observation also carries what real-time chunking needs: the queue's leftover plan from
 ``k_obs`` (padded to the horizon with its last action, never zeros) and the inference delay in
 steps (the max over the queue's recent delays, at most half the horizon), once there is a plan.
