@@ -3,9 +3,9 @@
 :class:`Backoff` spaces reconnection attempts exponentially up to a cap and gives up after a
 bounded number of them. :class:`StallGuard` runs inside the 200 Hz tick: when no fresh chunk has
 been accepted for ``stall_timeout_s`` past the time the next one was due (shorter than the
-profile's command timeout, which stays the arm bridge's own backstop) it asks the arm bridge to brake and hold, and flushes the chunk
-queue, so a chunk computed before the stall (from a pose the arm has left while braking) can never
-be applied afterwards: the queue refuses observations stamped before a flush, and the guard's
+profile's command timeout, which stays the arm bridge's own backstop) it asks the arm bridge to
+brake and hold, and flushes the chunk queue, so a chunk computed before the stall (from a pose
+the arm has left while braking) can never be applied afterwards: the queue refuses observations stamped before a flush, and the guard's
 ``epoch`` lets the observation loop drop replies captured before it in the same action step.
 The hold is released by the first chunk accepted after it, which the smoother joins without a jump.
 """
@@ -107,7 +107,7 @@ class StallGuard:
     def fresh(self, now: float, next_due: float | None = None) -> None:
         """A chunk was accepted by the queue; the next one is due at ``next_due`` (default: now,
         as for a client that asks every action step). A loop that executes ``s`` steps of each
-        chunk passes the time of its next request, so the planned gap is no stall."""
+        chunk passes the time its next chunk is due, so the planned gap is no stall."""
         with self._lock:
             self._fresh_until = now if next_due is None else max(now, next_due)
             self._armed = True

@@ -74,6 +74,7 @@ __all__ = [
     "Phase",
     "StateSource",
     "TaskJudge",
+    "execution_horizon",
 ]
 
 F32 = npt.NDArray[np.float32]
@@ -127,6 +128,11 @@ class LoopConfig:
         if self.execution_horizon is not None and self.execution_horizon < 1:
             raise ValueError(f"LoopConfig.execution_horizon must be at least 1, "
                              f"got {self.execution_horizon}")  # fmt: skip
+
+
+def execution_horizon(config: LoopConfig, contract: ServerContract) -> int:
+    """``s``: the configured override, else the server's (its checkpoint's) value."""
+    return config.execution_horizon or contract.execution_horizon
 
 
 @dataclass(frozen=True)
@@ -237,7 +243,7 @@ class ObservationLoop:
     @property
     def execution_horizon(self) -> int:
         """``s``: actions executed from each chunk before the next one is asked for."""
-        return self.config.execution_horizon or self.contract.execution_horizon
+        return execution_horizon(self.config, self.contract)
 
     def reground(self) -> None:
         """The next observation carries a newly captured full frame (the base moved)."""

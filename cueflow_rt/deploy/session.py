@@ -19,7 +19,7 @@ from cueflow_rt.deploy.cameras import CameraRig, Capture
 from cueflow_rt.deploy.check import RobotExpectation, ServerContract, check_server
 from cueflow_rt.deploy.errors import LinkLostError, ServerSpecMismatchError
 from cueflow_rt.deploy.link import DEFAULT_STALL_TIMEOUT_S, Backoff, PolicyLink, StallGuard
-from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, TaskJudge
+from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, TaskJudge, execution_horizon
 from cueflow_rt.deploy.motion import plan_return
 from cueflow_rt.deploy.runner import StateBoard, TickLog, measured_state, run_task
 from cueflow_rt.deploy.staging_driver import StagingDriver, build_staging
@@ -109,7 +109,7 @@ class TaskSession:
         timeout = self.arm.profile.safety.command_timeout_s
         if not 0 < self.stall_timeout_s < timeout:
             raise ValueError(f"stall_timeout_s must be in (0, command_timeout_s = {timeout})")
-        s = self.config.execution_horizon or self.contract.execution_horizon
+        s = execution_horizon(self.config, self.contract)
         stall_steps = math.ceil(self.stall_timeout_s * self.config.action_hz)
         if s + stall_steps >= self.contract.horizon:
             # The plan must outlast the planned gap plus the stall window, or the arm reaches
