@@ -510,3 +510,70 @@ def test_a_drain_reads_past_the_frames_that_python_side_filters_reject() -> None
     finally:
         bus.shutdown()
         arm_end.shutdown()
+
+
+class _SlowReceive(can.BusABC):  # type: ignore[misc]
+    """A bus whose every received frame costs ``wait_s`` on the test's clock, as a recv that
+    waits for the GIL behind a busy thread of the same process does."""
+
+    def __init__(self, bus: can.BusABC, clock: list[float], wait_s: float) -> None:
+        self._bus, self._clock, self._wait_s = bus, clock, wait_s
+        self._filters = None
+        self._is_filtered = False
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            self._clock[0] += self._wait_s
+        return msg, True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout)
+
+
+def test_feedback_is_stamped_when_each_frame_is_taken_not_when_the_drain_began() -> None:
+    # Session 5's stale-feedback e-stops: with a busy Python thread beside the tick, each
+    # recv of a drain waited for the GIL, and frames stamped at the drain's start looked as old
+    # as the whole drain (225 ms measured) though the newest had just arrived.
+    channel = f"link_stamps_{uuid.uuid4().hex[:10]}"
+    arm_end = can.Bus(interface="virtual", channel=channel)
+    clock = [100.0]
+    inner = can.Bus(interface="virtual", channel=channel)
+    link = ArmLink(_SlowReceive(inner, clock, wait_s=0.03), clock=lambda: clock[0])
+    try:
+        for k in range(3):
+            for p in range(3):
+                data = r.encode_frame(0x2A5 + p, {"q_rad": (0.01 * k, 0.02 * k)})
+                msg = can.Message(arbitration_id=0x2A5 + p, data=data, is_extended_id=False)
+                arm_end.send(msg)
+        assert link.drain() == 9  # 9 frames x 30 ms: the drain "took" 270 ms
+        # A joint set is as old as its oldest pair: the last set's first frame was taken two
+        # waits before its last. Stamped at the drain's start, all of it read 270 ms old.
+        joints = link.joints()
+        assert joints is not None
+        assert joints[1] == pytest.approx(2 * 0.03, abs=1e-9)
+        assert link.last_joint_frame_t == pytest.approx(100.0 + 9 * 0.03)
+        clock[0] += 0.01
+        joints = link.joints()
+        assert joints is not None and joints[1] == pytest.approx(2 * 0.03 + 0.01, abs=1e-9)
+    finally:
+        inner.shutdown()
+        arm_end.shutdown()
+
+
+def test_the_tick_loop_shortens_the_gil_switch_interval_and_restores_it(rig: Rig) -> None:
+    # Every send and recv of the tick lets go of the GIL; another thread of the process may
+    # then keep it for a whole switch interval (5 ms by default) each time.
+    import sys
+
+    from cueflow_rt.arm.realtime import TICK_GIL_SWITCH_S
+
+    before = sys.getswitchinterval()
+    assert before > TICK_GIL_SWITCH_S  # the interpreter's default; otherwise this shows nothing
+    bridge = rig.bridge
+    bridge.configure()
+    bridge.activate()
+    seen: list[float] = []
+    run_ticks(bridge, 5, on_tick=lambda _: seen.append(sys.getswitchinterval()))
+    assert seen and all(s <= TICK_GIL_SWITCH_S for s in seen)
+    assert sys.getswitchinterval() == before

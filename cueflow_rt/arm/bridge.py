@@ -78,6 +78,7 @@ from cueflow_rt.arm.fields import text
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.arm.pacing import deadlines, install_stop_signals
+from cueflow_rt.arm.realtime import short_gil_switch
 from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for
 from cueflow_rt.arm.signal_guard import SignalGuard
 from cueflow_rt.arm.smoothing import Smoother
@@ -793,23 +794,8 @@ class ArmBridge:
         restore = install_stop_signals(self._on_signal) if handle_signals else None
         end = None if seconds is None else self.clock() + seconds
         try:
-            for _ in self._paced():
-                result = self.tick()
-                if on_tick is not None and user_error is None and self.state is BridgeState.ACTIVE:
-                    try:
-                        on_tick(result)
-                    except Exception as exc:  # user code: make the arm safe, then re-raise
-                        user_error = exc
-                        self._sticky.add(Fault.USER_EXCEPTION)
-                if self.state is not BridgeState.ACTIVE:
-                    if self._estop_done():
-                        break
-                    continue
-                pending = self._estop_deadline is not None
-                if not pending and (
-                    (end is not None and self.clock() >= end) or (until is not None and until())
-                ):
-                    break
+            with short_gil_switch():  # the tick's waits for the GIL: see realtime.py
+                user_error = self._tick_until(end, until, on_tick)
         finally:
             gc.unfreeze()  # back to normal collection (and a clean interpreter exit)
             if restore is not None:
@@ -818,6 +804,33 @@ class ArmBridge:
             raise user_error
         if self.stop_fault is not Fault.SIGNAL:
             self.raise_for_fault()
+
+    def _tick_until(
+        self,
+        end: float | None,
+        until: Callable[[], bool] | None,
+        on_tick: Callable[[TickResult], None] | None,
+    ) -> BaseException | None:
+        """run()'s loop; the exception ``on_tick`` raised, if it did."""
+        user_error: BaseException | None = None
+        for _ in self._paced():
+            result = self.tick()
+            if on_tick is not None and user_error is None and self.state is BridgeState.ACTIVE:
+                try:
+                    on_tick(result)
+                except Exception as exc:  # user code: make the arm safe, then re-raise
+                    user_error = exc
+                    self._sticky.add(Fault.USER_EXCEPTION)
+            if self.state is not BridgeState.ACTIVE:
+                if self._estop_done():
+                    break
+                continue
+            pending = self._estop_deadline is not None
+            if not pending and (
+                (end is not None and self.clock() >= end) or (until is not None and until())
+            ):
+                break
+        return user_error
 
 
 def _all_enabled_since(state: ArmState, fresh_s: float) -> bool:

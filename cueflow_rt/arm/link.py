@@ -1,8 +1,12 @@
 """The bridge's end of the bus: receive into the arm-state aggregator, send checked frames.
 
-One thread uses it (the bridge's): every tick drains what has arrived since the last one, so
-feedback is stamped on the bridge's monotonic clock at the tick that sees it, and no reader
-thread competes with the tick for the GIL. (A reader thread was tried: with the arm's 3,040
+One thread uses it (the bridge's): every tick drains what has arrived since the last one, and
+no reader thread competes with the tick for the GIL. Each frame is stamped on the bridge's
+monotonic clock when it is taken off the bus, not when the drain began: every ``recv`` is a
+system call that lets go of the GIL, and with a busy Python thread in the same process each one
+can wait a switch interval to get it back, so a drain of 20 frames took up to 225 ms here. Stamped
+at the drain's start, the newest joints then looked that old, and the tick e-stopped on stale
+feedback that had in fact just arrived (``cueflow bench e2e``, session 5). (A reader thread was tried: with the arm's 3,040
 frames/s it did not make the tick cheaper on a 2-core machine, it only moved the cost and added
 contention.) The price is python-can's per-frame receive cost inside the tick, about 5-15 us a
 frame depending on the interface, for ~15 feedback frames per tick.
@@ -83,14 +87,13 @@ class ArmLink:
     def drain(self) -> int:
         """Feed every frame that has arrived (at most ``max_frames_per_drain``); return the
         count."""
-        now = self.clock()
         n = 0
         while n < self.max_frames_per_drain:
             msg = self.bus.recv(0.0)
             if msg is None:
                 break
             n += 1
-            self._take(msg, now)
+            self._take(msg, self.clock())
         return n
 
     def _take(self, msg: can.Message, now: float) -> None:

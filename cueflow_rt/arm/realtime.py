@@ -10,11 +10,17 @@ and this says why it is not real-time.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import sys
+from collections.abc import Iterator
 
-__all__ = ["lock_memory", "use_fifo_scheduling"]
+__all__ = ["TICK_GIL_SWITCH_S", "lock_memory", "short_gil_switch", "use_fifo_scheduling"]
+
+# While the tick runs, another Python thread of the process holds the GIL this long at most
+# before it must hand it over (the interpreter's default is 5 ms).
+TICK_GIL_SWITCH_S = 0.0005
 
 
 def use_fifo_scheduling(priority: int = 50) -> str:
@@ -41,3 +47,23 @@ def lock_memory() -> str:
         err = ctypes.get_errno()
         return f"memory not locked ({os.strerror(err)}: needs CAP_IPC_LOCK or a memlock limit)"
     return "memory locked"
+
+
+@contextlib.contextmanager
+def short_gil_switch(interval_s: float = TICK_GIL_SWITCH_S) -> Iterator[None]:
+    """The interpreter's thread switch interval at most ``interval_s`` inside the block.
+
+    SCHED_FIFO decides who gets a core, not who gets the GIL. Each send and receive of the tick
+    is a system call that lets the GIL go; a busy thread of the same process (the producer
+    rendering, packing or decoding an observation) takes it, and the tick then waits up to one
+    switch interval to get it back, once per call: with the default 5 ms and 20 frames a tick,
+    a drain took up to 225 ms beside a pure-Python loop, 0.5 ms interval: 6 ms (the measurement
+    in ``docs/bench.md``, session 5). A C call that keeps the GIL still blocks the tick for as
+    long as it runs; no interval helps there.
+    """
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, interval_s))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
