@@ -512,7 +512,7 @@ def test_a_drain_reads_past_the_frames_that_python_side_filters_reject() -> None
         arm_end.shutdown()
 
 
-class _SlowReceive(can.BusABC):  # type: ignore[misc]
+class _SlowReceive(can.BusABC):
     """A bus whose every received frame costs ``wait_s`` on the test's clock, as a recv that
     waits for the GIL behind a busy thread of the same process does."""
 
