@@ -28,6 +28,7 @@ from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.errors import (
     BusOffError,
+    EnableTimeoutError,
     FirmwareLimitsMismatchError,
     FirmwareMismatchError,
     LifecycleError,
@@ -344,6 +345,28 @@ def test_enable_repeats_until_all_six_report_enabled(rig: Rig) -> None:
     assert count(rig.frames(), 0x471, motor=7, action="enable") >= 2
     state = rig.bridge.link.state()
     assert state.all_enabled
+
+
+def test_an_activation_that_fails_after_enabling_e_stops_the_arm(rig: Rig) -> None:
+    # Joint 6's driver never reports (its 0x266 is silent), so the enable cannot be confirmed:
+    # the bridge has sent enables the arm may have acted on, and must not read INACTIVE
+    # while a powered arm holds with nothing commanding it.
+    from cueflow_rt.arm.emulator_dynamics import ArmStatus
+
+    bridge = rig.bridge
+    bridge.configure()
+    bridge.enable_timeout_s = 0.3
+    rig.emulator.faults.silent_ids = frozenset({0x266})
+    with pytest.raises(EnableTimeoutError):
+        bridge.activate()
+    assert state_of(bridge) is BridgeState.ESTOPPED
+    frames = rig.frames()
+    ids = [i for _, i, _ in frames]
+    first_enable = ids.index(0x471)
+    assert count(frames[first_enable:], 0x150, estop="quick_stop") >= 1
+    assert rig.emulator.dynamics.status is ArmStatus.EMERGENCY_STOP  # damped, not powered off
+    with pytest.raises(LifecycleError):
+        bridge.activate()  # only recover() (at rest) leads out
 
 
 def test_lifecycle_order_is_enforced(rig: Rig) -> None:

@@ -240,7 +240,13 @@ class ArmBridge:
 
     @_bridge_call
     def activate(self) -> None:
-        """INACTIVE -> ACTIVE: enable, then hold the measured pose."""
+        """INACTIVE -> ACTIVE: enable, then hold the measured pose.
+
+        A failure before the first enable frame leaves the bridge INACTIVE and the arm as it
+        was. One after it (joints that do not all report enabled, feedback gone, a pose outside
+        the limits, a failed send) e-stops the arm, damped, and leaves the bridge ESTOPPED
+        before the error is raised: never a powered arm that nothing commands while the bridge
+        reads INACTIVE. ``recover()`` at rest, then ``activate()`` again."""
         self._install_signals()
         self._require(BridgeState.INACTIVE, "activate")
         state = wait_for_feedback(self.link, self.profile, self.configure_timeout_s)
@@ -248,6 +254,13 @@ class ArmBridge:
         if faults:
             names = ", ".join(sorted(f.value for f in faults))
             raise LifecycleError(f"the arm reports {names}: clear it (recover() at rest) first")
+        try:
+            self._enable_and_hold()
+        except BaseException:
+            self._abort_activation()
+            raise
+
+    def _enable_and_hold(self) -> None:
         self._enable_joints()
         q, gripper = self._measured_pose()
         # The gripper is enabled where it is, with the profile's grip effort.
@@ -269,6 +282,16 @@ class ArmBridge:
         self.last_sent = None
         self.state = BridgeState.ACTIVE
         self.motion = Motion.TRACKING
+
+    def _abort_activation(self) -> None:
+        """The damped e-stop of an activation that failed once enabling began, sent until the
+        arm confirms it (or ESTOP_RESENDS times)."""
+        self._enter_estop(self.clock(), None)  # raised by activate() itself: no last_error
+        for _ in self._paced():
+            self.link.drain()
+            self._tick_estopped()
+            if self._estop_done():
+                break
 
     @_bridge_call
     def deactivate(self, timeout_s: float = 3.0) -> None:

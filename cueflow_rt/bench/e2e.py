@@ -466,10 +466,9 @@ def _open_arm(options: Options, seconds: float) -> _Arm:
 # --- the robot side's inference loop ----------------------------------------------------------
 
 
-def _scene_frame(image_size: int) -> tuple[np.ndarray, np.ndarray, str]:
-    """The full-resolution first frame, the policy's view of it and an instruction."""
+def _scene_first_frame() -> tuple[np.ndarray, str]:
+    """The full-resolution first frame of a scene and an instruction for it."""
     from cueflow_rt.arm.kinematics import PiperKinematics
-    from cueflow_rt.policy.config import BaseConfig
     from cueflow_rt.sim.render import Renderer
     from cueflow_rt.sim.scene import Setting, Viewpoint
     from cueflow_rt.sim.setup import CameraSetup, build_scene
@@ -480,9 +479,15 @@ def _scene_frame(image_size: int) -> tuple[np.ndarray, np.ndarray, str]:
     frame = Renderer(PiperKinematics.from_profile("piper")).render(
         scene.world, scene.third_person.camera(0)
     )
-    rgb = frame.rgb
-    view = BaseConfig(image_size=image_size).image_transform(rgb.shape[1], rgb.shape[0]).apply(rgb)
-    return rgb, view, f"give me the {scene.target_bag.spec.descriptor.value} bag"
+    return frame.rgb, f"give me the {scene.target_bag.spec.descriptor.value} bag"
+
+
+def _policy_view(rgb: np.ndarray, image_size: int) -> np.ndarray:
+    """The policy's view of a full-resolution frame."""
+    from cueflow_rt.policy.config import BaseConfig
+
+    transform = BaseConfig(image_size=image_size).image_transform(rgb.shape[1], rgb.shape[0])
+    return transform.apply(rgb)
 
 
 class InferenceLoop:
@@ -588,6 +593,9 @@ def run(options: Options) -> dict[str, Any]:
     abort = threading.Event()  # the arm could not be recovered: end the run
     errors: list[BaseException] = []
     info: dict[str, Any] = {}
+    # Rendered before the arm is active: the renderer's numpy calls keep the GIL for up to
+    # 55 ms, which would stall the tick (it is set-up, not a part of the loop).
+    frame, instruction = _scene_first_frame()
     try:
         arm = _open_arm(options, total)
         bridge = arm.bridge
@@ -606,7 +614,7 @@ def run(options: Options) -> dict[str, Any]:
                 images_spec = client.observation_spec.arrays["observation/images"].shape
                 horizon = int(client.action_spec.horizon)
                 s_sync = options.execution_horizon or max(1, horizon // 2)
-                frame, view, instruction = _scene_frame(int(images_spec[1]))
+                view = _policy_view(frame, int(images_spec[1]))
                 obs = {
                     "observation/images": np.stack([view] * int(images_spec[0])).astype(np.uint8),
                     "observation/state": np.zeros(7, np.float32),
@@ -741,7 +749,8 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     torch.set_num_threads(1)
     predictor = build_predictor(options.base, options.adapter, tiny=options.tiny)
     c = predictor.base.config
-    frame, view, instruction = _scene_frame(c.image_size)
+    frame, instruction = _scene_first_frame()
+    view = _policy_view(frame, c.image_size)
     transform = c.image_transform(frame.shape[1], frame.shape[0])
     backend = OfflineBackend()
     grounded = ground_instruction(frame, instruction, backend, transform)
