@@ -1,15 +1,17 @@
 """The bridge's end of the bus: receive into the arm-state aggregator, send checked frames.
 
 One thread uses it (the bridge's): every tick drains what has arrived since the last one, and
-no reader thread competes with the tick for the GIL. Each frame is stamped on the bridge's
-monotonic clock when it is taken off the bus, not when the drain began: every ``recv`` is a
-system call that lets go of the GIL, and with a busy Python thread in the same process each one
-can wait a switch interval to get it back, so a drain of 20 frames took up to 225 ms here. Stamped
-at the drain's start, the newest joints then looked that old, and the tick e-stopped on stale
-feedback that had in fact just arrived (``cueflow bench e2e``, session 5). (A reader thread was tried: with the arm's 3,040
-frames/s it did not make the tick cheaper on a 2-core machine, it only moved the cost and added
-contention.) The price is python-can's per-frame receive cost inside the tick, about 5-15 us a
-frame depending on the interface, for ~15 feedback frames per tick.
+no reader thread competes with the tick for the GIL. (A reader thread was tried: with the arm's
+3,040 frames/s it did not make the tick cheaper on a 2-core machine, it only moved the cost and
+added contention.) The price is python-can's per-frame receive cost inside the tick, about 5-15
+us a frame depending on the interface, for ~15 feedback frames per tick.
+
+Each frame is stamped on the bridge's monotonic clock when it is taken off the bus, not when the
+drain began: every ``recv`` is a system call that lets go of the GIL, and with a busy Python
+thread in the same process each one can wait a switch interval to get it back, so a drain of
+20-40 frames took up to 200 ms. Stamped at the drain's start, the newest joints then looked that
+old, and the tick e-stopped on stale feedback that had in fact just arrived (``cueflow bench
+e2e``, session 5; ``realtime.short_gil_switch`` shortens the waits themselves).
 
 Receive filters: a drain is ``recv(0.0)`` until it returns None. Where python-can filters in
 Python (every interface that does not set them in the kernel or the driver: virtual,

@@ -56,10 +56,10 @@ def short_gil_switch(interval_s: float = TICK_GIL_SWITCH_S) -> Iterator[None]:
     SCHED_FIFO decides who gets a core, not who gets the GIL. Each send and receive of the tick
     is a system call that lets the GIL go; a busy thread of the same process (the producer
     rendering, packing or decoding an observation) takes it, and the tick then waits up to one
-    switch interval to get it back, once per call: with the default 5 ms and 20 frames a tick,
-    a drain took up to 225 ms beside a pure-Python loop, 0.5 ms interval: 6 ms (the measurement
-    in ``docs/bench.md``, session 5). A C call that keeps the GIL still blocks the tick for as
-    long as it runs; no interval helps there.
+    switch interval to get it back, once per call. Beside a pure-Python loop, a drain of 20-40
+    frames took up to about 200 ms with the default 5 ms, and under 5 ms with 0.5 ms
+    (``scripts/gil_convoy_probe.py``; ``docs/bench.md``, session 5). A C call that keeps the GIL
+    still blocks the tick for as long as it runs; no interval helps there.
     """
     previous = sys.getswitchinterval()
     sys.setswitchinterval(min(previous, interval_s))
