@@ -145,6 +145,18 @@ def test_wrong_length_names_file_table_and_field(tmp_path: Path) -> None:
             "expected one of",
         ),
         (
+            'signal = "hold_then_estop"',
+            'signal = "hold"',
+            "safety.fault_reactions.signal",
+            "must end in an e-stop",
+        ),
+        (
+            'user_exception = "hold_then_estop"',
+            'user_exception = "hold"',
+            "safety.fault_reactions.user_exception",
+            "must end in an e-stop",
+        ),
+        (
             "command_timeout_s = 0.8",
             "command_timeout_s = 0.8\ncomand_timeout = 1.0",
             "safety.comand_timeout",

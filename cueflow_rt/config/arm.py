@@ -452,6 +452,11 @@ def _parse_safety(
             for name in FaultReactions.__dataclass_fields__
         }
     )
+    for name in ("user_exception", "signal"):
+        # Both end the program (fail_safe, a stop signal): a plain hold would never end, or end
+        # with a powered arm that nothing commands any more.
+        if getattr(reactions, name) is FaultReaction.HOLD:
+            raise reactions_table.error(name, "must end in an e-stop: hold_then_estop or estop")
     reactions_table.done()
 
     out = SafetySettings(
