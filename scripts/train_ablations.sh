@@ -4,8 +4,9 @@
 # step count as their own reference cell "full". Resumable: a finished cell is skipped, an
 # interrupted one resumes from its last save. A cell's flags come after the defaults and win.
 #
-#   bash scripts/train_ablations.sh                 # every cell, into runs/ablate
+#   bash scripts/train_ablations.sh                 # the cells of ORDER, into runs/ablate
 #   CELLS="full no_swap" bash scripts/train_ablations.sh
+#   CELLS="cue_binary cue_bbox" bash scripts/train_ablations.sh   # the cue-format cells
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source .venv/bin/activate
@@ -29,6 +30,11 @@ declare -A FLAGS=(
     [no_visual_mask]="--visual-mask-prob 0"
     [per_dim]="--modulation per_dim"
     [no_counterfactuals]=""
+    # The cue-format cells: not in ORDER; run them with CELLS="cue_binary cue_bbox". The reader
+    # makes each episode's cue in that format from its stored mask (a second --dataset-arg: each
+    # key counts), and the adapter's config.json records the format for evaluation.
+    [cue_binary]="--dataset-arg cue_format=binary"
+    [cue_bbox]="--dataset-arg cue_format=bbox"
 )
 ORDER="full no_generic_prompt no_contrastive sp_only no_counterfactuals no_swap no_visual_mask per_dim reg_0 reg_0.03 reg_0.1"
 

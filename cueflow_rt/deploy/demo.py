@@ -295,9 +295,11 @@ def _overlay(
     from cueflow_rt.grounding.overlay import draw_overlay
     from cueflow_rt.grounding.system2 import CueReady, ground_instruction
     from cueflow_rt.grounding.types import NotFound
+    from cueflow_rt.steer.adapter import cue_config_for
 
     transform = predictor.base.config.image_transform(frame.shape[1], frame.shape[0])
-    result = ground_instruction(frame, instruction, OfflineBackend(), transform)
+    cue_config = cue_config_for(predictor.adapter)
+    result = ground_instruction(frame, instruction, OfflineBackend(), transform, cue_config)
     if isinstance(result, CueReady):
         shown = result.cue if cue is None else cue
         image = draw_overlay(frame, result.grounded, transform, shown, title=instruction)

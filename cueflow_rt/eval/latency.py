@@ -132,6 +132,7 @@ class PredictorMethod:
     ) -> str | None:
         from cueflow_rt.grounding.system2 import NoCue, ground_instruction
         from cueflow_rt.grounding.types import GroundingBackend
+        from cueflow_rt.steer.adapter import cue_config_for
 
         self.predictor.reset()
         if self.predictor.adapter is None:
@@ -141,7 +142,8 @@ class PredictorMethod:
         config = self.predictor.base.config
         transform = config.image_transform(first_frame.shape[1], first_frame.shape[0])
         backend = cast(GroundingBackend, self.backend)
-        result = ground_instruction(first_frame, instruction, backend, transform)
+        cue_config = cue_config_for(self.predictor.adapter)
+        result = ground_instruction(first_frame, instruction, backend, transform, cue_config)
         if isinstance(result, NoCue):
             return f"{result.kind.value}: {result.reason}"
         self.prompt, self.cue = result.prompt, np.asarray(result.cue, dtype=np.float32)

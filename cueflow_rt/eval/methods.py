@@ -37,6 +37,7 @@ from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
+from cueflow_rt.steer.adapter import cue_config_for
 from cueflow_rt.steer.predictor import ChunkPredictor
 
 ORACLE_TAG = "(oracle)"
@@ -94,7 +95,13 @@ class PolicyMethod:
         assert backend is not None
         config = self.predictor.base.config
         transform = config.image_transform(first_frame.shape[1], first_frame.shape[0])
-        result = ground_instruction(first_frame, cue_instruction or instruction, backend, transform)
+        result = ground_instruction(
+            first_frame,
+            cue_instruction or instruction,
+            backend,
+            transform,
+            cue_config_for(self.predictor.adapter),
+        )
         if isinstance(result, NoCue):
             return f"{result.kind.value}: {result.reason}"
         self._transform = transform  # the phase is measured on the cue's own grid

@@ -37,6 +37,7 @@ from cueflow_rt.runtime.spec import (
     ObservationError,
     ObservationSpec,
 )
+from cueflow_rt.steer.adapter import cue_config_for
 from cueflow_rt.steer.predictor import ChunkPredictor
 from cueflow_rt.steer.rtc_predict import RtcRequestError, predict_rtc
 
@@ -136,7 +137,11 @@ class CueSteeredPolicy:
         """Ground a task; returns a reply when there is nothing to act on, else None."""
         transform = self._config.image_transform(frame.shape[1], frame.shape[0])
         result = ground_instruction(
-            np.ascontiguousarray(frame), instruction, self.backend, transform
+            np.ascontiguousarray(frame),
+            instruction,
+            self.backend,
+            transform,
+            cue_config_for(self.predictor.adapter),
         )
         if isinstance(result, NoCue):
             self._tasks.pop(task_id, None)

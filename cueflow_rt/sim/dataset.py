@@ -21,12 +21,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, cast, get_args
 
 import numpy as np
 import numpy.typing as npt
 from torch.utils.data import Dataset
 
+from cueflow_rt.grounding.cue import CueConfig, CueFormat, make_cue
+from cueflow_rt.grounding.transform import PolicyImageTransform
+from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import FlowSample
 from cueflow_rt.sim.record import CAMERAS, Demonstration
 
@@ -175,13 +178,17 @@ def read_episodes(root: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in lines if line.strip()]
 
 
+def unpack_mask(packed: npt.NDArray[np.uint8], shape: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """The first frame's mask from ``target_mask_packed`` and ``target_mask_shape``."""
+    dims = tuple(int(s) for s in np.asarray(shape))
+    return np.unpackbits(packed)[: int(np.prod(dims))].reshape(dims).astype(bool)
+
+
 def load_episode(root: Path, index: int) -> dict[str, npt.NDArray[Any]]:
     path = Path(root) / DATA_PATH.format(chunk_index=index // CHUNKS_SIZE, episode_index=index)
     with np.load(path) as data:
         out = {k: data[k] for k in data.files}
-    shape = tuple(int(s) for s in out.pop("target_mask_shape"))
-    packed = out.pop("target_mask_packed")
-    out["target_mask"] = np.unpackbits(packed)[: int(np.prod(shape))].reshape(shape).astype(bool)
+    out["target_mask"] = unpack_mask(out.pop("target_mask_packed"), out.pop("target_mask_shape"))
     return out
 
 
@@ -222,10 +229,20 @@ class DemoDataset(Dataset[FlowSample]):
     instruction; ``"paraphrase"`` one of its paraphrased prompts (Base-L), the same for a frame
     every epoch. States, actions and cues are read into memory when the dataset opens; images
     come from a decompressed memmap under ``cache/`` (built once, ~25 kB a frame).
+
+    ``cue_format`` (the cue-format ablation): ``"gaussian"`` the stored cue, as recorded;
+    ``"binary"`` or ``"bbox"`` each episode's cue made again at open time from its stored
+    full-resolution mask, through the transform recording used (``image_size`` of
+    ``meta/info.json``, the patch that gives the stored cue's grid).
     """
 
     def __init__(
-        self, root: Path | str, *, horizon: int = 16, instruction_mode: str = "standard"
+        self,
+        root: Path | str,
+        *,
+        horizon: int = 16,
+        instruction_mode: str = "standard",
+        cue_format: str = "gaussian",
     ) -> None:
         self.root = Path(root)
         self.info = read_info(self.root)
@@ -236,6 +253,10 @@ class DemoDataset(Dataset[FlowSample]):
         if instruction_mode == "paraphrase" and not all(e["paraphrases"] for e in self.episodes):
             raise ValueError("this dataset has no paraphrased prompts")
         self.instruction_mode = instruction_mode
+        if cue_format not in get_args(CueFormat):
+            raise ValueError(f"cue_format {cue_format!r}: one of {', '.join(get_args(CueFormat))}")
+        self.cue_format = cue_format
+        self._transforms: dict[tuple[int, int], PolicyImageTransform] = {}
         self._starts = np.cumsum([0] + [int(e["length"]) for e in self.episodes])
         states, actions, cues = [], [], []
         for e in range(len(self.episodes)):
@@ -243,11 +264,33 @@ class DemoDataset(Dataset[FlowSample]):
             with np.load(path) as data:  # members decompress one by one: no images here
                 states.append(data["observation.state"])
                 actions.append(data["action"])
-                cues.append(data["cue"])
+                cue = data["cue"]
+                if cue_format != "gaussian":
+                    mask = unpack_mask(data["target_mask_packed"], data["target_mask_shape"])
+                    cue = self._cue_from_mask(mask, cue.shape)
+                cues.append(cue)
         self._state = np.concatenate(states)
         self._action = np.concatenate(actions)
         self._cue = np.stack(cues)
         self._images = _image_cache(self.root, self.info, len(self.episodes))
+
+    def _cue_from_mask(
+        self, mask: npt.NDArray[np.bool_], grid: tuple[int, ...]
+    ) -> npt.NDArray[np.float32]:
+        """The cue in ``cue_format`` as ``Recorder.ground_truth_cue`` would have made it: the
+        policy transform of the full-resolution frame (``RecordConfig.policy_config()``)."""
+        size = int(self.info["image_size"])
+        if len(grid) != 2 or size % grid[0]:
+            raise ValueError(f"a stored cue of shape {grid} is not a grid of {size} px images")
+        height, width = mask.shape
+        transform = self._transforms.get((width, height))
+        if transform is None:
+            policy = BaseConfig(image_size=size, cue_patch=size // grid[0])
+            transform = self._transforms[(width, height)] = policy.image_transform(width, height)
+        if transform.grid_shape != grid:
+            raise ValueError(f"stored cue grid {grid}, transform grid {transform.grid_shape}")
+        config = CueConfig(format=cast(CueFormat, self.cue_format))
+        return make_cue(transform, mask, config).astype(np.float32)
 
     def __len__(self) -> int:
         return int(self._starts[-1])
@@ -280,11 +323,13 @@ class DemoDataset(Dataset[FlowSample]):
 
 
 def load_demo_dataset(
-    root: str, horizon: str = "16", instruction_mode: str = "standard"
+    root: str, horizon: str = "16", instruction_mode: str = "standard", cue_format: str = "gaussian"
 ) -> DemoDataset:
     """The ``--dataset cueflow_rt.sim.dataset:load_demo_dataset`` factory (string arguments, as
     ``--dataset-arg key=value`` passes them)."""
-    return DemoDataset(root, horizon=int(horizon), instruction_mode=instruction_mode)
+    return DemoDataset(
+        root, horizon=int(horizon), instruction_mode=instruction_mode, cue_format=cue_format
+    )
 
 
 class JoinedDemoDataset(Dataset[FlowSample]):
@@ -295,7 +340,11 @@ class JoinedDemoDataset(Dataset[FlowSample]):
     def __init__(self, parts: list[DemoDataset]) -> None:
         if not parts:
             raise ValueError("JoinedDemoDataset needs at least one corpus")
+        formats = sorted({p.cue_format for p in parts})
+        if len(formats) > 1:
+            raise ValueError(f"the corpora disagree on the cue format: {formats}")
         self.parts = parts
+        self.cue_format = formats[0]
         self._starts = np.cumsum([0] + [len(p) for p in parts])
         self._episode_offsets = np.cumsum([0] + [len(p.episodes) for p in parts])
 
@@ -312,10 +361,19 @@ class JoinedDemoDataset(Dataset[FlowSample]):
 
 
 def load_demo_datasets(
-    roots: str, horizon: str = "16", instruction_mode: str = "standard"
+    roots: str,
+    horizon: str = "16",
+    instruction_mode: str = "standard",
+    cue_format: str = "gaussian",
 ) -> JoinedDemoDataset:
-    """``--dataset cueflow_rt.sim.dataset:load_demo_datasets --dataset-arg roots=A,B``."""
+    """``--dataset cueflow_rt.sim.dataset:load_demo_datasets --dataset-arg roots=A,B``
+    (``--dataset-arg cue_format=binary``: every corpus in that format)."""
     paths = [r for r in roots.split(",") if r]
     return JoinedDemoDataset(
-        [DemoDataset(p, horizon=int(horizon), instruction_mode=instruction_mode) for p in paths]
+        [
+            DemoDataset(
+                p, horizon=int(horizon), instruction_mode=instruction_mode, cue_format=cue_format
+            )
+            for p in paths
+        ]
     )

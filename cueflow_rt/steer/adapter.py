@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import nn
@@ -20,6 +21,9 @@ from torch import nn
 from cueflow_rt.policy.checkpoint import load_checkpoint, save_checkpoint
 from cueflow_rt.steer.config import AdapterConfig
 from cueflow_rt.steer.modules import CueEncoder, FiLMHead, ProjectionHead
+
+if TYPE_CHECKING:
+    from cueflow_rt.grounding.cue import CueConfig, CueFormat
 
 ADAPTER_KIND = "cueflow_adapter"
 
@@ -146,3 +150,13 @@ def load_adapter(directory: str | Path, device: torch.device | str = "cpu") -> C
     adapter = CueAdapter(config)
     adapter.load_state_dict(state, strict=True)
     return adapter.to(device).eval()
+
+
+def cue_config_for(adapter: CueAdapter | None) -> CueConfig:
+    """How System 2 builds the cue for ``adapter``: in the format it was trained on (the
+    default, gaussian, without an adapter). Imported here: nothing else here needs OpenCV."""
+    from cueflow_rt.grounding.cue import CueConfig
+
+    if adapter is None:
+        return CueConfig()
+    return CueConfig(format=cast("CueFormat", adapter.config.cue_format))

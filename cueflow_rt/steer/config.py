@@ -9,6 +9,8 @@ from typing import Literal
 from cueflow_rt.policy.protocol import PolicySpec
 
 ModulationForm = Literal["per_dim", "per_position"]
+# The cue formats of ``cueflow_rt.grounding.cue.CueFormat`` (not imported: it needs OpenCV).
+CUE_FORMATS = ("gaussian", "binary", "bbox")
 
 
 @dataclass(frozen=True)
@@ -28,16 +30,24 @@ class AdapterConfig:
     time_embed_dim: int = 32
     proj_hidden: int = 64
     proj_dim: int = 32  # the contrastive space of z_c, z_a, z_res
+    # The cue format it was trained on (the training set's ``cue_format``); System 2 grounds
+    # its cues in this format. A config saved before the field existed means gaussian.
+    cue_format: str = "gaussian"
 
     def __post_init__(self) -> None:
         if self.modulation not in ("per_dim", "per_position"):
             raise ValueError(f"unknown modulation form {self.modulation!r}")
+        if self.cue_format not in CUE_FORMATS:
+            raise ValueError(f"unknown cue format {self.cue_format!r}: one of {CUE_FORMATS}")
         if any(n < 2 for n in self.cue_grid):
             raise ValueError("the cue grid needs at least 2 x 2 patches")
 
     @staticmethod
     def for_policy(
-        spec: PolicySpec, cue_grid: tuple[int, int], modulation: ModulationForm = "per_dim"
+        spec: PolicySpec,
+        cue_grid: tuple[int, int],
+        modulation: ModulationForm = "per_dim",
+        cue_format: str = "gaussian",
     ) -> AdapterConfig:
         return AdapterConfig(
             feature_dim=spec.feature_dim,
@@ -45,4 +55,5 @@ class AdapterConfig:
             horizon=spec.horizon,
             cue_grid=cue_grid,
             modulation=modulation,
+            cue_format=cue_format,
         )

@@ -181,6 +181,12 @@ def train_adapter(
     return adapter.eval()
 
 
+def dataset_cue_format(dataset: object) -> str:
+    """The format of the training set's cues (``DemoDataset.cue_format``, set by
+    ``--dataset-arg cue_format=...``); a dataset that does not say is gaussian."""
+    return str(getattr(dataset, "cue_format", "gaussian"))
+
+
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -231,13 +237,17 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         base_dir = Path(args.base[len(LEROBOT_PREFIX) :])
         dataset, base, tokenizer, num_visual_tokens, weights = _lerobot_inputs(args, base_dir)
         cue_grid = tuple(int(n) for n in dataset[0]["cue"].shape)
-        adapter_config = AdapterConfig.for_policy(base.spec, (cue_grid[0], cue_grid[1]), modulation)
+        adapter_config = AdapterConfig.for_policy(
+            base.spec, (cue_grid[0], cue_grid[1]), modulation, dataset_cue_format(dataset)
+        )
     else:
         base_dir = Path(args.base)
         builtin = load_base(base_dir, args.device)
         bc = builtin.config
         dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
-        adapter_config = AdapterConfig.for_policy(builtin.spec, bc.cue_grid, modulation)
+        adapter_config = AdapterConfig.for_policy(
+            builtin.spec, bc.cue_grid, modulation, dataset_cue_format(dataset)
+        )
         base, tokenizer, num_visual_tokens = (
             builtin,
             WordTokenizer(bc.vocab, bc.max_tokens),
