@@ -743,6 +743,7 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     from cueflow_rt.grounding.system2 import CueReady, ground_instruction
     from cueflow_rt.integrate import sample_chunk
     from cueflow_rt.policy.protocol import Observation
+    from cueflow_rt.steer.adapter import cue_config_for
     from cueflow_rt.steer.rtc import RtcInputs
     from cueflow_rt.steer.sampling import SteeredSampler
 
@@ -753,7 +754,8 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     view = _policy_view(frame, c.image_size)
     transform = c.image_transform(frame.shape[1], frame.shape[0])
     backend = OfflineBackend()
-    grounded = ground_instruction(frame, instruction, backend, transform)
+    cue_config = cue_config_for(predictor.adapter)  # the format the adapter was trained on
+    grounded = ground_instruction(frame, instruction, backend, transform, cue_config)
     if not isinstance(grounded, CueReady):
         raise RuntimeError(f"the benchmark's scene did not ground: {grounded}")
     images = torch.as_tensor(np.stack([view] * c.num_cameras)).permute(0, 3, 1, 2)[None]
@@ -774,7 +776,9 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
             predictor.base.encode_prefix(obs)
 
     tasks: dict[str, Callable[[], object]] = {
-        "grounding_system2": lambda: ground_instruction(frame, instruction, backend, transform),
+        "grounding_system2": lambda: ground_instruction(
+            frame, instruction, backend, transform, cue_config
+        ),
         "prefix_encoding": prefix,
         "sampling_unsteered": lambda: unsteered.sample(obs, None, noise),
         "sampling_steered": lambda: steered.sample(obs, cue, noise),
