@@ -77,7 +77,7 @@ def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
             time.sleep(0.005)
         status = piper.GetArmStatus().arm_status
         return {
-            "firmware": piper.GetPiperFirmwareVersion(),
+            "firmware": firmware_version(piper),
             "enabled": list(piper.GetArmEnableStatus()),
             "joints": joints,
             "gripper": gripper,
@@ -87,6 +87,19 @@ def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
         }
     finally:
         piper.DisconnectPort()
+
+
+def firmware_version(piper: Any) -> object:
+    """The SDK's firmware string, asking again while it has none. piper-sdk clears its reply
+    buffer after sending the 0x4AF query, so a reply that comes back before that (a local
+    emulator answers within a millisecond) is wiped and the call returns -0x4AF (CI, session 5)."""
+    deadline = time.monotonic() + 5.0
+    version = piper.GetPiperFirmwareVersion()
+    while version == -0x4AF and time.monotonic() < deadline:
+        piper.SearchPiperFirmwareVersion()
+        time.sleep(0.2)
+        version = piper.GetPiperFirmwareVersion()
+    return version
 
 
 def check(result: dict[str, Any]) -> None:
