@@ -91,8 +91,8 @@ def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
 
 def firmware_version(piper: Any) -> object:
     """The SDK's firmware string, asking again while it has none. piper-sdk clears its reply
-    buffer after sending the 0x4AF query, so a reply that comes back before that (a local
-    emulator answers within a millisecond) is wiped and the call returns -0x4AF (CI, session 5)."""
+    buffer after sending the 0x4AF query, so a reply that comes back before that is wiped and
+    the call returns -0x4AF (our reading of the SDK; it failed so once in CI, session 5)."""
     deadline = time.monotonic() + 5.0
     version = piper.GetPiperFirmwareVersion()
     while version == -0x4AF and time.monotonic() < deadline:
