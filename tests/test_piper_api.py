@@ -213,22 +213,38 @@ def test_aggregator_firmware_and_python_can_messages() -> None:
 
 
 def test_aggregator_feeds_and_reads_from_two_threads() -> None:
+    # feed_many lets go of the GIL while it feeds, so the reader's joints() runs beside it and
+    # both meet at the aggregator's lock. Every read must be the whole fed set. (The earlier
+    # version fed with feed(), which keeps the GIL: the reader rarely got a read in, and its
+    # assert, without the codec's 0.001-degree rounding, failed the one time it did, in CI.)
     agg = r.ArmStateAggregator()
     frames = [r.encode_frame(0x2A5 + p, {"q_rad": (0.1 * p, -0.1 * p)}) for p in range(3)]
+    single = r.ArmStateAggregator()
+    for p in range(3):
+        single.feed(0x2A5 + p, frames[p], 0.0)
+    expected = single.joints(0.0)
+    assert expected is not None
     stop = threading.Event()
-    seen: list[float] = []
+    reading = threading.Event()
+    seen: list[list[float]] = []
 
     def reader() -> None:
         while not stop.is_set():
+            reading.set()
             got = agg.joints(1e9)
             if got is not None:
-                seen.append(got[0][2])
+                seen.append(list(got[0]))
 
     thread = threading.Thread(target=reader)
     thread.start()
-    for i in range(2000):
-        agg.feed(0x2A5 + i % 3, frames[i % 3], float(i))
+    assert reading.wait(10.0)
+    fed, rounds = 0, 0
+    while len(seen) < 20 and rounds < 2000:  # until the reader has read a few whole sets
+        batch = [(0x2A5 + i % 3, frames[i % 3], float(fed + i)) for i in range(300)]
+        assert agg.feed_many(batch) == 0  # no frame refused
+        fed, rounds = fed + len(batch), rounds + 1
     stop.set()
     thread.join()
-    assert agg.counters["updated"] == 2000
-    assert all(v == pytest.approx(0.1) for v in seen)
+    assert agg.counters["updated"] == fed
+    assert len(seen) >= 20
+    assert all(v == expected[0] for v in seen)
