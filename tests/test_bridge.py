@@ -600,3 +600,20 @@ def test_the_tick_loop_shortens_the_gil_switch_interval_and_restores_it(rig: Rig
     run_ticks(bridge, 5, on_tick=lambda _: seen.append(sys.getswitchinterval()))
     assert seen and all(s <= TICK_GIL_SWITCH_S for s in seen)
     assert sys.getswitchinterval() == before
+
+
+def test_overlapping_tick_loops_keep_the_switch_interval_short_until_the_last_ends() -> None:
+    # Two bridges ticking in two threads of one process: the first run() to end must not put
+    # the 5 ms default back under the second.
+    import sys
+
+    from cueflow_rt.arm.realtime import TICK_GIL_SWITCH_S, short_gil_switch
+
+    before = sys.getswitchinterval()
+    first, second = short_gil_switch(), short_gil_switch()
+    first.__enter__()
+    second.__enter__()
+    first.__exit__(None, None, None)  # the first loop ends while the second still runs
+    assert sys.getswitchinterval() <= TICK_GIL_SWITCH_S
+    second.__exit__(None, None, None)
+    assert sys.getswitchinterval() == before

@@ -14,6 +14,7 @@ import contextlib
 import ctypes
 import os
 import sys
+import threading
 from collections.abc import Iterator
 
 __all__ = ["TICK_GIL_SWITCH_S", "lock_memory", "short_gil_switch", "use_fifo_scheduling"]
@@ -49,6 +50,15 @@ def lock_memory() -> str:
     return "memory locked"
 
 
+class _SwitchInterval:
+    """Who holds the interpreter's switch interval short: a count, so that the first tick loop
+    to end does not put the default back under another that is still running."""
+
+    lock = threading.Lock()
+    holders = 0
+    previous = 0.0
+
+
 @contextlib.contextmanager
 def short_gil_switch(interval_s: float = TICK_GIL_SWITCH_S) -> Iterator[None]:
     """The interpreter's thread switch interval at most ``interval_s`` inside the block.
@@ -59,11 +69,19 @@ def short_gil_switch(interval_s: float = TICK_GIL_SWITCH_S) -> Iterator[None]:
     switch interval to get it back, once per call. Beside a pure-Python loop, a drain of 20-40
     frames took up to about 200 ms with the default 5 ms, and under 5 ms with 0.5 ms
     (``scripts/gil_convoy_probe.py``; ``docs/bench.md``, session 5). A C call that keeps the GIL
-    still blocks the tick for as long as it runs; no interval helps there.
+    still blocks the tick for as long as it runs; no interval helps there. The setting is the
+    process's: blocks in several threads share it, and the last to end restores it.
     """
-    previous = sys.getswitchinterval()
-    sys.setswitchinterval(min(previous, interval_s))
+    state = _SwitchInterval
+    with state.lock:
+        if state.holders == 0:
+            state.previous = sys.getswitchinterval()
+        state.holders += 1
+        sys.setswitchinterval(min(sys.getswitchinterval(), interval_s))
     try:
         yield
     finally:
-        sys.setswitchinterval(previous)
+        with state.lock:
+            state.holders -= 1
+            if state.holders == 0:
+                sys.setswitchinterval(state.previous)
