@@ -12,7 +12,6 @@ in lockstep (test_bridge_faults.FaultLockstep): the hold is asserted in ticks, n
 
 from __future__ import annotations
 
-import dataclasses
 import signal
 import threading
 from collections.abc import Iterator
@@ -39,7 +38,6 @@ from cueflow_rt.arm import bridge as bridge_module
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState
 from cueflow_rt.arm.configure import check_firmware
 from cueflow_rt.arm.safety import Fault
-from cueflow_rt.config import ArmProfile, FaultReaction
 
 pytestmark = pytest.mark.skipif(
     threading.current_thread() is not threading.main_thread(), reason="signals need main"
@@ -80,12 +78,6 @@ def gripping_rig_1s() -> Iterator[FaultLockstep]:
 
 
 @pytest.fixture
-def hold_tier_rig() -> Iterator[FaultLockstep]:
-    """A profile that maps the signal fault to a powered hold (no e-stop)."""
-    yield from locked(with_signal_reaction(fast_profile(), FaultReaction.HOLD))
-
-
-@pytest.fixture
 def started() -> Iterator[FaultLockstep]:
     """Not started: the test configures (and activates) itself."""
     rig = FaultLockstep(fast_profile())
@@ -120,24 +112,6 @@ def signal_at_step(rig: FaultLockstep, step: int, signum: int) -> None:
             yield k
 
     rig.bridge._paced = paced  # type: ignore[method-assign]
-
-
-def bounded(rig: FaultLockstep, n: int = 2000) -> None:
-    """Fail, rather than hang, if a paced loop of the bridge's runs for more than ``n`` ticks."""
-    inner = rig.bridge._paced
-
-    def paced() -> Iterator[int]:
-        for k in inner():
-            assert k < n, "the bridge's loop did not end"
-            yield k
-
-    rig.bridge._paced = paced  # type: ignore[method-assign]
-
-
-def with_signal_reaction(profile: ArmProfile, reaction: FaultReaction) -> ArmProfile:
-    s = profile.safety
-    reactions = dataclasses.replace(s.fault_reactions, signal=reaction)
-    return dataclasses.replace(profile, safety=dataclasses.replace(s, fault_reactions=reactions))
 
 
 def held_still_then_stopped(rig: FaultLockstep, mark: int, q: np.ndarray) -> None:
@@ -330,21 +304,3 @@ def test_an_ignored_sigterm_stays_ignored_once_the_arm_is_safe(started: FaultLoc
     signal.raise_signal(signal.SIGTERM)  # the arm is made safe, and nothing is raised
     assert rig.bridge.state is BridgeState.ESTOPPED and rig.bridge.stop_fault is Fault.SIGNAL
     assert count(rig.frames(), 0x150, estop="quick_stop") >= 1
-
-
-def test_a_profile_whose_signal_tier_is_hold_brakes_and_holds_powered(
-    hold_tier_rig: FaultLockstep,
-) -> None:
-    rig = hold_tier_rig
-    bridge = rig.bridge
-    bridge.run(0.3, on_tick=policy(bridge, GOAL))
-    mark = len(rig.frames())
-    bounded(rig)  # fail_safe would hold for ever: that tier never e-stops
-    with pytest.raises(SystemExit):
-        signal.raise_signal(signal.SIGTERM)
-    assert bridge.state is BridgeState.INACTIVE  # braked to a stop, holding, powered
-    frames = rig.frames()
-    commands = np.array([c for _, c in joint_commands(frames[mark:])])
-    assert len(commands) > 1 and np.abs(commands[-1] - commands[-2]).max() < 1e-6
-    assert count(frames, 0x150) == 0
-    no_power_cut(frames)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import shutil
 from pathlib import Path
@@ -321,3 +322,11 @@ def test_camera_mounts_agree_with_the_arm_profile() -> None:
     point = next(p for p in arm.safety.checked_points if p.name == "wrist_camera")
     assert (point.frame, point.xyz) == (wrist.mount.parent, wrist.mount.xyz)
     assert _rpy_matrix(wrist.mount.rpy)[2, 2] > 0.9  # looks along the flange's approach axis
+
+
+@pytest.mark.parametrize("name", ["user_exception", "signal"])
+def test_a_program_ending_fault_cannot_be_given_a_plain_hold_in_code_either(name: str) -> None:
+    # The loader refuses it in a profile file; a profile built in code is refused the same.
+    reactions = load_arm_profile("piper").safety.fault_reactions
+    with pytest.raises(ValueError, match="must end in an e-stop"):
+        dataclasses.replace(reactions, **{name: FaultReaction.HOLD})

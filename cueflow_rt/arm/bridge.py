@@ -764,11 +764,8 @@ class ArmBridge:
         (an e-stop still being resent is finished); then the signal's own effect."""
         signum, self._stop_signal = self._stop_signal, None
         assert signum is not None
-        if self.state is BridgeState.ACTIVE and (
-            reaction_for(self._reactions, Fault.SIGNAL) is FaultReaction.HOLD
-        ):
-            self.deactivate()  # a profile whose signal tier is a powered hold (fail_safe: never)
-        elif self.state is BridgeState.ACTIVE or not self._estop_done():
+        # (The signal tier always ends in an e-stop: FaultReactions refuses a plain hold.)
+        if self.state is BridgeState.ACTIVE or not self._estop_done():
             self.fail_safe(Fault.SIGNAL)
         self._signals.pass_on(signum)  # raises KeyboardInterrupt, SystemExit, ... (or not)
 

@@ -203,6 +203,17 @@ class FaultReactions:
     user_exception: FaultReaction
     signal: FaultReaction
 
+    def __post_init__(self) -> None:
+        for name in _ENDS_THE_PROGRAM:
+            if getattr(self, name) is FaultReaction.HOLD:
+                raise ValueError(f"{name}: {_MUST_ESTOP}")
+
+
+# These two end the program (fail_safe, a stop signal): a plain hold would never end, or end with
+# a powered arm that nothing commands any more.
+_ENDS_THE_PROGRAM = ("user_exception", "signal")
+_MUST_ESTOP = "must end in an e-stop: hold_then_estop or estop"
+
 
 @dataclass(frozen=True)
 class SafetySettings:
@@ -446,17 +457,14 @@ def _parse_safety(
         point.done()
 
     reactions_table = t.table("fault_reactions")
-    reactions = FaultReactions(
-        **{
-            name: FaultReaction(reactions_table.choice(name, _REACTIONS))
-            for name in FaultReactions.__dataclass_fields__
-        }
-    )
-    for name in ("user_exception", "signal"):
-        # Both end the program (fail_safe, a stop signal): a plain hold would never end, or end
-        # with a powered arm that nothing commands any more.
-        if getattr(reactions, name) is FaultReaction.HOLD:
-            raise reactions_table.error(name, "must end in an e-stop: hold_then_estop or estop")
+    chosen = {
+        name: FaultReaction(reactions_table.choice(name, _REACTIONS))
+        for name in FaultReactions.__dataclass_fields__
+    }
+    for name in _ENDS_THE_PROGRAM:
+        if chosen[name] is FaultReaction.HOLD:
+            raise reactions_table.error(name, _MUST_ESTOP)
+    reactions = FaultReactions(**chosen)
     reactions_table.done()
 
     out = SafetySettings(
