@@ -288,8 +288,7 @@ class ArmBridge:
         arm confirms it (or ESTOP_RESENDS times)."""
         self._enter_estop(self.clock(), None)  # raised by activate() itself: no last_error
         for _ in self._paced():
-            self.link.drain()
-            self._tick_estopped()
+            self.tick()  # the e-stopped tick: resend until confirmed
             if self._estop_done():
                 break
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import enum
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, cast
@@ -204,15 +205,22 @@ class FaultReactions:
     signal: FaultReaction
 
     def __post_init__(self) -> None:
-        for name in _ENDS_THE_PROGRAM:
-            if getattr(self, name) is FaultReaction.HOLD:
-                raise ValueError(f"{name}: {_MUST_ESTOP}")
+        name = _plain_hold_that_must_estop(lambda n: getattr(self, n))
+        if name is not None:
+            raise ValueError(f"{name}: {_MUST_ESTOP}")
 
 
-# These two end the program (fail_safe, a stop signal): a plain hold would never end, or end with
-# a powered arm that nothing commands any more.
-_ENDS_THE_PROGRAM = ("user_exception", "signal")
 _MUST_ESTOP = "must end in an e-stop: hold_then_estop or estop"
+
+
+def _plain_hold_that_must_estop(reaction_of: Callable[[str], FaultReaction]) -> str | None:
+    """The first of user_exception and signal mapped to a plain hold, or None. These two end
+    the program (fail_safe, a stop signal): a hold would never end, or end with a powered arm
+    that nothing commands any more."""
+    for name in ("user_exception", "signal"):
+        if reaction_of(name) is FaultReaction.HOLD:
+            return name
+    return None
 
 
 @dataclass(frozen=True)
@@ -461,9 +469,8 @@ def _parse_safety(
         name: FaultReaction(reactions_table.choice(name, _REACTIONS))
         for name in FaultReactions.__dataclass_fields__
     }
-    for name in _ENDS_THE_PROGRAM:
-        if chosen[name] is FaultReaction.HOLD:
-            raise reactions_table.error(name, _MUST_ESTOP)
+    if (name := _plain_hold_that_must_estop(chosen.__getitem__)) is not None:
+        raise reactions_table.error(name, _MUST_ESTOP)  # named in the profile's own terms
     reactions = FaultReactions(**chosen)
     reactions_table.done()
 
