@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Set up a fresh machine for cueflow_rt: a virtual environment in .venv with every dependency
-# (workstation + robot + dev extras) and the Rust extension built in release mode.
-# Safe to run again: pip and cargo skip what is already there.
+# Set up a fresh machine for cueflow_rt: a virtual environment in .venv holding exactly the
+# locked set (requirements/dev.lock: workstation + robot + dev tools, hashes checked) and the
+# Rust extension built in release mode. Safe to run again: pip skips what is already there and
+# removes what the lock does not list.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -17,11 +18,10 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # shellcheck disable=SC1091
 source .venv/bin/activate
-python -m pip install --quiet --upgrade pip
-python -m pip install --quiet "maturin>=1.8,<2"
-# Builds the extension (release) and installs the package editable with its extras.
-maturin develop --release --quiet --extras dev,lerobot
-# openpi's unmodified websocket client, for the interoperability tests. Without its
-# dependencies: its numpy<2 pin is metadata only (the client runs on numpy 2), and dm-tree is
-# not used by the websocket client.
-python -m pip install --quiet --no-deps "openpi-client==0.1.2"
+# --no-deps: the lock is complete, so pip installs it as written and resolves nothing.
+pip_locked() { python -m pip install --quiet --disable-pip-version-check --no-deps --require-hashes "$@"; }
+pip_locked -r requirements/dev.lock
+pip_locked -r requirements/openpi-client.lock
+python scripts/prune_venv.py requirements/dev.lock requirements/openpi-client.lock
+# Builds the extension (release) and installs the package editable; its dependencies are in.
+maturin develop --release --quiet

@@ -142,7 +142,8 @@ class Layer(nn.Module):
         return out.reshape(*out.shape[:-1], -1, self.head_dim)
 
     def finish(self, x: torch.Tensor, attended: torch.Tensor) -> torch.Tensor:
-        x = x + self.o_proj(attended)
+        projected: torch.Tensor = self.o_proj(attended)
+        x = x + projected
         mlp: torch.Tensor = self.mlp(self.post_attention_layernorm(x))
         return x + mlp
 
