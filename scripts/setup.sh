@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 if ! command -v cargo >/dev/null; then
-    echo "cueflow_rt needs a Rust toolchain (cargo, rustc >= 1.85): https://rustup.rs" >&2
+    echo "cueflow_rt needs a Rust toolchain (cargo, rustc >= 1.88): https://rustup.rs" >&2
     exit 1
 fi
 rustup component add clippy rustfmt >/dev/null 2>&1 || true

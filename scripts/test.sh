@@ -20,5 +20,7 @@ step "mypy"
 mypy
 step "stubtest"
 python -m mypy.stubtest cueflow_rt._rust --allowlist tests/stubtest_allowlist.txt
+step "robot install (requirements/robot.lock alone, no torch)"
+bash scripts/check_robot_install.sh
 step "pytest"
 python -m pytest

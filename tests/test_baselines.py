@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.baselines.geometric import GeometricMethod, estimate_grasp
 from cueflow_rt.baselines.visual_prompt import (
     GroundingHead,
@@ -24,7 +23,6 @@ from cueflow_rt.baselines.visual_prompt import (
     read_style,
     visual_prompt_loss,
 )
-from cueflow_rt.config import load_arm_profile
 from cueflow_rt.eval.rollout import run_episode
 from cueflow_rt.grounding import (
     GENERIC_COMMAND,
@@ -47,11 +45,6 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.steer.predictor import ChunkPredictor
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def recorder() -> Recorder:
-    return Recorder(PiperKinematics.from_profile("piper"), load_arm_profile("piper"))
 
 
 def scene(seed: int, setting: Setting = Setting.I) -> Scene:

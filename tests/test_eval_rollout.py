@@ -6,8 +6,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.config import load_arm_profile
 from cueflow_rt.eval.methods import ExpertMethod, PolicyMethod
 from cueflow_rt.eval.rollout import run_episode
 from cueflow_rt.eval.stats import wilson
@@ -22,11 +20,6 @@ from cueflow_rt.steer import AdapterConfig, CueAdapter
 from cueflow_rt.steer.predictor import ChunkPredictor
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def recorder() -> Recorder:
-    return Recorder(PiperKinematics.from_profile("piper"), load_arm_profile("piper"))
 
 
 def scene(seed: int, setting: Setting = Setting.I) -> Scene:

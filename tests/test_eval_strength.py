@@ -40,11 +40,6 @@ FloatArray = npt.NDArray[np.float64]
 
 
 @pytest.fixture(scope="module")
-def kinematics() -> PiperKinematics:
-    return PiperKinematics.from_profile("piper")
-
-
-@pytest.fixture(scope="module")
 def projector(kinematics: PiperKinematics) -> GripperProjector:
     cameras = CameraSetup.from_profiles()
     return GripperProjector(kinematics, Camera(cameras.third_person, cameras.third_person_mount))

@@ -6,28 +6,13 @@ import numpy as np
 import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.config import ArmProfile, load_arm_profile
+from cueflow_rt.config import ArmProfile
 from cueflow_rt.sim.expert import ScriptedExpert, grasp_rotation
 from cueflow_rt.sim.expert_eval import run_expert
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.rules import GraspRules
 from cueflow_rt.sim.scene import Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
-
-
-@pytest.fixture(scope="module")
-def profile() -> ArmProfile:
-    return load_arm_profile("piper")
-
-
-@pytest.fixture(scope="module")
-def kinematics(profile: ArmProfile) -> PiperKinematics:
-    return PiperKinematics(profile)
-
-
-@pytest.fixture(scope="module")
-def cameras() -> CameraSetup:
-    return CameraSetup.from_profiles()
 
 
 @pytest.mark.parametrize("setting", list(Setting))

@@ -24,11 +24,6 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 
 @pytest.fixture(scope="module")
-def cameras() -> CameraSetup:
-    return CameraSetup.from_profiles()
-
-
-@pytest.fixture(scope="module")
 def renderer() -> Renderer:
     return Renderer(PiperKinematics.from_profile("piper"), RenderOptions(noise_std=2.0))
 

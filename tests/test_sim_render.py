@@ -17,21 +17,6 @@ from cueflow_rt.sim.scene import Setting, Viewpoint, wrist_camera
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 
-@pytest.fixture(scope="module")
-def kinematics() -> PiperKinematics:
-    return PiperKinematics.from_profile("piper")
-
-
-@pytest.fixture(scope="module")
-def cameras() -> CameraSetup:
-    return CameraSetup.from_profiles()
-
-
-@pytest.fixture(scope="module")
-def renderer(kinematics: PiperKinematics) -> Renderer:
-    return Renderer(kinematics)
-
-
 def test_projection_matches_opencv() -> None:
     k = Intrinsics(1280, 720, 533.0, 533.6, 659.0, 365.0)
     cam = Camera(k, look_at(np.array([-0.4, 0.1, 0.6]), np.array([0.4, 0.0, 0.0])))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.sim.geometry import Array, Pose
@@ -11,12 +10,6 @@ from cueflow_rt.sim.objects import Bag
 from cueflow_rt.sim.rules import EpisodeJudge, GraspRules, Outcome
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
-
-
-@pytest.fixture(scope="module")
-def kinematics() -> PiperKinematics:
-    return PiperKinematics.from_profile("piper")
-
 
 UP = np.array([0.0, 0.0, 1.0])
 

@@ -15,14 +15,9 @@ import numpy.typing as npt
 import pytest
 
 from cueflow_rt.arm.smoothing import N_DOF, SmoothedCommand, Smoother, SmootherStatus
-from cueflow_rt.config import ArmProfile, load_arm_profile
+from cueflow_rt.config import ArmProfile
 
 TOLERANCE = 1e-6  # relative to each limit
-
-
-@pytest.fixture(scope="module")
-def profile() -> ArmProfile:
-    return load_arm_profile("piper")
 
 
 def rest(profile: ArmProfile) -> npt.NDArray[np.float64]:

@@ -6,27 +6,12 @@ import numpy as np
 import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.config import ArmProfile, load_arm_profile
+from cueflow_rt.config import ArmProfile
 from cueflow_rt.sim.expert import ScriptedExpert
 from cueflow_rt.sim.rules import GraspRules, Outcome
 from cueflow_rt.sim.scene import Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
-
-
-@pytest.fixture(scope="module")
-def profile() -> ArmProfile:
-    return load_arm_profile("piper")
-
-
-@pytest.fixture(scope="module")
-def kinematics(profile: ArmProfile) -> PiperKinematics:
-    return PiperKinematics(profile)
-
-
-@pytest.fixture(scope="module")
-def cameras() -> CameraSetup:
-    return CameraSetup.from_profiles()
 
 
 def _rollout(seed: int, kin: PiperKinematics, profile: ArmProfile, cams: CameraSetup) -> np.ndarray:

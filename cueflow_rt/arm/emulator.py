@@ -211,6 +211,20 @@ class PiperEmulator:
                 self.handle(msg)
                 msg = self.bus.recv(timeout=0.0)
 
+    def step(self) -> None:
+        """One feedback period driven from outside, with the thread not started: apply the host
+        frames received so far, send the delayed feedback now due, then step and send this
+        period's feedback. The caller advances the injected clock by one period before each
+        call, so a test counts periods, never seconds."""
+        if self.running:
+            raise RuntimeError("step() drives a stopped emulator; this one runs its own thread")
+        msg = self.bus.recv(timeout=0.0)
+        while msg is not None:
+            self.handle(msg)
+            msg = self.bus.recv(timeout=0.0)
+        self._send_due_delayed(self._clock())
+        self._tick(1.0 / FEEDBACK_HZ)
+
     # --- feedback ---------------------------------------------------------------------------
 
     def _tick(self, dt: float) -> None:
