@@ -239,7 +239,9 @@ class Lockstep:
     activation: the real time between the two would shift every later sample and timeout).
     """
 
-    def __init__(self, profile: ArmProfile, q0: list[float] | None = None) -> None:
+    def __init__(
+        self, profile: ArmProfile, q0: list[float] | None = None, *, gripper_width: float = 0.0
+    ) -> None:
         self.profile = profile
         self.clock = SwitchClock()
         channel = f"lockstep_{uuid.uuid4().hex[:10]}"
@@ -248,6 +250,7 @@ class Lockstep:
             can.Bus(interface="virtual", channel=channel),
             profile,
             q0=q0,
+            gripper_width=gripper_width,
             clock=self.clock,
             params=braked,
         )
@@ -278,13 +281,7 @@ class Lockstep:
         """One 5 ms period of the emulated arm: the clock moves on, the emulator takes the host
         frames sent so far, sends the delayed feedback now due, steps and sends its feedback."""
         self.clock.advance(self.dt)
-        em = self.emulator
-        msg = em.bus.recv(0.0)
-        while msg is not None:
-            em.handle(msg)
-            msg = em.bus.recv(0.0)
-        em._send_due_delayed(self.clock())
-        em._tick(self.dt)
+        self.emulator.step()
 
     def step(self) -> TickResult:
         self.advance()

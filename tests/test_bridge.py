@@ -42,6 +42,9 @@ FloatArray = npt.NDArray[np.float64]
 # Codec resolution: 0.001 deg for joints, 0.001 mm for the gripper.
 JOINT_LSB = np.pi / 180_000.0
 MARKER_ID = 0x7FF  # not a PiPER frame: the arm and the bridge ignore it
+# A bound on waiting for frames already sent, not a timing claim: generous, so that a machine
+# busy with other work delays a test instead of failing it.
+SYNC_TIMEOUT_S = 30.0
 
 
 def _vcan0_reason() -> str | None:
@@ -90,11 +93,12 @@ class Rig:
         self._marker += 1
         tag = self._marker.to_bytes(8, "big")
         self.host.send(can.Message(arbitration_id=MARKER_ID, data=tag, is_extended_id=False))
-        for _ in range(2000):
+        deadline = time.monotonic() + SYNC_TIMEOUT_S
+        while time.monotonic() < deadline:
             if any(i == MARKER_ID and d == tag for _, i, d in self.recorder.frames()[-4000:]):
                 return
             time.sleep(0.001)
-        raise AssertionError("the recorder did not see the marker frame")
+        raise AssertionError(f"the recorder did not see the marker frame in {SYNC_TIMEOUT_S} s")
 
     def frames(self, since: float = 0.0) -> list[tuple[float, int, bytes]]:
         self.sync()
@@ -137,7 +141,10 @@ def make_rig(bus_kind: str, profile: ArmProfile, **emulator_kw: object) -> Rig:
 
 @pytest.fixture
 def rig(bus_kind: str) -> Iterator[Rig]:
-    rig = make_rig(bus_kind, fast_profile())
+    # The emulator's thread runs in real time here: a feedback timeout of a second keeps a stall
+    # of a busy machine from e-stopping a test about something else (the stale-feedback tests
+    # run on the lockstep rig of test_bridge_faults.py, at the real 50 ms).
+    rig = make_rig(bus_kind, fast_profile(feedback_stale_timeout_s=1.0))
     try:
         yield rig
     finally:
@@ -200,10 +207,11 @@ def motion_of(bridge: ArmBridge) -> Motion:
     return bridge.motion
 
 
-def idle(bridge: ArmBridge, seconds: float) -> None:
-    """Tick (draining feedback) for a while without asserting anything about time."""
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+def tick_until(bridge: ArmBridge, done: Callable[[], bool]) -> None:
+    """Tick (draining feedback) until ``done``, within a generous bound (SYNC_TIMEOUT_S)."""
+    deadline = time.monotonic() + SYNC_TIMEOUT_S
+    while not done():
+        assert time.monotonic() < deadline, "the condition did not come true"
         bridge.tick()
         time.sleep(0.005)
 
@@ -438,7 +446,8 @@ def test_disable_is_refused_away_from_rest_and_allowed_at_rest(rig: Rig) -> None
         bridge.disable()
     assert count(rig.frames(), 0x471, action="disable") == 0
     rig.emulator.move_by_hand(rig.profile.safety.rest_pose)  # the operator folds the arm
-    idle(bridge, 0.05)  # let feedback from the new pose arrive
+    rest = np.asarray(rig.profile.safety.rest_pose)
+    tick_until(bridge, lambda: bool(np.allclose(measured(rig), rest, atol=1e-3)))  # new feedback
     bridge.disable()
     assert count(rig.frames(), 0x471, motor=7, action="disable") == 1
     assert not any(bridge.link.state().enabled)
@@ -555,8 +564,8 @@ class _SlowReceive(can.BusABC):
 
 
 def test_feedback_is_stamped_when_each_frame_is_taken_not_when_the_drain_began() -> None:
-    # Session 5's stale-feedback e-stops: with a busy Python thread beside the tick, each
-    # recv of a drain waited for the GIL, and frames stamped at the drain's start looked as old
+    # The stale-feedback e-stops this guards against: with a busy Python thread beside the
+    # tick, each recv of a drain waited for the GIL, and frames stamped at the drain's start looked as old
     # as the whole drain (225 ms measured) though the newest had just arrived.
     channel = f"link_stamps_{uuid.uuid4().hex[:10]}"
     arm_end = can.Bus(interface="virtual", channel=channel)

@@ -12,22 +12,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import shutil
-import time
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-import can
 import numpy as np
 import numpy.typing as npt
 import pytest
-from test_bridge import Rig, close_rig, decode, joint_commands
+from deploy_fakes import Lockstep
+from test_bridge import decode, joint_commands
 
 from cueflow_rt import _rust as r
-from cueflow_rt.arm.bridge import ArmBridge, TickResult
-from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
-from cueflow_rt.arm.emulator import LOW_RATE_DIVIDER, PiperEmulator
-from cueflow_rt.arm.emulator_frames import FeedbackExtras, feedback_frames
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import (
     ArmProfile,
@@ -498,69 +492,8 @@ def test_manipulation_is_refused_while_the_base_moves(
 # --- the whole sequence on the emulated arm -----------------------------------------------------------
 
 
-class SwitchClock:
-    """Real time while the bridge configures and activates (its waits sleep), then frozen and
-    advanced by hand, one command period per cycle: bridge, emulator and aggregator ages all
-    read it, so the run does not depend on how busy the machine is."""
-
-    def __init__(self) -> None:
-        self.now: float | None = None
-
-    def __call__(self) -> float:
-        return time.monotonic() if self.now is None else self.now
-
-    def freeze(self) -> None:
-        self.now = time.monotonic()
-
-    def advance(self, dt: float) -> None:
-        assert self.now is not None
-        self.now += dt
-
-
-class Lockstep:
-    """The emulated PiPER stepped in lockstep with the bridge on a virtual bus: each cycle the
-    emulator applies what the bridge sent, advances its dynamics one feedback period and sends
-    that period's feedback (its own thread stopped), then the bridge ticks."""
-
-    def __init__(self, profile: ArmProfile, q0: npt.ArrayLike, gripper_width: float) -> None:
-        channel = f"staging_{uuid.uuid4().hex[:10]}"
-
-        def open_end() -> can.BusABC:
-            return can.Bus(interface="virtual", channel=channel)
-
-        self.clock = SwitchClock()
-        emulator = PiperEmulator(open_end(), profile, q0=list(np.asarray(q0)), clock=self.clock)
-        emulator.dynamics.gripper_width = emulator.dynamics.gripper_target = gripper_width
-        recorder = BusRecorder(open_end())
-        faulty = FaultInjectingBus(open_end())
-        bridge = ArmBridge(profile, faulty, clock=self.clock, configure_timeout_s=5.0)
-        self.rig = Rig(profile, emulator, bridge, recorder, faulty, open_end())
-        self.dt = profile.rates.command_dt
-        self.cycles = 0
-
-    def start(self) -> None:
-        rig = self.rig
-        rig.emulator.start()
-        rig.ready()  # configure and activate against the threaded emulator, in real time
-        rig.emulator.stop()
-        assert not rig.emulator.running
-        self.clock.freeze()
-
-    def cycle(self) -> TickResult:
-        emulator = self.rig.emulator
-        self.clock.advance(self.dt)
-        while (msg := emulator.bus.recv(0.0)) is not None:
-            emulator.handle(msg)
-        state = emulator.dynamics.step(self.dt)
-        low = self.cycles % LOW_RATE_DIVIDER == 0
-        for can_id, data in feedback_frames(state, FeedbackExtras(), with_low_rate=low):
-            emulator.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        self.cycles += 1
-        return self.rig.bridge.tick()
-
-
 class RecordingPort(BridgeArmPort):
-    def __init__(self, rig: Rig, log: list[str]) -> None:
+    def __init__(self, rig: Lockstep, log: list[str]) -> None:
         super().__init__(rig.bridge)
         self.log = log
 
@@ -578,7 +511,7 @@ class ScriptedPolicy(FakeInference):
     ticks (about 15 Hz): reach the handle with the jaws open, then close on it; after the
     re-ground, open them where the arm is (the placement)."""
 
-    def __init__(self, rig: Rig, log: list[str]) -> None:
+    def __init__(self, rig: Lockstep, log: list[str]) -> None:
         super().__init__(log)
         self.rig = rig
         self.goal = np.array([*GRASP_Q, 0.04])
@@ -611,16 +544,17 @@ class ScriptedPolicy(FakeInference):
 def lockstep() -> Iterator[Lockstep]:
     # The feedback timeout of the real profile (50 ms): with the shared clock it is exact. The
     # arm starts a little short of the handle with its jaws open (the policy's approach).
-    ls = Lockstep(load_arm_profile("piper_emulated"), GRASP_Q + APPROACH, 0.04)
+    ls = Lockstep(load_arm_profile("piper_emulated"), list(GRASP_Q + APPROACH), gripper_width=0.04)
     try:
         ls.start()
+        ls.lock()
         yield ls
     finally:
-        close_rig(ls.rig)
+        ls.close()
 
 
 def test_the_sequence_on_the_emulated_arm(lockstep: Lockstep, base: BaseProfile) -> None:
-    rig = lockstep.rig
+    rig = lockstep
     arm = rig.profile
     rig.emulator.dynamics.object_width = 0.012  # a bag handle between the jaws
     log: list[str] = []
@@ -636,7 +570,7 @@ def test_the_sequence_on_the_emulated_arm(lockstep: Lockstep, base: BaseProfile)
     refused_while_moving = 0
     finished = (StagingState.DONE, StagingState.STOW_REFUSED, StagingState.GRASP_LOST)
     for _ in range(int(30 * arm.rates.command_hz)):  # 30 s of arm time at most
-        res = lockstep.cycle()
+        res = lockstep.step()
         status = seq.update(port.feedback())
         events.extend(status.events)
         if res.sent is not None:
