@@ -13,12 +13,6 @@ from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.setup import CameraSetup
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line(
-        "markers", "slow: trains or evaluates a model for tens of seconds (-m 'not slow' skips)"
-    )
-
-
 @pytest.fixture(scope="module")
 def profile() -> ArmProfile:
     """The real PiPER's profile (hw_profiles/piper/arm.toml)."""

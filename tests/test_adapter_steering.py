@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from cueflow_rt.policy import WordTokenizer, collate_samples, tiny_base_config
@@ -19,6 +20,7 @@ from cueflow_rt.steer.train import AdapterTrainConfig, train_adapter
 torch.set_num_threads(1)
 
 
+@pytest.mark.slow
 def test_trained_adapter_steers_toward_the_cued_object(tmp_path: Path) -> None:
     cfg = tiny_base_config()
     train = TwoTargetDataset(cfg, episodes=64)

@@ -10,6 +10,7 @@ import pytest
 from cueflow_rt.bench import e2e
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::ResourceWarning")
 def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     options = e2e.Options(

@@ -12,6 +12,7 @@ import pytest
 from cueflow_rt.bench import tick
 
 
+@pytest.mark.slow
 def test_tick_benchmark_prints_its_figures(
     tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
@@ -11,6 +12,7 @@ from cueflow_rt.sim.record import Recorder
 from cueflow_rt.sim.setup import CameraSetup
 
 
+@pytest.mark.slow
 def test_workers_change_nothing_but_the_time() -> None:
     profile = load_arm_profile("piper")
     recorder = Recorder(PiperKinematics(profile), profile)

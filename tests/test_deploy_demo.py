@@ -61,6 +61,7 @@ def _decode_all(frames: list[tuple[float, int, bytes]]) -> list[tuple[int, r.Fra
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::ResourceWarning", "ignore::DeprecationWarning")
 def test_demo_runs_a_short_episode_and_writes_its_run_folder(
     checkpoints: tuple[Path, Path], tmp_path: Path

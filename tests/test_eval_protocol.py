@@ -124,6 +124,7 @@ def _expert_plan() -> list[EpisodeSpec]:
     return random_protocol(Setting.I, Viewpoint.TRAINING, 3, seed=1)
 
 
+@pytest.mark.slow
 def test_resuming_skips_finished_episodes_and_gives_the_same_table(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -158,6 +159,7 @@ def test_resuming_skips_finished_episodes_and_gives_the_same_table(
     assert calls == []
 
 
+@pytest.mark.slow
 def test_workers_give_the_same_results_as_one_process(tmp_path: Path) -> None:
     import torch
 
@@ -253,6 +255,7 @@ def _record(
     }
 
 
+@pytest.mark.slow
 def test_reports_have_the_table_2_shape(tmp_path: Path) -> None:
     from cueflow_rt.eval.report import write_report
 

@@ -71,6 +71,7 @@ def test_wilson_interval() -> None:
         wilson(5, 4)
 
 
+@pytest.mark.slow
 def test_eval_command_writes_table_json_and_plot(tmp_path: object) -> None:
     import json
     from pathlib import Path

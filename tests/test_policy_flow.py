@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from cueflow_rt.integrate import sample_chunk
@@ -69,6 +70,7 @@ def test_euler_with_negative_dtau_takes_noise_to_actions() -> None:
     np.testing.assert_allclose(out_t.numpy(), a, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_a_briefly_trained_base_samples_near_its_demonstrations(tmp_path: object) -> None:
     """End to end in the runtime's convention: train by flow matching, sample with the Rust
     integrator from tau = 1 to 0, compare with the demonstrated chunks. A sign or time slip

@@ -26,6 +26,7 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
 def test_expert_delivers_through_bridge_can_and_emulator() -> None:
     profile = load_arm_profile("piper_emulated")
