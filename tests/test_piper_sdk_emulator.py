@@ -40,6 +40,9 @@ GROUP = "239.74.163.2"
 # 0.001 deg, the SDK's joint unit; inside the profile's limits less their margins.
 JOINT_GOAL = (10_000, 30_000, -40_000, 15_000, -20_000, 25_000)
 GRIPPER_GOAL = 30_000  # 0.001 mm
+# How long the SDK's loops may wait for the arm: a bound, not a timing claim (each loop ends as
+# soon as its condition holds), generous so a busy machine delays the test instead of failing it.
+PATIENCE_S = 30.0
 
 
 def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
@@ -54,15 +57,15 @@ def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
     piper.ConnectPort(piper_init=True)  # 12x 0x472 and the 0x4AF firmware query
     try:
         piper.GripperTeachingPendantParamConfig(100, 70, 1)  # 0x47D: gripper reads 0 until then
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + PATIENCE_S
         while not piper.EnablePiper():  # the SDK's own loop: 0x471 07 02 until all six enabled
             assert time.monotonic() < deadline, "piper-sdk could not enable the emulator"
             time.sleep(0.01)
         piper.GripperCtrl(0, 1000, 0x01, 0)
         joints: list[int] = []
         gripper = 0
-        deadline = time.monotonic() + 8.0
-        while time.monotonic() < deadline:  # the demos' 200 Hz command loop
+        deadline = time.monotonic() + PATIENCE_S
+        while time.monotonic() < deadline:  # the demos' 200 Hz command loop, until it arrives
             piper.MotionCtrl_2(0x01, 0x01, 100, 0x00)
             piper.JointCtrl(*JOINT_GOAL)
             piper.GripperCtrl(GRIPPER_GOAL, 1000, 0x01, 0)
@@ -92,8 +95,8 @@ def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
 def firmware_version(piper: Any) -> object:
     """The SDK's firmware string, asking again while it has none. piper-sdk clears its reply
     buffer after sending the 0x4AF query, so a reply that comes back before that is wiped and
-    the call returns -0x4AF (our reading of the SDK; it failed so once in CI, session 5)."""
-    deadline = time.monotonic() + 5.0
+    the call returns -0x4AF (our reading of the SDK; a CI run once failed so)."""
+    deadline = time.monotonic() + PATIENCE_S
     version = piper.GetPiperFirmwareVersion()
     while version == -0x4AF and time.monotonic() < deadline:
         piper.SearchPiperFirmwareVersion()

@@ -11,7 +11,7 @@ drain began: every ``recv`` is a system call that lets go of the GIL, and with a
 thread in the same process each one can wait a switch interval to get it back, so a drain of
 20-40 frames took up to 200 ms. Stamped at the drain's start, the newest joints then looked that
 old, and the tick e-stopped on stale feedback that had in fact just arrived (``cueflow bench
-e2e``, session 5; ``realtime.short_gil_switch`` shortens the waits themselves).
+e2e``; ``realtime.short_gil_switch`` shortens the waits themselves).
 
 Receive filters: a drain is ``recv(0.0)`` until it returns None. Where python-can filters in
 Python (every interface that does not set them in the kernel or the driver: virtual,

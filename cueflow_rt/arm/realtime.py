@@ -68,7 +68,7 @@ def short_gil_switch(interval_s: float = TICK_GIL_SWITCH_S) -> Iterator[None]:
     rendering, packing or decoding an observation) takes it, and the tick then waits up to one
     switch interval to get it back, once per call. Beside a pure-Python loop, a drain of 20-40
     frames took up to about 200 ms with the default 5 ms, and under 5 ms with 0.5 ms
-    (``scripts/gil_convoy_probe.py``; ``docs/bench.md``, session 5). A C call that keeps the GIL
+    (``scripts/gil_convoy_probe.py``; ``docs/bench.md``). A C call that keeps the GIL
     still blocks the tick for as long as it runs; no interval helps there. The setting is the
     process's: blocks in several threads share it, and the last to end restores it.
     """
