@@ -565,7 +565,7 @@ impl ChunkQueue {
             return Err(QueueError::EmptyChunk);
         }
         if chunk.actions.len() != chunk.horizon * self.dim {
-            if chunk.actions.len() % chunk.horizon == 0 {
+            if chunk.actions.len().is_multiple_of(chunk.horizon) {
                 return Err(QueueError::WrongActionDim {
                     expected: self.dim,
                     got: chunk.actions.len() / chunk.horizon,
