@@ -132,7 +132,7 @@ def test_the_server_inpaints_onto_the_leftover_as_predict_rtc_does(
 LEFTOVER = np.zeros((4, 7), np.float32)
 BAD_REQUESTS: list[tuple[dict[str, Any], str]] = [
     ({"rtc/delay_steps": np.int64(1)}, "without rtc/leftover"),
-    ({"rtc/leftover": LEFTOVER}, "rtc/delay_steps: expected an integer"),
+    ({"rtc/leftover": LEFTOVER}, "rtc/leftover needs 'rtc/delay_steps'"),
     ({"rtc/leftover": LEFTOVER, "rtc/delay_steps": np.int64(5)}, "H / 2"),  # H = 8
     ({"rtc/leftover": LEFTOVER, "rtc/delay_steps": 1, "rtc/real_steps": 0}, "rtc/real_steps"),
     ({"rtc/leftover": LEFTOVER[:, :6], "rtc/delay_steps": np.int64(1)}, "shape"),
@@ -147,7 +147,8 @@ def test_a_bad_rtc_request_is_refused_and_other_clients_are_served(
     good = PolicyClient(server.uri)
     good.infer(task.obs("g", first=True))
     for fields, message in BAD_REQUESTS:
-        bad = PolicyClient(server.uri)  # the same task: its grounding is the server's, per task
+        bad = PolicyClient(server.uri)  # a task is its connection's: this one grounds its own
+        bad.infer(task.obs("g", first=True))
         with pytest.raises(ServerError, match=message):
             bad.infer(task.obs("g", **fields))
         bad.close()

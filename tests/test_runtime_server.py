@@ -217,3 +217,109 @@ def test_client_count_is_bounded() -> None:
 def test_unreachable_server_is_a_link_error_after_bounded_retries() -> None:
     with pytest.raises(LinkError, match="2 attempts"):
         PolicyClient("ws://127.0.0.1:9", retries=1, backoff_s=0.01, connect_timeout_s=0.5)
+
+
+# ---- hostile messages -------------------------------------------------------------------------
+
+
+def empty_array_bomb(total_bytes: int) -> bytes:
+    """A legal msgpack array of N empty arrays: one byte each on the wire, a list each decoded."""
+    n = total_bytes - 5
+    return b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n
+
+
+def healthz_status(port: int) -> int:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    try:
+        conn.request("GET", "/healthz")
+        return conn.getresponse().status
+    finally:
+        conn.close()
+
+
+def test_a_decompression_bomb_stays_within_a_memory_bound_and_healthz_answers(
+    server: ServerThread,
+) -> None:
+    """4 MiB of empty arrays decoded into some 290 MiB of lists; within the limits the server
+    refuses it at the array's header. Bound: the traced peak stays under 8x the message (the
+    message itself is held a few times: socket buffer, frame, bytes)."""
+    import tracemalloc
+
+    from websockets.sync.client import connect
+
+    message = empty_array_bomb(4 * 1024 * 1024)
+    statuses: list[int] = []
+    stop = threading.Event()
+
+    def poll_healthz() -> None:
+        while not stop.is_set():
+            statuses.append(healthz_status(server.port))
+
+    tracemalloc.start()
+    try:
+        baseline, _ = tracemalloc.get_traced_memory()
+        with connect(server.uri, max_size=None) as ws:
+            ws.recv()  # metadata
+            poller = threading.Thread(target=poll_healthz)
+            poller.start()
+            ws.send(message)
+            reply = ws.recv(timeout=60)
+            statuses.append(healthz_status(server.port))  # answered right after, too
+            stop.set()
+            poller.join()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        stop.set()
+        tracemalloc.stop()
+    assert peak - baseline < 8 * len(message)
+    assert isinstance(reply, str) and reply.startswith("bad_message: WireError")
+    assert statuses and all(status == 200 for status in statuses)
+
+
+def test_messages_are_decoded_off_the_event_loop(
+    server: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    decoded_on: list[str] = []
+    unpack = wire.unpack
+
+    def recording_unpack(data: bytes, limits: wire.WireLimits | None = None) -> Any:
+        decoded_on.append(threading.current_thread().name)
+        return unpack(data, limits)
+
+    monkeypatch.setattr(wire, "unpack", recording_unpack)
+    client = PolicyClient(server.uri)
+    client.infer(observation(1.0))
+    client.close()
+    server_side = [name for name in decoded_on if name != threading.current_thread().name]
+    assert server_side and all(name.startswith("cueflow-decode") for name in server_side)
+
+
+def test_wire_limits_refuse_what_would_decode_into_too_much() -> None:
+    limits = wire.WireLimits(max_array_len=4, max_map_len=4, max_str_len=8, max_bin_len=8)
+    with pytest.raises(wire.WireError, match="max_array_len"):
+        wire.unpack(msgpack.packb([[]] * 5), limits)
+    with pytest.raises(wire.WireError, match="max_map_len"):
+        wire.unpack(msgpack.packb({str(i): i for i in range(5)}), limits)
+    with pytest.raises(wire.WireError, match="max_str_len"):
+        wire.unpack(msgpack.packb("x" * 9), limits)
+    with pytest.raises(wire.WireError, match="max_bin_len"):
+        wire.unpack(msgpack.packb(b"x" * 9), limits)
+    with pytest.raises(wire.WireError, match="max_ext_len"):
+        wire.unpack(msgpack.packb(msgpack.ExtType(1, b"x")))
+    # Every container within its cap, but many of them: the object budget stops it.
+    nested: list[Any] = [[]]
+    for _ in range(8):
+        nested = [nested] * 4  # 4^8 leaves in a few kilobytes
+    with pytest.raises(wire.WireError, match="objects"):
+        wire.unpack(msgpack.packb(nested), wire.WireLimits(max_objects=10_000))
+    assert wire.unpack(msgpack.packb([[1, 2], {"a": "b"}]), limits) == [[1, 2], {"a": "b"}]
+
+
+def test_wire_limits_come_from_the_observation_spec() -> None:
+    spec = StateEchoPolicy.observation_spec
+    limits = spec.wire_limits()
+    assert limits.max_bin_len == 24 * 32 * 3 * 8  # the image, in the widest dtype
+    assert limits.max_array_len >= 3 and limits.max_map_len >= len(spec.arrays) + len(spec.text)
+    assert wire.unpack(wire.pack(observation(1.0)), limits)["prompt"] == "give me the red bag"
+    open_spec = ObservationSpec({"frame": FieldSpec((-1, -1, 3), "uint8")})
+    assert open_spec.wire_limits().max_bin_len == wire.MAX_MESSAGE_BYTES

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Hashable
 from typing import Any, Protocol, runtime_checkable
 
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
@@ -20,3 +21,15 @@ class Policy(Protocol):
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]: ...
 
     def reset(self) -> None: ...
+
+
+@runtime_checkable
+class PerClientPolicy(Protocol):
+    """A policy whose state belongs to one client (the steered policy's tasks): the server
+    answers each connection with ``infer_for(client, obs)``, ``client`` a token of that
+    connection, and calls ``forget(client)`` when it ends. A task id one connection sent then
+    means nothing to another."""
+
+    def infer_for(self, client: Hashable, obs: dict[str, Any]) -> dict[str, Any]: ...
+
+    def forget(self, client: Hashable) -> None: ...

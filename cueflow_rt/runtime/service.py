@@ -21,6 +21,7 @@ asks again.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +41,8 @@ from cueflow_rt.runtime.spec import (
 from cueflow_rt.steer.adapter import cue_config_for
 from cueflow_rt.steer.predictor import ChunkPredictor
 from cueflow_rt.steer.rtc_predict import RtcRequestError, predict_rtc
+
+LOCAL_CLIENT = "local"  # the client of in-process calls to infer()
 
 
 @dataclass
@@ -66,7 +69,9 @@ class CueSteeredPolicy:
         self.predictor = predictor
         self.backend = backend
         self._config = predictor.base.config
-        self._tasks: OrderedDict[str, _Task] = OrderedDict()  # bounded: oldest tasks forgotten
+        # Per client (a server connection): a task id means something only to the client that
+        # grounded it, and each client's tasks are bounded (its oldest forgotten).
+        self._clients: dict[Hashable, OrderedDict[str, _Task]] = {}
         self._max_tasks = max_tasks
         side, cameras = self._config.image_size, self._config.num_cameras
         self.observation_spec = ObservationSpec(
@@ -78,6 +83,7 @@ class CueSteeredPolicy:
             },
             text=("prompt", "task/id"),
             optional=("task/first_frame", *RTC_ARRAYS),
+            requires={key: ("rtc/delay_steps",) for key in RTC_ARRAYS},
         )
         self.rtc_chunks = 0  # chunks inpainted with real-time chunking
         self.action_spec = ActionSpec(
@@ -97,16 +103,22 @@ class CueSteeredPolicy:
         )
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """As one client (in-process use; the server calls :meth:`infer_for`)."""
+        return self.infer_for(LOCAL_CLIENT, obs)
+
+    def infer_for(self, client: Hashable, obs: dict[str, Any]) -> dict[str, Any]:
         rtc = rtc_request(obs)  # checked before System 2 runs: a bad request costs nothing
+        done = _task_done(obs)
         task_id = str(obs["task/id"])
+        tasks = self._clients.setdefault(client, OrderedDict())
         if "task/first_frame" in obs:
-            grounding = self._ground(task_id, obs["task/first_frame"], str(obs["prompt"]))
+            grounding = self._ground(tasks, task_id, obs["task/first_frame"], str(obs["prompt"]))
             if grounding is not None:
                 return {**grounding, "rtc": False}
-        task = self._tasks.get(task_id)
+        task = tasks.get(task_id)
         if task is None:
             raise ObservationError(f"task {task_id!r} has no grounding yet: send task/first_frame")
-        if bool(obs.get("task/done", False)):
+        if done:
             task.done = True
         cue = np.zeros_like(task.cue) if task.done else task.cue
         return {
@@ -115,6 +127,19 @@ class CueSteeredPolicy:
             "grounding": {"status": "ready", "prompt": task.prompt, "label": task.label},
             "rtc": rtc is not None,
         }
+
+    def forget(self, client: Hashable) -> None:
+        """Drops a client's tasks (its connection ended)."""
+        self._clients.pop(client, None)
+
+    def tasks_of(self, client: Hashable = LOCAL_CLIENT) -> tuple[str, ...]:
+        """The task ids a client has grounded, oldest first."""
+        return tuple(self._clients.get(client, ()))
+
+    @property
+    def clients(self) -> int:
+        """Clients with tasks held (each server connection until it ends)."""
+        return len(self._clients)
 
     def _chunk(
         self, obs: dict[str, Any], prompt: str, cue: npt.NDArray[np.float32], rtc: RtcRequest | None
@@ -132,7 +157,11 @@ class CueSteeredPolicy:
         return actions
 
     def _ground(
-        self, task_id: str, frame: npt.NDArray[np.uint8], instruction: str
+        self,
+        tasks: OrderedDict[str, _Task],
+        task_id: str,
+        frame: npt.NDArray[np.uint8],
+        instruction: str,
     ) -> dict[str, Any] | None:
         """Ground a task; returns a reply when there is nothing to act on, else None."""
         transform = self._config.image_transform(frame.shape[1], frame.shape[0])
@@ -144,19 +173,26 @@ class CueSteeredPolicy:
             cue_config_for(self.predictor.adapter),
         )
         if isinstance(result, NoCue):
-            self._tasks.pop(task_id, None)
+            tasks.pop(task_id, None)
             return {
                 "actions": np.zeros((0, len(PIPER_JOINT_NAMES)), np.float32),
                 "grounding": {"status": result.kind.value, "reason": result.reason},
             }
         assert isinstance(result, CueReady)
         cue = np.asarray(result.cue, dtype=np.float32)
-        self._tasks[task_id] = _Task(result.prompt, cue, result.grounded.target.label)
-        self._tasks.move_to_end(task_id)
-        while len(self._tasks) > self._max_tasks:
-            self._tasks.popitem(last=False)
+        tasks[task_id] = _Task(result.prompt, cue, result.grounded.target.label)
+        tasks.move_to_end(task_id)
+        while len(tasks) > self._max_tasks:
+            tasks.popitem(last=False)
         return None
 
     def reset(self) -> None:
-        self._tasks.clear()
+        self._clients.clear()
         self.predictor.reset()
+
+
+def _task_done(obs: dict[str, Any]) -> bool:
+    value = obs.get("task/done", False)
+    if not isinstance(value, bool | np.bool_):
+        raise ObservationError(f"task/done: expected a boolean, got {type(value).__name__}")
+    return bool(value)
