@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import http.client
+import logging
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import msgpack
@@ -323,3 +325,95 @@ def test_wire_limits_come_from_the_observation_spec() -> None:
     assert wire.unpack(wire.pack(observation(1.0)), limits)["prompt"] == "give me the red bag"
     open_spec = ObservationSpec({"frame": FieldSpec((-1, -1, 3), "uint8")})
     assert open_spec.wire_limits().max_bin_len == wire.MAX_MESSAGE_BYTES
+
+
+# ---- idle clients, departed clients -----------------------------------------------------------
+
+
+def eventually(condition: Callable[[], bool], what: str) -> None:
+    """Waits (bounded) for something the server does on its own thread."""
+    for _ in range(500):
+        if condition():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"never happened: {what}")
+
+
+def connect_when_a_slot_frees(uri: str) -> PolicyClient:
+    """A closed connection's slot is freed once the server's handler returns, a moment after
+    the client saw the close: retry the 503 a bounded number of times."""
+    for _ in range(100):
+        try:
+            return PolicyClient(uri, retries=0)
+        except LinkError as error:
+            if "503" not in str(error):
+                raise
+            time.sleep(0.02)
+    raise AssertionError("the slot was never freed")
+
+
+def test_an_idle_client_is_closed_and_frees_its_slot() -> None:
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
+    from websockets.sync.client import connect
+
+    config = ServerConfig(port=0, max_clients=1, idle_timeout_s=0.2)
+    with ServerThread(PolicyServer(StateEchoPolicy(), config)) as running:
+        with connect(running.uri) as ws:  # connects, then never asks
+            ws.recv()  # metadata
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and "idle" in closed.value.rcvd.reason
+        connect_when_a_slot_frees(running.uri).close()  # the slot is free again
+        for _ in range(100):  # then one that asks once and idles after its reply
+            try:
+                ws = connect(running.uri)
+                break
+            except InvalidStatus:  # a 503 until the last slot is freed (bounded)
+                time.sleep(0.02)
+        with ws:
+            ws.recv()  # metadata
+            ws.send(wire.pack(observation(1.0)))
+            assert isinstance(ws.recv(timeout=10), bytes)
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and "idle" in closed.value.rcvd.reason
+        connect_when_a_slot_frees(running.uri).close()
+
+
+class GatedPolicy(StateEchoPolicy):
+    """Holds each inference until the test releases it, so a request can be left mid-way."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.entered, self.release = threading.Event(), threading.Event()
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        self.entered.set()
+        assert self.release.wait(timeout=30), "never released"
+        return super().infer(obs)
+
+
+def test_a_client_leaving_mid_inference_delays_no_one(caplog: pytest.LogCaptureFixture) -> None:
+    from websockets.sync.client import connect
+
+    policy = GatedPolicy()
+    server = PolicyServer(policy, ServerConfig(port=0))
+    with ServerThread(server) as running, caplog.at_level(logging.INFO):
+        with connect(running.uri) as first, connect(running.uri) as leaving:
+            first.recv(), leaving.recv()  # metadata
+            first.send(wire.pack(observation(1.0, prompt="")))
+            assert policy.entered.wait(timeout=10)  # the first inference is running
+            leaving.send(wire.pack(observation(2.0, prompt="")))  # queued behind it
+            eventually(lambda: server.inferences_submitted == 2, "the second request queued")
+            leaving.close()
+            eventually(lambda: server.inferences_dropped == 1, "the departure noticed")
+            policy.release.set()
+            reply = wire.unpack(first.recv(timeout=10))
+        np.testing.assert_array_equal(reply["actions"][0], np.full(DIM, 1.0, np.float32))
+        after = PolicyClient(running.uri)
+        after.infer(observation(3.0, prompt=""))
+        after.close()
+    assert policy.calls == 2  # the first and the next client's: the departed one never ran
+    left = [r for r in caplog.records if "left during inference" in r.getMessage()]
+    assert len(left) == 1
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]

@@ -6,6 +6,7 @@ hub); the scene is rendered by the simulator; System 2 is the offline backend.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from typing import Any
 
@@ -18,6 +19,7 @@ from cueflow_rt.grounding import OfflineBackend
 from cueflow_rt.grounding.system2 import CueReady, ground_instruction
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.runtime import wire
 from cueflow_rt.runtime.client import PolicyClient, ServerError
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
 from cueflow_rt.runtime.service import CueSteeredPolicy
@@ -166,3 +168,158 @@ def test_serve_command_serves_saved_checkpoints(tmp_path: Any) -> None:
     finally:
         process.terminate()
         process.wait(timeout=10)
+
+
+# ---- task state per connection ----------------------------------------------------------------
+
+
+def wait_for(condition: Any, what: str) -> None:
+    import time
+
+    for _ in range(500):  # the server forgets a client on its own thread: bounded wait
+        if condition():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"never happened: {what}")
+
+
+def test_task_state_belongs_to_its_connection(
+    server: ServerThread, scene_frame: tuple[Any, np.ndarray]
+) -> None:
+    scene, frame = scene_frame
+    instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
+    policy = server.server.policy
+    assert isinstance(policy, CueSteeredPolicy)
+    before = policy.clients
+    a = PolicyClient(server.uri)
+    cue = a.infer(request(frame, instruction, "shared-id", first=True))["cue"]
+    assert cue.any()
+    # Another client's done signal for the same id ends nothing of A's: it names no task of its.
+    b = PolicyClient(server.uri)
+    with pytest.raises(ServerError, match="no grounding yet"):
+        b.infer({**request(frame, instruction, "shared-id", first=False), "task/done": True})
+    b.close()
+    # Another client grounding more tasks than the bound (2 here) evicts its own, not A's.
+    c = PolicyClient(server.uri)
+    for task in ("x", "y", "z"):
+        c.infer(request(frame, instruction, task, first=True))
+    with pytest.raises(ServerError, match="no grounding yet"):
+        c.infer(request(frame, instruction, "x", first=False))
+    c.close()
+    later = a.infer(request(frame, instruction, "shared-id", first=False))
+    np.testing.assert_array_equal(later["cue"], cue)
+    a.close()
+    wait_for(lambda: policy.clients == before, "the closed clients' tasks forgotten")
+
+
+# ---- typed errors for every bad input ---------------------------------------------------------
+
+ERROR_LINE = re.compile(r"^(bad_message|bad_observation|policy_refused): [A-Za-z]+Error: [^\n]*$")
+
+
+def raw_map(pairs: list[tuple[str, Any]]) -> bytes:
+    """A msgpack map from (key, value) pairs, repeats kept (msgpack allows a key twice)."""
+    body = b"".join(wire.pack(k) + wire.pack(v) for k, v in pairs)
+    n = len(pairs)
+    header = bytes([0x80 | n]) if n < 16 else b"\xde" + n.to_bytes(2, "big")
+    return header + body
+
+
+def refusal(uri: str, first: dict[str, Any] | None, message: bytes) -> str | None:
+    """Sends ``first`` (an observation that grounds, or None) then ``message``; the server's
+    text reply, or None when it answered with a chunk."""
+    from websockets.sync.client import connect
+
+    with connect(uri, max_size=None) as ws:
+        ws.recv()  # metadata
+        if first is not None:
+            ws.send(wire.pack(first))
+            assert isinstance(ws.recv(timeout=60), bytes)
+        ws.send(message)
+        reply = ws.recv(timeout=60)
+    return reply if isinstance(reply, str) else None
+
+
+def fuzz_cases(good: dict[str, Any]) -> Iterator[tuple[str, bytes]]:
+    """(name, message): every key missing, doubled, or of another type, shape or extreme."""
+    others: list[Any] = ["text", 7, None, [1, 2], {"k": 1}, np.zeros(3, np.float64),
+                         np.zeros((0, 0, 3), np.uint8)]  # fmt: skip
+    for key in [*good, "task/done", "rtc/leftover", "rtc/delay_steps", "rtc/real_steps"]:
+        rest = [(k, v) for k, v in good.items() if k != key]
+        if key in good:
+            yield f"{key} missing", raw_map(rest)
+            yield f"{key} doubled", raw_map([*good.items(), (key, good[key])])
+        for i, value in enumerate(others):
+            yield f"{key} as other {i}", raw_map([*rest, (key, value)])
+    state = good["observation/state"]
+    for extreme in (3e38, -3e38, np.inf, np.nan, 1e-45):
+        yield (
+            f"state {extreme}",
+            raw_map([*good.items(), ("observation/state", state * 0 + extreme)]),
+        )
+    images = good["observation/images"]
+    yield (
+        "images with an extra axis",
+        raw_map([*good.items(), ("observation/images", images[None])]),
+    )
+    yield "a list, not a map", wire.pack([1, 2, 3])
+    yield "int8 of 300", raw_map([*good.items(), ("task/done", {"__npgeneric__": True, "data": 300, "dtype": "|i1"})])  # fmt: skip
+
+
+def test_every_bad_input_gets_a_typed_one_line_error(
+    server: ServerThread, scene_frame: tuple[Any, np.ndarray]
+) -> None:
+    scene, frame = scene_frame
+    instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
+    first = request(frame, instruction, "f", first=True)
+    good = request(frame, instruction, "f", first=False)
+    seen = set()
+    for name, message in fuzz_cases(good):
+        text = refusal(server.uri, first, message)
+        if text is None:
+            continue  # a chunk: the input was fine after all (e.g. an extra key)
+        assert ERROR_LINE.match(text), f"{name}: {text!r}"
+        assert "Traceback" not in text and ".py" not in text, f"{name}: {text!r}"
+        seen.add(text.split(":")[0])
+    assert {"bad_message", "bad_observation"} <= seen
+
+
+@pytest.mark.parametrize(
+    ("name", "code"),
+    [
+        ("int8 of 300", "bad_message"),
+        ("first frame of shape (0, 0, 3)", "bad_observation"),
+        ("task/done as an array", "bad_observation"),
+        ("state of 3e38", "policy_refused"),
+    ],
+)
+def test_the_inputs_that_escaped_as_tracebacks_get_typed_errors(
+    server: ServerThread, scene_frame: tuple[Any, np.ndarray], name: str, code: str
+) -> None:
+    scene, frame = scene_frame
+    instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
+    first = request(frame, instruction, "e", first=True)
+    bad = request(frame, instruction, "e", first=False)
+    if name == "int8 of 300":
+        message = raw_map([*bad.items(), ("task/done", {"__npgeneric__": True, "data": 300, "dtype": "|i1"})])  # fmt: skip
+    elif name.startswith("first frame"):
+        first, message = None, wire.pack({**bad, "task/first_frame": np.zeros((0, 0, 3), np.uint8)})
+    elif name.startswith("task/done"):
+        message = wire.pack({**bad, "task/done": np.array([True, False])})
+    else:
+        message = wire.pack({**bad, "observation/state": np.full(7, 3e38, np.float32)})
+    text = refusal(server.uri, first, message)
+    assert text is not None and ERROR_LINE.match(text), text
+    assert text.startswith(f"{code}: ")
+
+
+# ---- the spec's example ------------------------------------------------------------------------
+
+
+def test_the_spec_example_is_an_observation_the_server_takes(server: ServerThread) -> None:
+    client = PolicyClient(server.uri)
+    example = client.observation_spec.example()
+    assert "rtc/leftover" not in example  # it needs rtc/delay_steps, which the spec cannot build
+    reply = client.infer(example)  # a ServerError here is the bug
+    assert reply["grounding"]["status"] in {"ready", "not_found", "unparsed", "ambiguous"}
+    client.close()

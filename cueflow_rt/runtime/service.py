@@ -110,12 +110,12 @@ class CueSteeredPolicy:
         rtc = rtc_request(obs)  # checked before System 2 runs: a bad request costs nothing
         done = _task_done(obs)
         task_id = str(obs["task/id"])
-        tasks = self._clients.setdefault(client, OrderedDict())
         if "task/first_frame" in obs:
+            tasks = self._clients.setdefault(client, OrderedDict())
             grounding = self._ground(tasks, task_id, obs["task/first_frame"], str(obs["prompt"]))
             if grounding is not None:
                 return {**grounding, "rtc": False}
-        task = tasks.get(task_id)
+        task = self._clients.get(client, OrderedDict()).get(task_id)
         if task is None:
             raise ObservationError(f"task {task_id!r} has no grounding yet: send task/first_frame")
         if done:
