@@ -417,3 +417,99 @@ def test_a_client_leaving_mid_inference_delays_no_one(caplog: pytest.LogCaptureF
     left = [r for r in caplog.records if "left during inference" in r.getMessage()]
     assert len(left) == 1
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+# ---- auth edges and TLS -------------------------------------------------------------------------
+
+
+def test_serve_refuses_a_public_bind_without_a_key_in_one_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cueflow_rt.runtime.serve import serve_main
+
+    monkeypatch.delenv("CUEFLOW_API_KEY", raising=False)
+    status = serve_main(["--base", "no-such-checkpoint", "--host", "0.0.0.0"])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert err.count("\n") == 1 and "API key" in err and "Traceback" not in err
+
+
+def test_serve_reads_the_key_from_a_file_or_the_environment(
+    tmp_path: Any, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cueflow_rt.runtime import serve
+
+    served: list[ServerConfig] = []
+    monkeypatch.setattr(serve, "_serve", lambda args, config: served.append(config) or 0)
+    monkeypatch.delenv("CUEFLOW_API_KEY", raising=False)
+    key_file = tmp_path / "key"
+    key_file.write_text("from-a-file\n")
+    public = ["--base", "b", "--host", "0.0.0.0"]
+    assert serve.serve_main([*public, "--api-key-file", str(key_file)]) == 0
+    monkeypatch.setenv("CUEFLOW_API_KEY", "from-the-environment")
+    assert serve.serve_main(public) == 0
+    assert [c.api_key for c in served] == ["from-a-file", "from-the-environment"]
+    (tmp_path / "empty").write_text("\n")
+    assert serve.serve_main([*public, "--api-key-file", str(tmp_path / "empty")]) == 2
+    assert "empty" in capsys.readouterr().err
+
+
+def test_a_non_ascii_authorization_header_is_a_401_not_a_500() -> None:
+    import socket
+
+    config = ServerConfig(port=0, api_key="s3cret")
+    with (
+        ServerThread(PolicyServer(StateEchoPolicy(), config)) as running,
+        socket.create_connection(("127.0.0.1", running.port), timeout=10) as sock,
+    ):
+        sock.sendall(
+            b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+            b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+            b"Sec-WebSocket-Version: 13\r\nAuthorization: Api-Key s3cr\xc3\xa9t\xff\r\n\r\n"
+        )
+        status_line = sock.recv(4096).split(b"\r\n", 1)[0]
+    assert status_line.startswith(b"HTTP/1.1 401"), status_line
+
+
+@pytest.fixture
+def self_signed(tmp_path: Any) -> tuple[str, str]:
+    """A throwaway certificate for 127.0.0.1, made with the openssl command."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl command to make a test certificate (cryptography not installed)")
+    cert, key = str(tmp_path / "cert.pem"), str(tmp_path / "key.pem")
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", key,
+         "-out", cert, "-days", "1", "-subj", "/CN=127.0.0.1",
+         "-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True, capture_output=True, timeout=60,
+    )  # fmt: skip
+    return cert, key
+
+
+def test_tls_serves_wss_and_the_robot_client_speaks_it(self_signed: tuple[str, str]) -> None:
+    import ssl
+
+    cert, key = self_signed
+    config = ServerConfig(port=0, api_key="s3cret", tls_cert=cert, tls_key=key)
+    with ServerThread(PolicyServer(StateEchoPolicy(), config)) as running:
+        assert running.uri.startswith("wss://127.0.0.1:")
+        trust = ssl.create_default_context(cafile=cert)
+        client = PolicyClient(running.uri, api_key="s3cret", ssl_context=trust)
+        reply = client.infer(observation(1.0, prompt=""))
+        np.testing.assert_array_equal(reply["actions"][0], np.full(DIM, 1.0, np.float32))
+        client.close()
+        with pytest.raises(LinkError):  # a certificate it has no reason to trust
+            PolicyClient(running.uri, api_key="s3cret", retries=0)
+        with pytest.raises(LinkError):  # plain websocket to a TLS port
+            PolicyClient(running.uri.replace("wss://", "ws://"), api_key="s3cret", retries=0)
+
+
+def test_tls_needs_both_files_and_readable_ones(self_signed: tuple[str, str]) -> None:
+    cert, _ = self_signed
+    with pytest.raises(ServerConfigError, match="both"):
+        PolicyServer(StateEchoPolicy(), ServerConfig(port=0, tls_cert=cert))
+    with pytest.raises(ServerConfigError, match="TLS certificate"):
+        PolicyServer(StateEchoPolicy(), ServerConfig(port=0, tls_cert=cert, tls_key=cert))

@@ -3,15 +3,19 @@
 Speaks the same protocol as openpi's ``WebsocketClientPolicy``: the server's metadata arrives on
 connect; each ``infer`` sends one observation and returns the reply. A text reply is the server
 refusing the observation: it raises :class:`ServerError` with the server's words.
+
+A ``wss://`` URI speaks TLS: the server's certificate is checked against the system's CAs, or
+against ``ssl_context`` (e.g. ``ssl.create_default_context(cafile=...)`` for a site's own CA).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ssl
 import time
 from typing import Any
 
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.sync.client import ClientConnection, connect
 
 from cueflow_rt.runtime import wire
@@ -35,8 +39,12 @@ class PolicyClient:
         connect_timeout_s: float = 5.0,
         retries: int = 3,
         backoff_s: float = 0.2,
+        ssl_context: ssl.SSLContext | None = None,
     ) -> None:
         self.uri = uri
+        if ssl_context is not None and not uri.startswith("wss://"):
+            raise ValueError(f"{uri}: a TLS context needs a wss:// URI")
+        self._ssl = ssl_context
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else {}
         self._timeout = connect_timeout_s
         self._retries, self._backoff = retries, backoff_s
@@ -57,6 +65,7 @@ class PolicyClient:
                     open_timeout=self._timeout,
                     compression=None,
                     max_size=wire.MAX_MESSAGE_BYTES,
+                    ssl=self._ssl,
                 )
                 self._ws = self._session.enter_context(connection)
                 greeting = self._ws.recv(timeout=self._timeout)
@@ -64,7 +73,9 @@ class PolicyClient:
                     raise ServerError(greeting)
                 self.metadata = wire.unpack(greeting)
                 return
-            except InvalidStatus as error:  # the server answered and said no: retrying won't help
+            # The server said no (401, 503) or spoke something else (plain ws:// to a TLS port):
+            # retrying won't help.
+            except InvalidHandshake as error:
                 raise LinkError(f"{self.uri}: {error}") from error
             except (OSError, TimeoutError, ConnectionClosed) as error:
                 last_error = f"{type(error).__name__}: {error}"

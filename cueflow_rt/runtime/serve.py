@@ -2,7 +2,10 @@
 
     cueflow serve --base CKPT_DIR [--adapter CKPT_DIR] [--host 127.0.0.1] [--port 8000]
 
-Binds loopback by default; any other address needs ``--api-key`` (or ``CUEFLOW_API_KEY``).
+Binds loopback by default; any other address needs an API key. The key comes from
+``CUEFLOW_API_KEY`` or ``--api-key-file PATH`` (a file holding only the key); ``--api-key KEY``
+works too but puts the key in every user's ``ps``. With ``--tls-cert``/``--tls-key`` (PEM) the
+server speaks ``wss://``, so the key does not cross the network in clear.
 Torch gets one thread by default: on a 2-core robot bridge the control loop needs the other.
 """
 
@@ -11,7 +14,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 from pathlib import Path
+
+from cueflow_rt.runtime.server import ServerConfig, ServerConfigError, is_loopback
+
+log = logging.getLogger("cueflow.serve")
 
 
 def serve_main(argv: list[str] | None = None) -> int:
@@ -20,27 +28,76 @@ def serve_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--adapter", type=Path, help="adapter checkpoint directory (steering)")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--api-key", default=os.environ.get("CUEFLOW_API_KEY"))
+    parser.add_argument("--api-key", help="visible in ps: prefer CUEFLOW_API_KEY or a key file")
+    parser.add_argument("--api-key-file", type=Path, help="a file holding the API key")
+    parser.add_argument("--tls-cert", help="PEM certificate chain: serve wss://")
+    parser.add_argument("--tls-key", help="the certificate's PEM private key")
+    parser.add_argument(
+        "--idle-timeout", type=float, default=ServerConfig.idle_timeout_s, metavar="S",
+        help="close a connection that sends no request for S seconds",
+    )  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    try:  # refused before anything loads: a one-line reason, no traceback
+        config = _server_config(args)
+        config.check()
+        config.ssl_context()
+    except ServerConfigError as error:
+        print(f"cueflow serve: {error}", file=sys.stderr)
+        return 2
+    return _serve(args, config)
 
+
+def _server_config(args: argparse.Namespace) -> ServerConfig:
+    return ServerConfig(
+        host=args.host,
+        port=args.port,
+        api_key=_api_key(args),
+        idle_timeout_s=args.idle_timeout,
+        tls_cert=args.tls_cert,
+        tls_key=args.tls_key,
+    )
+
+
+def _api_key(args: argparse.Namespace) -> str | None:
+    """The key from the file, the command line or ``CUEFLOW_API_KEY``, at most one of the first
+    two."""
+    if args.api_key_file is not None and args.api_key is not None:
+        raise ServerConfigError("pass --api-key or --api-key-file, not both")
+    if args.api_key_file is not None:
+        try:
+            key = args.api_key_file.read_text().strip()
+        except OSError as error:
+            raise ServerConfigError(f"cannot read the API key file: {error}") from None
+        if not key:
+            raise ServerConfigError(f"the API key file {args.api_key_file} is empty")
+        return str(key)
+    if args.api_key is not None:
+        log.warning("--api-key is visible to every user in ps: prefer CUEFLOW_API_KEY")
+        return str(args.api_key)
+    return os.environ.get("CUEFLOW_API_KEY") or None
+
+
+def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
     import torch
 
     from cueflow_rt.grounding import OfflineBackend
-    from cueflow_rt.runtime.server import PolicyServer, ServerConfig
+    from cueflow_rt.runtime.server import PolicyServer
     from cueflow_rt.runtime.service import CueSteeredPolicy
     from cueflow_rt.steer.predictor import ChunkPredictor
 
     torch.set_num_threads(args.threads)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     predictor = ChunkPredictor.from_checkpoints(
         args.base, args.adapter, device=args.device, seed=args.seed
     )
-    config = ServerConfig(host=args.host, port=args.port, api_key=args.api_key)
     server = PolicyServer(CueSteeredPolicy(predictor, OfflineBackend()), config)
-    logging.getLogger("cueflow.serve").info("serving on ws://%s:%d", args.host, args.port)
+    scheme = "wss" if config.tls else "ws"
+    if config.api_key and not config.tls and not is_loopback(config.host):
+        log.warning("the API key crosses the network in clear: pass --tls-cert/--tls-key")
+    log.info("serving on %s://%s:%d", scheme, args.host, args.port)
     try:
         server.serve_forever()
     except KeyboardInterrupt:

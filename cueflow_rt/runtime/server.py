@@ -79,7 +79,7 @@ class ServerConfig:
     tls_key: str | None = None  # its private key (PEM)
 
     def check(self) -> None:
-        if not _is_loopback(self.host) and not self.api_key:
+        if not is_loopback(self.host) and not self.api_key:
             raise ServerConfigError(
                 f"binding {self.host!r} exposes the policy beyond this machine: pass an API key"
             )
@@ -105,7 +105,7 @@ class ServerConfig:
         return context
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
     try:
