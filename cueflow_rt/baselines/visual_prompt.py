@@ -35,6 +35,7 @@ from torch import nn
 from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
+from cueflow_rt.policy.checkpoint import write_file
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.model import CueflowVLA
@@ -169,7 +170,8 @@ def write_marker(directory: str | Path, style: PromptStyle, grounding_weight: fl
     path = Path(directory)
     path.mkdir(parents=True, exist_ok=True)
     data = {"style": asdict(style), "grounding_weight": grounding_weight}
-    (path / MARKER_FILE).write_text(json.dumps(data, indent=2) + "\n")
+    text = json.dumps(data, indent=2) + "\n"
+    write_file(path, MARKER_FILE, lambda tmp: tmp.write_text(text))  # in the checkpoint's unit
 
 
 def read_style(directory: str | Path) -> PromptStyle:
@@ -295,9 +297,9 @@ def save_head(directory: str | Path, head: GroundingHead) -> None:
     path = Path(directory)
     path.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}
-    tmp = path / (HEAD_FILE + ".tmp")
-    save_file(tensors, str(tmp))
-    tmp.replace(path / HEAD_FILE)
+    write_file(
+        path, HEAD_FILE, lambda tmp: save_file(tensors, str(tmp))
+    )  # in the checkpoint's unit
 
 
 def load_head(directory: str | Path, config: BaseConfig) -> GroundingHead:

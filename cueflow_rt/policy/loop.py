@@ -8,6 +8,7 @@ uninterrupted one would (a test checks the weights bit for bit).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -19,10 +20,13 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
-from cueflow_rt.policy.checkpoint import load_train_state, save_train_state
+from cueflow_rt.policy.checkpoint import checkpoint_unit, load_train_state, save_train_state
 from cueflow_rt.policy.data import Batch, FlowSample, collate_samples
 
 StepLoss = Callable[[Batch, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
+
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -112,9 +116,15 @@ def run_loop(
         optimizer.load_state_dict(state["optimizer"])
         start = int(state["step"])
 
+    if resume and state is None:
+        log.warning(
+            "%s holds weights but no train state: training restarts at step 0 from them", out_dir
+        )
+
     def checkpoint(step: int) -> None:
-        save(out_dir)
-        save_train_state(out_dir, {"optimizer": optimizer.state_dict(), "step": step})
+        with checkpoint_unit(out_dir, step=step):  # weights, config and train state together
+            save(out_dir)
+            save_train_state(out_dir, {"optimizer": optimizer.state_dict(), "step": step})
 
     done = start  # steps whose optimizer update has been applied
     bar = tqdm(total=cfg.steps, initial=start, desc=desc, dynamic_ncols=True, mininterval=1.0)

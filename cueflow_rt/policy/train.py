@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch.utils.data import Dataset
 
-from cueflow_rt.policy.checkpoint import CONFIG, load_base, save_base
+from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, load_base, save_base
 from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
@@ -100,6 +100,8 @@ def train_base(
 ) -> CueflowVLA:
     """Train (or resume training) a base; the checkpoint in ``out_dir`` is kept up to date."""
     out = Path(out_dir)
+    if out.is_dir():
+        complete_interrupted_write(out)  # a kill mid-checkpoint: finish it (or drop it) first
     resuming = resume and (out / CONFIG).exists()
     if resuming:
         model = load_base(out, device)

@@ -25,8 +25,8 @@ whole cameras, and the base's action space is the policy's normalized, padded on
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -34,7 +34,15 @@ from typing import Any, Protocol
 import torch
 from torch.utils.data import Dataset
 
-from cueflow_rt.policy.checkpoint import CONFIG, WEIGHTS, load_base
+from cueflow_rt._rust import CueflowError
+from cueflow_rt.policy.checkpoint import (
+    CONFIG,
+    WEIGHTS,
+    complete_interrupted_write,
+    file_sha256,
+    load_base,
+    write_file,
+)
 from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
@@ -153,6 +161,8 @@ def train_adapter(
     out = Path(out_dir)
     if isinstance(base, torch.nn.Module):
         freeze(base)
+    if out.is_dir():
+        complete_interrupted_write(out)  # a kill mid-checkpoint: finish it (or drop it) first
     resuming = resume and (out / CONFIG).exists()
     if resuming:
         adapter = load_adapter(out, device)
@@ -187,8 +197,32 @@ def dataset_cue_format(dataset: object) -> str:
     return str(getattr(dataset, "cue_format", "gaussian"))
 
 
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+class BaseMismatchError(CueflowError, ValueError):
+    """Resuming an adapter on a base other than the one it was trained on."""
+
+
+def record_base(out: Path, base: str, sha256: str, *, resuming: bool, allow_change: bool) -> None:
+    """Writes ``base_ref.json``: which base the adapter in ``out`` steers (an adapter is
+    meaningless on another base's features). Resuming on a base whose weights differ from the
+    recorded ones is refused unless ``allow_change``; then the record keeps the earlier bases
+    under ``previous``, so what the adapter was trained on is never lost."""
+    path = out / BASE_REF
+    recorded = json.loads(path.read_text()) if resuming and path.exists() else None
+    if recorded is None:
+        ref: dict[str, Any] = {"base": base, "sha256": sha256}
+    elif recorded["sha256"] == sha256:
+        return  # the same weights (wherever they are now): the record stands
+    elif not allow_change:
+        raise BaseMismatchError(
+            f"{out} was trained on {recorded['base']} (sha256 {recorded['sha256'][:12]}...), "
+            f"but {base} has other weights (sha256 {sha256[:12]}...): pass --allow-base-change "
+            "to resume on it anyway, or --no-resume to start over"
+        )
+    else:
+        earlier = {"base": recorded["base"], "sha256": recorded["sha256"]}
+        ref = {"base": base, "sha256": sha256, "previous": [*recorded.get("previous", []), earlier]}
+    text = json.dumps(ref, indent=2) + "\n"
+    write_file(out, BASE_REF, lambda tmp: tmp.write_text(text))
 
 
 def train_adapter_main(argv: list[str] | None = None) -> int:
@@ -214,6 +248,11 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
     parser.add_argument("--swap-prob", type=float, default=defaults.swap_prob)
     parser.add_argument("--visual-mask-prob", type=float, default=defaults.visual_mask_prob)
+    parser.add_argument(
+        "--allow-base-change",
+        action="store_true",
+        help="resume on a base whose weights differ from the one the adapter was trained on",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -255,10 +294,14 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         )
         weights = base_dir / WEIGHTS
     args.out.mkdir(parents=True, exist_ok=True)
-    # Which base this adapter steers: an adapter is meaningless on another base's features.
-    (args.out / BASE_REF).write_text(
-        json.dumps({"base": str(args.base), "sha256": file_sha256(weights)}, indent=2) + "\n"
-    )
+    complete_interrupted_write(args.out)
+    resuming = not args.no_resume and (args.out / CONFIG).exists()
+    try:
+        record_base(args.out, str(args.base), file_sha256(weights), resuming=resuming,
+                    allow_change=args.allow_base_change)  # fmt: skip
+    except BaseMismatchError as error:
+        print(f"cueflow train adapter: {error}", file=sys.stderr)
+        return 2
     try:
         train_adapter(
             dataset,
