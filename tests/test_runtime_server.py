@@ -489,7 +489,9 @@ def self_signed(tmp_path: Any) -> tuple[str, str]:
     return cert, key
 
 
-def test_tls_serves_wss_and_the_robot_client_speaks_it(self_signed: tuple[str, str]) -> None:
+def test_tls_serves_wss_and_the_robot_client_speaks_it(
+    self_signed: tuple[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     import ssl
 
     cert, key = self_signed
@@ -503,6 +505,9 @@ def test_tls_serves_wss_and_the_robot_client_speaks_it(self_signed: tuple[str, s
         client.close()
         with pytest.raises(LinkError):  # a certificate it has no reason to trust
             PolicyClient(running.uri, api_key="s3cret", retries=0)
+        # The bridge passes no context: OpenSSL's SSL_CERT_FILE names a site's own CA.
+        monkeypatch.setenv("SSL_CERT_FILE", cert)
+        PolicyClient(running.uri, api_key="s3cret", retries=0).close()
         with pytest.raises(LinkError):  # plain websocket to a TLS port
             PolicyClient(running.uri.replace("wss://", "ws://"), api_key="s3cret", retries=0)
 

@@ -177,7 +177,8 @@ class PolicyServer:
         finally:
             self._clients -= 1
             if isinstance(self.policy, PerClientPolicy):  # on the policy's own thread
-                self._executor.submit(self.policy.forget, client)
+                with contextlib.suppress(RuntimeError):  # the server shut down: nothing to keep
+                    self._executor.submit(self.policy.forget, client)
 
     async def _serve_client(self, connection: ServerConnection, client: str) -> None:
         loop = asyncio.get_running_loop()
