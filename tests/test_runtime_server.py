@@ -239,16 +239,24 @@ def healthz_status(port: int) -> int:
         conn.close()
 
 
+def rss_kib(field: str) -> int:
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith(field + ":"))
+
+
 def test_a_decompression_bomb_stays_within_a_memory_bound_and_healthz_answers(
     server: ServerThread,
 ) -> None:
     """4 MiB of empty arrays decoded into some 290 MiB of lists; within the limits the server
-    refuses it at the array's header. Bound: the traced peak stays under 8x the message (the
-    message itself is held a few times: socket buffer, frame, bytes)."""
-    import tracemalloc
-
+    refuses it at the array's header. Bound: this process's peak RSS grows by less than 8x the
+    message (the message itself is held a few times: socket buffer, frame, bytes)."""
     from websockets.sync.client import connect
 
+    try:
+        with open("/proc/self/clear_refs", "w") as clear:
+            clear.write("5")  # resets VmHWM, the peak RSS, to the current RSS
+    except OSError:
+        pytest.skip("needs Linux's /proc/self/clear_refs to measure a peak RSS")
     message = empty_array_bomb(4 * 1024 * 1024)
     statuses: list[int] = []
     stop = threading.Event()
@@ -257,23 +265,21 @@ def test_a_decompression_bomb_stays_within_a_memory_bound_and_healthz_answers(
         while not stop.is_set():
             statuses.append(healthz_status(server.port))
 
-    tracemalloc.start()
+    poller = threading.Thread(target=poll_healthz)
     try:
-        baseline, _ = tracemalloc.get_traced_memory()
         with connect(server.uri, max_size=None) as ws:
             ws.recv()  # metadata
-            poller = threading.Thread(target=poll_healthz)
+            baseline = rss_kib("VmRSS")
             poller.start()
             ws.send(message)
             reply = ws.recv(timeout=60)
             statuses.append(healthz_status(server.port))  # answered right after, too
-            stop.set()
-            poller.join()
-        _, peak = tracemalloc.get_traced_memory()
     finally:
         stop.set()
-        tracemalloc.stop()
-    assert peak - baseline < 8 * len(message)
+        if poller.is_alive():
+            poller.join()
+    growth_bytes = (rss_kib("VmHWM") - baseline) * 1024
+    assert growth_bytes < 8 * len(message)
     assert isinstance(reply, str) and reply.startswith("bad_message: WireError")
     assert statuses and all(status == 200 for status in statuses)
 
