@@ -1,13 +1,15 @@
 """Probe: how much memory and event-loop time one hostile msgpack message costs the policy server.
 
 The message is a legal msgpack array of N empty arrays (``0xdd N`` then ``0x90`` x N): a few
-bytes each on the wire, a Python list each once decoded. For every size a fresh server process
+bytes each on the wire, a Python list each once decoded. ``--shape nested`` sends a tree of
+32-element arrays instead, every container within a small length cap, so only an object budget
+stops it. For every size a fresh server process
 starts on 127.0.0.1 (so its peak RSS is the attack's alone), one client sends the message, and a
 second thread polls ``GET /healthz`` meanwhile. Printed per size: the server's peak RSS growth
 over its idle RSS, the longest ``/healthz`` answer during the attack, and how the server replied.
 
     python scripts/wire_bomb_probe.py                 # 4 and 16 MiB
-    python scripts/wire_bomb_probe.py --sizes-mib 4
+    python scripts/wire_bomb_probe.py --sizes-mib 4 --shape nested
 
 Bounded: at most four sizes of at most 64 MiB, each attack given at most 60 s; loopback only.
 The server process imports only the transport (no torch): its policy is a stand-in with the
@@ -72,6 +74,16 @@ def bomb(n: int) -> bytes:
     return b"\xdd" + struct.pack(">I", n) + b"\x90" * n
 
 
+def nested_bomb(size: int, branching: int = 32) -> bytes:
+    """As many complete trees of ``branching``-element arrays as fit in ``size`` bytes."""
+    header = b"\xdc" + struct.pack(">H", branching)
+    tree, depth = b"\x90", 0
+    while len(header) + len(tree) * branching * 2 <= size:
+        tree, depth = header + tree * branching, depth + 1
+    count = min(branching, (size - 3) // len(tree))
+    return b"\xdc" + struct.pack(">H", count) + tree * count
+
+
 def rss_kib(pid: int, field: str) -> int:
     with open(f"/proc/{pid}/status") as status:
         for line in status:
@@ -106,7 +118,7 @@ def wait_up(port: int) -> None:
     raise RuntimeError("the server did not come up")
 
 
-def attack(size_mib: int) -> Outcome:
+def attack(size_mib: int, shape: str) -> Outcome:
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
@@ -124,7 +136,8 @@ def attack(size_mib: int) -> Outcome:
                 time.sleep(0.02)
 
         poller = threading.Thread(target=poll, daemon=True)
-        message = bomb(size_mib * 1024 * 1024 - 5)
+        size = size_mib * 1024 * 1024
+        message = bomb(size - 5) if shape == "flat" else nested_bomb(size)
         with connect(f"ws://{HOST}:{port}", max_size=None, open_timeout=10) as ws:
             ws.recv(timeout=10)  # metadata
             poller.start()
@@ -155,6 +168,7 @@ def attack(size_mib: int) -> Outcome:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes-mib", type=int, nargs="+", default=[4, 16])
+    parser.add_argument("--shape", choices=["flat", "nested"], default="flat")
     parser.add_argument("--serve", type=int, help=argparse.SUPPRESS)  # the server process
     args = parser.parse_args()
     if args.serve is not None:
@@ -166,7 +180,7 @@ def main() -> int:
     print("| message | peak RSS growth | worst /healthz | /healthz failures | reply |")
     print("|---|---|---|---|---|")
     for size in sizes:
-        o = attack(size)
+        o = attack(size, args.shape)
         print(
             f"| {o.size_mib} MiB | +{o.rss_growth_mib:.0f} MiB | {o.worst_healthz_s * 1e3:.0f} ms"
             f" | {o.healthz_failures} | {o.reply} |",
