@@ -115,7 +115,9 @@ def test_rtc_inputs_are_the_leftover_and_the_recent_delay() -> None:
     assert obs["rtc/leftover"].shape == (HORIZON, 7)
     assert int(obs["rtc/real_steps"]) == expected.real_steps
     assert int(obs["rtc/delay_steps"]) == 2
-    assert int(obs["rtc/execution_horizon"]) == 2  # s = 1 here, and RTC needs d <= s
+    # s: the steps the plan's chunk has run since its observation (3 = H - real_steps), so the
+    # guidance ramp ends where the real leftover ends.
+    assert int(obs["rtc/execution_horizon"]) == 3 == HORIZON - expected.real_steps
 
 
 def test_an_ungrounded_instruction_moves_nothing() -> None:

@@ -3,21 +3,21 @@
 Plain state, one :meth:`ObservationLoop.update` per call, reading time from an injected clock and
 never sleeping: a thread calls it (``runner``), tests drive it step by step with a fake clock.
 
-It captures the cameras and the measured state, stamps the observation with the queue's
-``next_step`` (``k_obs``) and asks the server; the reply's chunk goes into the queue with that
-stamp, so the queue drops the actions for steps consumed while the request was out (counted from
-steps actually consumed, not from a latency estimate). After an accepted chunk the next
-observation goes out ``s - d`` action steps later, where ``s`` is the execution horizon the
-checkpoint was trained and evaluated with (the server's action spec; ``LoopConfig`` may override
-it) and ``d`` the queue's recent delay in steps: the arm executes about ``s`` actions of each
-chunk, as in the evaluation, rather than the first one or two of a fresh sample every step (which
-a chunked policy was never trained for, and which lets consecutive samples disagree). Until a
-chunk is accepted (and after a refused one) it asks every action step (the profile's 15 Hz).
-The first observation of a task carries the raw instruction and the third-person camera's full
-frame, as the server's protocol wants (docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every
-observation also carries what real-time chunking needs: the queue's leftover plan from
-``k_obs`` (padded to the horizon with its last action, never zeros) and the inference delay in
-steps (the max over the queue's recent delays, at most half the horizon), once there is a plan.
+It captures the cameras and the measured state and asks the server; the reply's chunk goes
+into the queue. What is stamped, when the next observation goes out, what real-time chunking
+gets and which replies are dropped is decided by the one
+:class:`~cueflow_rt.runtime.scheduler.ChunkScheduler` every loop shares: the stamp is the queue's
+``next_step`` (``k_obs``), so the queue drops the actions for steps consumed while the request was
+out; after an accepted chunk the next observation goes out ``s - d`` action steps after its
+capture (``s`` the execution horizon the checkpoint was trained and evaluated with, from the
+server's action spec unless ``LoopConfig`` overrides it; ``d`` the queue's recent delay), so the
+arm executes the rows of each chunk up to row ``s``, as in the evaluation, rather than the first
+one or two of a fresh sample every step (which a chunked policy was never trained for, and which
+lets consecutive samples disagree). Until a chunk is accepted (and after a refused one) it asks
+every action step (the profile's 15 Hz). The first observation of a task carries the raw
+instruction and the third-person camera's full frame, as the server's protocol wants
+(docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every observation also carries the
+scheduler's real-time-chunking fields once there is a plan.
 
 Faults of the link: a reply later than ``request_timeout_s`` or a dropped connection makes the
 loop reconnect with bounded backoff (:class:`~cueflow_rt.deploy.link.Backoff`); meanwhile the
@@ -54,7 +54,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from cueflow_rt._rust import ChunkQueue, CueflowError
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.deploy.cameras import CameraRig, Capture
 from cueflow_rt.deploy.check import ServerContract
 from cueflow_rt.deploy.errors import (
@@ -66,6 +66,13 @@ from cueflow_rt.deploy.errors import (
 )
 from cueflow_rt.deploy.link import ArmPort, Backoff, PolicyLink, StallGuard
 from cueflow_rt.runtime.client import LinkError, ServerError
+from cueflow_rt.runtime.scheduler import (
+    Arrival,
+    ChunkScheduler,
+    Mode,
+    Request,
+    SchedulerConfig,
+)
 
 __all__ = [
     "Exchange",
@@ -216,7 +223,9 @@ class ObservationLoop:
         self._return: _Return | None = None
         self._paused = False
         self._fence = 0  # bumped by pause_inference: replies captured before it are dropped
-        self._skip_rtc = False
+        self._skip_rtc = False  # set from any thread, handed to the scheduler at capture
+        self._seen_flushes = (guard.epoch, self._fence)
+        self.scheduler = ChunkScheduler(self._scheduler_config())
 
     @property
     def finished(self) -> bool:
@@ -244,6 +253,18 @@ class ObservationLoop:
     def execution_horizon(self) -> int:
         """``s``: actions executed from each chunk before the next one is asked for."""
         return execution_horizon(self.config, self.contract)
+
+    def _scheduler_config(self) -> SchedulerConfig:
+        mode = Mode.RTC if self.config.rtc else Mode.ASYNC
+        return SchedulerConfig(self.contract.horizon, self.execution_horizon, mode)
+
+    def _note_flushes(self) -> None:
+        """A stall flush (the tick's guard) or a pause since last seen voids the replies in
+        flight: tell the scheduler, which drops them."""
+        seen = (self.guard.epoch, self._fence)
+        if seen != self._seen_flushes:
+            self._seen_flushes = seen
+            self.scheduler.flush()
 
     def reground(self) -> None:
         """The next observation carries a newly captured full frame (the base moved)."""
@@ -334,46 +355,39 @@ class ObservationLoop:
             return now + 0.01  # no feedback yet: try again shortly
         first = self._send_first_frame
         want_full = first and (self._fresh_first_frame or self.first_frame is None)
-        k_obs, epoch, fence = queue.next_step, self.guard.epoch, self._fence
+        self._note_flushes()
+        if self._skip_rtc:
+            self._skip_rtc = False
+            self.scheduler.drop_rtc_leftover()
+        request = self.scheduler.capture(queue)  # the stamp and the leftover: one instant
         capture = self.cameras.capture(now, full_frame=want_full)
         if want_full and capture.first_frame is None:
             raise CameraError("the cameras gave no full frame for grounding")
-        obs = self._observation(capture, state)
-        if self.config.rtc and self._skip_rtc:
-            self._skip_rtc = False
-        elif self.config.rtc:
-            self._add_rtc(obs, queue)
+        obs = {**self._observation(capture, state), **request.fields}
         if self._on_capture is not None:
             self._on_capture(capture, now)
         timeout = self.config.first_request_timeout_s if first else self.config.request_timeout_s
         try:
             reply = self.link.infer(obs, timeout)
         except LinkError as error:
+            self.scheduler.link_lost()
             return self._lost(now, error)
         except ServerError as error:
             raise ServerRefusedError(f"the server refused an observation: {error}") from error
-        if fence != self._fence:  # paused while the request was out: never queued
+        self._note_flushes()
+        if self.scheduler.arrived(request) is Arrival.DISCARDED_STALE:
+            # Paused or stalled while the request was out: computed for a world left behind.
             self.stats.discarded_stale += 1
-            self._record(k_obs, now, self.clock(), "discarded_stale", 0, 0, None)
-            return self._next_obs
-        self._deliver(reply, k_obs, epoch, now, first)
+            self._record(request.k_obs, now, self.clock(), "discarded_stale", 0, 0, None)
+        else:
+            self._deliver(reply, request, now, first)
+        # Never sooner than one action period after this capture (the server's rate).
+        steps = max(1, self.scheduler.steps_until_due(request.k_obs))
+        self._next_obs = now + steps * self.period
         return self._next_obs
 
-    def _add_rtc(self, obs: dict[str, Any], queue: ChunkQueue) -> None:
-        leftover = queue.leftover(pad_to=self.contract.horizon)
-        if leftover.real_steps == 0:  # nothing planned (the first chunk): nothing to inpaint
-            return
-        obs["rtc/leftover"] = np.asarray(leftover.actions, dtype=np.float32)
-        obs["rtc/real_steps"] = np.int64(leftover.real_steps)
-        # RTC needs d <= s <= H - d, so d <= H / 2: a longer delay freezes only H / 2 steps (the
-        # queue still drops the actions for steps consumed meanwhile), rather than no chunk.
-        delay = min(queue.max_recent_delay or 0, self.contract.horizon // 2)
-        obs["rtc/delay_steps"] = np.int64(delay)
-        obs["rtc/execution_horizon"] = np.int64(max(delay, self.execution_horizon))
-
-    def _deliver(
-        self, reply: dict[str, Any], k_obs: int, epoch: int, t_capture: float, first: bool
-    ) -> None:
+    def _deliver(self, reply: dict[str, Any], request: Request, t_capture: float,
+                 first: bool) -> None:  # fmt: skip
         actions = reply.get("actions")
         if not isinstance(actions, np.ndarray) or actions.ndim != 2 or actions.shape[1] != N_DIM:
             shape = getattr(actions, "shape", None)
@@ -397,33 +411,24 @@ class ObservationLoop:
         t_reply = self.clock()
         timing = reply.get("server_timing")
         infer_ms = float(timing["infer_ms"]) if isinstance(timing, dict) else None
-        if epoch != self.guard.epoch:  # captured before a stall flush: computed for another pose
-            self.stats.discarded_stale += 1
-            self._record(k_obs, t_capture, t_reply, "discarded_stale", 0, 0, infer_ms)
-            return
+        k_obs = request.k_obs
         # The next chunk is due s steps after this observation (its request goes out d steps
         # sooner): the stall guard and the arm's command timeout count from then.
         next_due = t_capture + self.execution_horizon * self.period
+        chunk = self.scheduler.rows(np.asarray(actions, dtype=np.float32))
         try:
-            result = self.arm.push_chunk(
-                np.asarray(actions, dtype=np.float32), k_obs, next_due=next_due
-            )
+            result = self.arm.push_chunk(chunk, k_obs, next_due=next_due)
         except CueflowError:  # non-finite or malformed: refused by the queue, never executed
             self._record(k_obs, t_capture, t_reply, "rejected_invalid", 0, 0, infer_ms)
             return
+        queue = self.arm.queue
+        assert queue is not None
+        self.scheduler.pushed(request, result, queue)
         if result.accepted:
-            self._next_obs = self._next_request(t_capture)
             self.guard.fresh(t_reply, next_due=next_due)
             self.phase = Phase.RUNNING
         self._record(k_obs, t_capture, t_reply, result.status, result.delay_steps,
                      result.stale_dropped, infer_ms)  # fmt: skip
-
-    def _next_request(self, t_capture: float) -> float:
-        """When to send the observation after one captured at ``t_capture`` was accepted: ``s``
-        steps later, less the recent delay, so the next chunk lands as the arm reaches step s."""
-        s = self.execution_horizon
-        delay = min(self.arm.queue.max_recent_delay or 0, s - 1) if self.arm.queue else 0
-        return t_capture + (s - delay) * self.period
 
     def _record(self, k: int, t0: float, t1: float, status: str, d: int, stale: int,
                 infer_ms: float | None) -> None:  # fmt: skip
@@ -459,6 +464,8 @@ class ObservationLoop:
             return self._schedule_attempt(now)
         # The server may have changed under us: check it again before using its actions.
         self.contract = self._check_server(self.link.metadata)
+        if self._scheduler_config() != self.scheduler.config:
+            self.scheduler = ChunkScheduler(self._scheduler_config())
         self.stats.reconnects += 1
         self._send_first_frame = True  # a restarted server has forgotten the task
         self.phase = self._resumed_phase
