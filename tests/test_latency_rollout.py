@@ -88,14 +88,19 @@ def test_delay_in_steps_and_launch_spacing() -> None:
     assert LatencySettings(0.0, infer_ms=25.0).delay_steps == 1  # any delay costs a step
     assert LatencySettings(80.0, infer_ms=25.0).delay_steps == 2  # 105 ms / 66.7 ms
     assert LatencySettings(300.0, infer_ms=25.0).delay_steps == 5
-    assert LatencySettings(80.0, execution_horizon=4).launch_every(8) == 4
-    assert LatencySettings(80.0, execution_horizon=1).launch_every(8) == 2  # s >= d
-    assert LatencySettings(0.0, infer_ms=60.0, execution_horizon=9).launch_every(16) == 9
-    # RTC keeps s <= H - d.
+    # The scheduler's rule: the next observation s - d steps after one, never sooner than d
+    # (one inference in flight), so a chunk runs up to its row s.
+    assert LatencySettings(80.0, execution_horizon=6).launch_every(8) == 4
+    assert LatencySettings(80.0, execution_horizon=4).launch_every(8) == 2
+    assert LatencySettings(80.0, execution_horizon=1).launch_every(8) == 2  # never below d
+    assert LatencySettings(0.0, infer_ms=60.0, execution_horizon=9).launch_every(16) == 8
+    assert LatencySettings(0.0, infer_ms=0.0, execution_horizon=4).launch_every(8) == 4
     assert LatencySettings(80.0, execution_horizon=8).launch_every(8) == 6
     with pytest.raises(LatencyConfigError, match="d <= H / 2"):
         LatencySettings(300.0).launch_every(8)  # d = 5 > 4
-    assert LatencySettings(300.0, rtc=False).launch_every(8) == 8
+    assert LatencySettings(300.0, rtc=False).launch_every(8) == 5
+    with pytest.raises(LatencyConfigError, match="longer than H"):
+        LatencySettings(0.0, execution_horizon=9).launch_every(8)
     with pytest.raises(LatencyConfigError, match="whole horizon"):
         LatencySettings(600.0, rtc=False).launch_every(8)
     with pytest.raises(LatencyConfigError):
@@ -107,7 +112,8 @@ def test_delay_in_steps_and_launch_spacing() -> None:
 @pytest.mark.parametrize("rtc", [True, False])
 def test_the_delay_is_honoured_and_the_leftover_is_the_plan(recorder: Recorder, rtc: bool) -> None:
     method = Scripted()
-    settings = LatencySettings(80.0, infer_ms=25.0, rtc=rtc, execution_horizon=4, max_steps=14)
+    # s = 6 and d = 2: observations s - d = 4 steps apart.
+    settings = LatencySettings(80.0, infer_ms=25.0, rtc=rtc, execution_horizon=6, max_steps=14)
     d, s = settings.delay_steps, settings.launch_every(H)
     assert (d, s) == (2, 4)
     kept: list[npt.NDArray[np.float32]] = []
@@ -127,8 +133,8 @@ def test_the_delay_is_honoured_and_the_leftover_is_the_plan(recorder: Recorder, 
     assert kinds == (["plain"] + ["rtc"] * (ep.chunks - 1) if rtc else ["plain"] * ep.chunks)
     assert ep.rtc_chunks == (ep.chunks - 1 if rtc else 0)
     if rtc:
-        # Each RTC request gets d and s, and the leftover the robot has at that step: the
-        # previous chunk's rows from (launch - previous launch) on.
+        # Each RTC request gets d, and s = the steps since the previous launch, and the leftover
+        # the robot has at that step: the previous chunk's rows from s on.
         for n in range(1, ep.chunks):
             _, delay, horizon, leftover = method.calls[n]
             assert (delay, horizon) == (2, 4) and leftover is not None
@@ -165,7 +171,7 @@ def test_a_tiny_policy_takes_the_rtc_path(
     method = PredictorMethod(predictor)
     for rtc in (True, False):
         seen.clear()
-        settings = LatencySettings(80.0, rtc=rtc, execution_horizon=4, max_steps=10)
+        settings = LatencySettings(80.0, rtc=rtc, execution_horizon=6, max_steps=10)
         ep = run_latency_episode(
             scene(1), method, recorder, "give me the black bag", settings, horizon=H
         )

@@ -6,15 +6,19 @@
 The world keeps stepping at the action rate while an inference is in flight. An observation taken
 at step ``k`` (``k`` steps executed) yields a chunk that arrives ``d = ceil((round trip +
 inference) / period)`` steps later, i.e. before step ``k + d`` runs; steps ``k .. k + d - 1`` run
-from the plan the robot already had (or hold, at the start). One inference is in flight at a
-time, launched every ``s`` steps (``--execution-horizon``, raised to ``d`` where needed). The
-plan lives in the runtime's :class:`~cueflow_rt._rust.ChunkQueue` (replace policy), stamped with
-``k``, so stale steps are dropped by the same code as on the robot.
+from the plan the robot already had (or hold, at the start). When to observe, the stamp and the
+real-time-chunking request come from the bridge's own
+:class:`~cueflow_rt.runtime.scheduler.ChunkScheduler` on this lockstep clock: one inference in
+flight, the next observation ``s - d`` steps after an accepted chunk's (``s`` is
+``--execution-horizon``; never sooner than the reply). The plan lives in the runtime's
+:class:`~cueflow_rt._rust.ChunkQueue` (replace policy), so stale steps are dropped by the same
+code as on the robot.
 
 * ``rtc``: real-time chunking: the chunk is sampled with the predictor's guided sampling
-  (:func:`~cueflow_rt.steer.rtc_predict.predict_rtc`) onto the queue's leftover at ``k`` with
-  the delay ``d``. Where nothing is planned (the first chunk of an episode, or after the plan
-  ran out) the chunk is a plain one: there is nothing to inpaint.
+  (:func:`~cueflow_rt.steer.rtc_predict.predict_rtc`) onto the leftover, delay and execution
+  horizon of the scheduler's request, read back as the server reads them
+  (:func:`~cueflow_rt.runtime.rtc_fields.rtc_request`). Where nothing is planned (the first chunk
+  of an episode, or after the plan ran out) the chunk is a plain one: there is nothing to inpaint.
 * ``naive``: the plain chunk replaces the plan; its first ``d`` actions are stale and dropped.
 
 The inference time is a parameter (``--infer-ms``, default 25 ms: ``cueflow bench policy``'s
@@ -36,6 +40,15 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue
+from cueflow_rt.runtime.rtc_fields import rtc_request
+from cueflow_rt.runtime.scheduler import (
+    Arrival,
+    ChunkScheduler,
+    Mode,
+    Request,
+    SchedulerConfig,
+    steady_spacing,
+)
 from cueflow_rt.sim.record import Recorder
 from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.scene import Scene
@@ -53,7 +66,7 @@ class LatencySettings:
     round_trip_ms: float  # the injected network round trip
     infer_ms: float = 25.0  # inference time assumed per chunk
     rtc: bool = True
-    execution_horizon: int = 8  # s: steps between inference launches (at least d)
+    execution_horizon: int = 8  # s: the next observation goes out s - d steps after one
     action_hz: float = 15.0
     max_steps: int = 400
 
@@ -72,20 +85,22 @@ class LatencySettings:
         return math.ceil((self.round_trip_ms + self.infer_ms) / period_ms - 1e-9)
 
     def launch_every(self, horizon: int) -> int:
-        """s: at least d (one inference in flight), and for RTC within d <= s <= H - d."""
+        """Steps between observations under the scheduler's rule with this constant delay:
+        ``s - d``, never below ``d`` (one inference in flight)."""
         d = self.delay_steps
         if d >= horizon:
             raise LatencyConfigError(
                 f"a delay of {d} steps is the whole horizon ({horizon}): every chunk is stale"
             )
-        s = max(self.execution_horizon, d, 1)
-        if self.rtc:
-            if 2 * d > horizon:
-                raise LatencyConfigError(
-                    f"real-time chunking needs d <= H / 2; d = {d} steps, H = {horizon}"
-                )
-            s = min(s, horizon - d)
-        return s
+        if self.rtc and 2 * d > horizon:
+            raise LatencyConfigError(
+                f"real-time chunking needs d <= H / 2; d = {d} steps, H = {horizon}"
+            )
+        if self.execution_horizon > horizon:
+            raise LatencyConfigError(
+                f"the execution horizon {self.execution_horizon} is longer than H = {horizon}"
+            )
+        return steady_spacing(self.execution_horizon, d)
 
 
 class LatencyMethod(Protocol):
@@ -218,35 +233,43 @@ def run_latency_episode(
         return LatencyEpisode(None, 0, 0, 0, d, s, 0, 0, 0, refusal)
     world = SimWorld(scene, recorder.kinematics, recorder.profile, rules=recorder.config.rules)
     queue = ChunkQueue(world.arm_position.astype(np.float32))
+    mode = Mode.RTC if settings.rtc else Mode.ASYNC
+    scheduler = ChunkScheduler(SchedulerConfig(horizon, settings.execution_horizon, mode))
     source: dict[int, tuple[int, int]] = {}  # planned step -> (chunk, row)
-    # (arrives at step, k_obs, chunk index, chunk): one inference in flight at a time
-    pending: tuple[int, int, int, npt.NDArray[np.float32]] | None = None
+    # (arrives at step, request, chunk index, chunk): the scheduler keeps one in flight
+    pending: tuple[int, Request, int, npt.NDArray[np.float32]] | None = None
     chunks = rtc_chunks = 0
-    next_launch = 0
     closest = float("inf")
     executed: list[tuple[int, int, int]] = []
     launches: list[int] = []
 
-    def deliver(k_obs: int, index: int, chunk: npt.NDArray[np.float32]) -> None:
-        result = queue.push(chunk, k_obs)
+    def deliver(request: Request, index: int, chunk: npt.NDArray[np.float32]) -> None:
+        if scheduler.arrived(request) is not Arrival.PUSH:
+            return
+        rows = scheduler.rows(chunk)
+        result = queue.push(rows, request.k_obs)
+        scheduler.pushed(request, result, queue)
         if result.accepted:
-            start = k_obs + result.delay_steps
+            start = request.k_obs + result.delay_steps
             for step in [k for k in source if k >= start]:
                 del source[step]  # replace: the old plan from here on is gone
-            for row in range(result.delay_steps, chunk.shape[0]):
-                source[k_obs + row] = (index, row)
+            for row in range(result.delay_steps, rows.shape[0]):
+                source[request.k_obs + row] = (index, row)
 
     while world.step_index < settings.max_steps:
         k = world.step_index
         if pending is not None and pending[0] <= k:
             deliver(*pending[1:])
             pending = None
-        if pending is None and k >= next_launch:
+        if scheduler.due(k, queue.buffered_steps):
+            request = scheduler.capture(queue)
             images = recorder.observe(scene, k)
             state = world.arm_position.astype(np.float32)
-            plan = queue.leftover()
-            if settings.rtc and plan.real_steps > 0:  # nothing planned: nothing to inpaint
-                actions = method.chunk_rtc(images, state, plan.actions, d, s)
+            rtc = rtc_request(dict(request.fields))  # what a server would read from it
+            if rtc is not None:
+                actions = method.chunk_rtc(
+                    images, state, rtc.leftover, rtc.delay_steps, rtc.execution_horizon
+                )
                 rtc_chunks += 1
             else:
                 actions = method.chunk(images, state)
@@ -257,11 +280,10 @@ def run_latency_episode(
                 keep_chunks.append(actions)
             chunks += 1
             launches.append(k)
-            next_launch = k + s
             if d == 0:
-                deliver(k, chunks - 1, actions)
+                deliver(request, chunks - 1, actions)
             else:
-                pending = (k + d, k, chunks - 1, actions)
+                pending = (k + d, request, chunks - 1, actions)
         popped = queue.pop()
         executed_here = popped.status == "executed"
         chunk_row = source.pop(popped.step, (-1, -1)) if executed_here else (-1, -1)
