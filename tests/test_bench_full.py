@@ -16,6 +16,7 @@ import pytest
 
 from cueflow_rt._rust import ChunkQueue
 from cueflow_rt.bench import e2e
+from cueflow_rt.runtime.scheduler import rtc_execution_horizon
 
 
 def test_underruns_are_counted_from_the_queue_on_a_constructed_case() -> None:
@@ -114,12 +115,18 @@ def test_rtc_mode_sends_the_leftover_and_the_measured_delay() -> None:
     guided = [(i, o) for i, o in enumerate(sent) if "rtc/leftover" in o]
     assert guided  # an 8-step chunk lasts 0.53 s at 15 Hz: later requests find a plan
     for i, obs in guided:
+        # The bridge's fields (the one scheduler): padded to H, its real rows, d and s.
         leftover = obs["rtc/leftover"]
-        assert leftover.dtype == np.float32 and leftover.ndim == 2 and leftover.shape[1] == 7
-        assert 1 <= leftover.shape[0] <= 8
+        assert leftover.dtype == np.float32 and leftover.shape == (8, 7)
+        real = int(obs["rtc/real_steps"])
+        assert 1 <= real <= 8
+        np.testing.assert_array_equal(
+            leftover[real:], np.repeat(leftover[real - 1 : real], 8 - real, 0)
+        )
         measured = max(c.delay_steps for c in seg.chunks[:i])  # what had been measured
         assert obs["rtc/delay_steps"] == min(measured, 8 // 2)  # RTC needs d <= H / 2
-        assert obs["rtc/execution_horizon"] == max(1, obs["rtc/delay_steps"])
+        d = int(obs["rtc/delay_steps"])
+        assert obs["rtc/execution_horizon"] == rtc_execution_horizon(8, real, d)
         assert obs["observation/state"].shape == (7,)
     assert all(c.rtc == (c.rtc_delay >= 0) for c in seg.chunks)
     stamps = [c.k_obs for c in seg.chunks]

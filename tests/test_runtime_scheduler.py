@@ -79,6 +79,8 @@ def test_after_an_accepted_chunk_it_asks_s_minus_d_steps_after_the_capture() -> 
     assert queue.last_delay == 2
     assert sched.next_capture_step == 0 + 8 - 2 and sched.steps_until_due(0) == 6
     assert not sched.due(5, queue.buffered_steps) and sched.due(6, queue.buffered_steps)
+    # On a wall clock: six action periods after the capture's time.
+    assert sched.next_capture_time(10.0, 0, 0.5) == 13.0
     # The chunk lands as the arm reaches row s = 8 of this one: rows 2..7 run from it.
     assert steady_spacing(8, 2) == 6
 
@@ -100,6 +102,7 @@ def test_a_refused_reply_leaves_the_cadence_at_every_step(late: int) -> None:
     assert reply(sched, queue, request, 0) == "rejected_expired"
     assert sched.next_capture_step == request.k_obs + 1 and sched.accepted == 0
     assert sched.due(queue.next_step, 0)
+    assert sched.next_capture_time(10.0, request.k_obs, 0.5) == 10.5  # the next action step
 
 
 def test_rtc_fields_are_the_padded_plan_its_real_steps_the_delay_and_s() -> None:
@@ -178,6 +181,8 @@ def test_a_reply_in_flight_across_a_flush_is_dropped_even_with_a_fresh_stamp() -
     assert reply(sched, queue, request, 1) == "discarded_stale"
     assert queue.stats().chunks_accepted == 1 and queue.buffered_steps == 0
     assert sched.in_flight == 0 and sched.due(queue.next_step, 0)
+    # A wall-clock driver still waits one action period: never faster than the action rate.
+    assert sched.next_capture_time(10.0, request.k_obs, 0.5) == 10.5
     fresh = sched.capture(queue)
     assert fresh.fields == {}  # the flush left nothing to inpaint
     assert reply(sched, queue, fresh, 2) == "accepted"

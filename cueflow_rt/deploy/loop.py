@@ -381,9 +381,7 @@ class ObservationLoop:
             self._record(request.k_obs, now, self.clock(), "discarded_stale", 0, 0, None)
         else:
             self._deliver(reply, request, now, first)
-        # Never sooner than one action period after this capture (the server's rate).
-        steps = max(1, self.scheduler.steps_until_due(request.k_obs))
-        self._next_obs = now + steps * self.period
+        self._next_obs = self.scheduler.next_capture_time(now, request.k_obs, self.period)
         return self._next_obs
 
     def _deliver(self, reply: dict[str, Any], request: Request, t_capture: float,

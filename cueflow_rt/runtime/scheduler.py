@@ -7,8 +7,8 @@ goes into the queue": stamping ``k_obs``, deciding when to ask (the execution ho
 in-flight limit), building the real-time-chunking fields of a request, and dropping replies that
 were in flight across a flush. It has no thread and no clock: the driver tells it what happened,
 one method per event, and reads plain status values back. Steps are the queue's step axis; a
-driver on a wall clock turns :meth:`ChunkScheduler.steps_until_due` into a time with its own
-action period, a lockstep driver compares :meth:`ChunkScheduler.due` with its step index.
+driver on a wall clock turns them into a time with :meth:`ChunkScheduler.next_capture_time` and
+its own action period, a lockstep driver asks :meth:`ChunkScheduler.due` at its step index.
 
 The rules, and why (docs/queue.md, "One scheduler"):
 
@@ -142,9 +142,14 @@ class ChunkScheduler:
         return step >= self.next_capture_step
 
     def steps_until_due(self, k_obs: int) -> int:
-        """Steps after a capture stamped ``k_obs`` when the next one is due (<= 0: at once);
-        a wall-clock driver waits that many action periods from that capture's time."""
+        """Steps after a capture stamped ``k_obs`` when the next one is due (<= 0: at once)."""
         return self.next_capture_step - k_obs
+
+    def next_capture_time(self, t_capture: float, k_obs: int, period_s: float) -> float:
+        """For a wall-clock driver: when to capture next after the capture stamped ``k_obs`` at
+        ``t_capture`` was answered; never sooner than one action period after it, so a driver
+        never asks faster than the action rate (the tick's steps follow the same clock)."""
+        return t_capture + max(1, self.steps_until_due(k_obs)) * period_s
 
     # --- events -----------------------------------------------------------------------------
 

@@ -1,0 +1,51 @@
+"""The end-to-end benchmark's options and the constants every part of it shares."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+PERIOD_S = 1.0 / 15.0
+MODES = ("rtc", "async", "sync")
+
+
+class BenchConfigError(ValueError):
+    """Options the benchmark cannot run with."""
+
+
+@dataclass(frozen=True)
+class Options:
+    cycles: int = 1000
+    rtt_ms: tuple[float, ...] = (0.0, 40.0, 80.0)
+    modes: tuple[str, ...] = MODES
+    execution_horizon: int | None = None  # s; None: the server's, else H / 2
+    base: Path | None = None
+    adapter: Path | None = None
+    tiny: bool = False  # a tiny untrained model (tests)
+    bus: str = "udp_multicast"  # or "virtual"
+    sched: str = "fifo"  # or "other"
+    component_reps: int = 50
+    component_budget_s: float = 180.0  # the policy-side timings stop after this (>= 1 round)
+    warmup_chunks: int = 10
+
+    def check(self) -> None:
+        if self.cycles < 1:
+            raise BenchConfigError("--cycles must be at least 1")
+        if not self.rtt_ms or any(not (math.isfinite(r) and 0 <= r <= 2000) for r in self.rtt_ms):
+            raise BenchConfigError("round trips must be finite, in 0..2000 ms")
+        bad = [m for m in self.modes if m not in MODES]
+        if not self.modes or bad:
+            raise BenchConfigError(f"modes must be among {MODES}, got {list(self.modes)}")
+        if self.execution_horizon is not None and self.execution_horizon < 1:
+            raise BenchConfigError("--execution-horizon must be at least 1")
+        if self.bus not in ("udp_multicast", "virtual"):
+            raise BenchConfigError("--bus is udp_multicast or virtual")
+        if self.sched not in ("fifo", "other"):
+            raise BenchConfigError("--sched is fifo or other")
+        if self.component_reps < 1:
+            raise BenchConfigError("--component-reps must be at least 1")
+        if not self.component_budget_s > 0:
+            raise BenchConfigError("--component-budget-s must be > 0")
+        if self.adapter is not None and self.base is None:
+            raise BenchConfigError("--adapter needs --base")
