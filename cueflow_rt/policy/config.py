@@ -55,6 +55,9 @@ class BaseConfig:
     expert_heads: int = 4
     expert_mlp: int = 320
     time_embed_dim: int = 64
+    # Training-time real-time chunking: weights of the delays d = 0, 1, ... drawn in training (the
+    # first d positions clean, tau = 0, no loss on them). Empty: trained without prefixes.
+    rtc_prefix_delays: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.image_size % self.cue_patch:
@@ -65,6 +68,8 @@ class BaseConfig:
             raise ValueError("width must be divisible by the number of heads")
         if not 0 < self.execution_horizon <= self.horizon:
             raise ValueError("execution_horizon must be in 1..horizon")
+        if self.rtc_prefix_delays:
+            check_delay_weights(self.rtc_prefix_delays, self.horizon)
 
     @property
     def cue_grid(self) -> tuple[int, int]:
@@ -100,6 +105,15 @@ class BaseConfig:
     def rtc_feasible(self, delay_steps: int) -> bool:
         """Real-time chunking's condition d <= s <= H - d."""
         return delay_steps <= self.execution_horizon <= self.horizon - delay_steps
+
+
+def check_delay_weights(weights: tuple[float, ...], horizon: int) -> None:
+    """Weights of the delays 0, 1, ..., K (K <= H // 2, some weight > 0); ValueError if not."""
+    if len(weights) - 1 > horizon // 2:
+        raise ValueError(f"prefix delays go up to {len(weights) - 1} steps; real-time chunking "
+                         f"needs d <= H / 2 = {horizon // 2}")  # fmt: skip
+    if any(not (w >= 0 and math.isfinite(w)) for w in weights) or not sum(weights) > 0:
+        raise ValueError(f"prefix delay weights must be finite, >= 0, not all 0: {weights}")
 
 
 def tiny_base_config(**overrides: Any) -> BaseConfig:

@@ -4,6 +4,11 @@
 velocity ``dx/dtau = eps - a`` is the regression target, so an Euler step with dtau = -1/N moves
 toward the actions. Training time ``tau = 0.001 + 0.999 * Beta(1.5, 1)``: density rising toward
 the noise end (mean 0.6), the high-noise steps being the ones that decide the chunk's mode.
+
+Training-time real-time chunking (Black, Ren, Equi and Levine 2025): a delay ``d`` is drawn per
+sample from the deployment's delay distribution, the first ``d`` positions of the chunk are the
+clean actions (``tau = 0`` there: :func:`prefix_flow_times`), and the loss is taken on the other
+positions only. At inference the committed leftover is that prefix, so no guidance is needed.
 """
 
 from __future__ import annotations
@@ -30,9 +35,33 @@ def sample_training_tau(
 
 
 def noisy_actions(actions: torch.Tensor, noise: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-    """x_tau for actions (B, H, D), noise like it, tau (B,)."""
-    t = tau[:, None, None]
+    """x_tau for actions (B, H, D), noise like it, tau (B,) or per position (B, H)."""
+    t = tau[:, None, None] if tau.dim() == 1 else tau[:, :, None]
     return t * noise + (1.0 - t) * actions
+
+
+def sample_prefix_delays(
+    batch: int,
+    weights: tuple[float, ...],
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """(batch,) int64 delays ``d`` drawn with probabilities proportional to ``weights[d]``
+    (inverse CDF of a seeded uniform, as :func:`sample_training_tau`)."""
+    w = torch.tensor(weights, dtype=torch.float64, device=device)
+    cdf = torch.cumsum(w, 0) / w.sum()
+    u = torch.rand(batch, generator=generator, device=device, dtype=torch.float64)
+    return torch.searchsorted(cdf, u, right=True).clamp(max=len(weights) - 1)
+
+
+def committed_positions(delays: torch.Tensor, horizon: int) -> torch.Tensor:
+    """(B, H) bool: position ``i`` of sample ``b`` is in its committed prefix (``i < d_b``)."""
+    return torch.arange(horizon, device=delays.device)[None, :] < delays[:, None]
+
+
+def prefix_flow_times(tau: torch.Tensor, committed: torch.Tensor) -> torch.Tensor:
+    """(B, H) per-position flow times: ``tau`` (B,) everywhere but 0 on the committed prefix."""
+    return tau[:, None].expand(committed.shape).masked_fill(committed, 0.0)
 
 
 def velocity_target(actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,14 @@ from cueflow_rt.policy.checkpoint import CONFIG, load_base, save_base
 from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
-from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
+from cueflow_rt.policy.flow import (
+    committed_positions,
+    noisy_actions,
+    prefix_flow_times,
+    sample_prefix_delays,
+    sample_training_tau,
+    velocity_target,
+)
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
@@ -81,9 +88,26 @@ def base_flow_loss(
     actions = model.normalize_actions(batch.actions)
     noise = torch.randn(actions.shape, generator=generator, device=actions.device)
     tau = sample_training_tau(batch.size, generator, actions.device)
-    velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau), tau)
-    loss = F.mse_loss(velocity, velocity_target(actions, noise))
-    return loss, {"flow": float(loss.detach())}
+    weights = model.config.rtc_prefix_delays
+    if not weights:
+        velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau), tau)
+        loss = F.mse_loss(velocity, velocity_target(actions, noise))
+        return loss, {"flow": float(loss.detach())}
+    delays = sample_prefix_delays(batch.size, weights, generator, actions.device)
+    committed = committed_positions(delays, actions.shape[1])
+    tau_bh = prefix_flow_times(tau, committed)
+    velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau_bh), tau_bh)
+    loss = prefix_masked_mse(velocity, velocity_target(actions, noise), committed)
+    return loss, {"flow": float(loss.detach()), "prefix_delay": float(delays.float().mean())}
+
+
+def prefix_masked_mse(
+    velocity: torch.Tensor, target: torch.Tensor, committed: torch.Tensor
+) -> torch.Tensor:
+    """The flow loss over the positions not committed (the prefix is given, not predicted)."""
+    keep = (~committed).to(velocity.dtype)[:, :, None]
+    squared = (velocity - target) ** 2 * keep
+    return squared.sum() / (keep.sum() * velocity.shape[-1]).clamp(min=1.0)
 
 
 def train_base(
@@ -97,8 +121,11 @@ def train_base(
     resume: bool = True,
     device: str = "cpu",
     stop_after: int | None = None,
+    rtc_prefix_delays: tuple[float, ...] | None = None,
 ) -> CueflowVLA:
-    """Train (or resume training) a base; the checkpoint in ``out_dir`` is kept up to date."""
+    """Train (or resume training) a base; the checkpoint in ``out_dir`` is kept up to date.
+    ``rtc_prefix_delays`` (weights of d = 0, 1, ...) trains, or fine-tunes ``init``, with
+    committed prefixes (training-time real-time chunking); the checkpoint records them."""
     out = Path(out_dir)
     resuming = resume and (out / CONFIG).exists()
     if resuming:
@@ -111,6 +138,8 @@ def train_base(
         torch.manual_seed(train_config.loop.seed)
         model = CueflowVLA(model_config).to(device)
         _set_stats(model, dataset)
+    if rtc_prefix_delays is not None:
+        model.config = replace(model.config, rtc_prefix_delays=tuple(rtc_prefix_delays))
     model.train()
     tokenizer = WordTokenizer(model.config.vocab, model.config.max_tokens)
 
@@ -226,6 +255,15 @@ def loop_config_from(args: argparse.Namespace, defaults: LoopConfig) -> LoopConf
     )
 
 
+def _weights(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(
+            f"expected numbers separated by commas: {text!r}"
+        ) from error
+
+
 def train_base_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cueflow train base", description=__doc__)
     add_loop_arguments(parser, LoopConfig())
@@ -241,6 +279,13 @@ def train_base_main(argv: list[str] | None = None) -> int:
         help="the VP-VLA-style baseline: cue drawn into the image + auxiliary grounding loss",
     )
     parser.add_argument("--grounding-weight", type=float, default=0.1)
+    parser.add_argument(
+        "--rtc-prefix-delays",
+        type=_weights,
+        metavar="W0,W1,...",
+        help="training-time real-time chunking: weights of the delays d = 0, 1, ... steps (the "
+        "first d actions given clean, no loss on them); with --init, fine-tunes that base so",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -268,6 +313,7 @@ def train_base_main(argv: list[str] | None = None) -> int:
             renormalize=args.renormalize,
             resume=not args.no_resume,
             device=args.device,
+            rtc_prefix_delays=args.rtc_prefix_delays,
         )
     except KeyboardInterrupt:
         print(f"interrupted; resume with the same command (checkpoint in {args.out})")

@@ -50,6 +50,24 @@ class RtcInputs:
             raise ValueError("max_guidance must be finite and >= 0")
 
 
+@dataclass(frozen=True, eq=False)
+class CommittedPrefix:
+    """Training-time real-time chunking (Black, Ren, Equi and Levine 2025) at inference: the first
+    ``d`` rows of the chunk are the robot's committed leftover, given to a policy trained with
+    clean prefixes as clean actions (flow time 0 there), never integrated and never modulated.
+    No guidance is computed: a chunk costs what plain sampling costs."""
+
+    actions: torch.Tensor  # (B, H, D) normalized: the leftover, padded with its last real action
+    delay_steps: int  # d: rows committed (0: plain sampling)
+
+    def __post_init__(self) -> None:
+        h = self.actions.shape[1]
+        if not 0 <= self.delay_steps < h:
+            raise ValueError(
+                f"a committed prefix needs 0 <= d < H; got d={self.delay_steps}, H={h}"
+            )
+
+
 def prefix_weights(horizon: int, delay: int, execution_horizon: int) -> torch.Tensor:
     """The soft mask W (H,): 1 for i < d; ``c (e^c - 1) / (e - 1)`` with
     ``c = (H - s - i) / (H - s - d + 1)`` for d <= i < H - s; 0 for i >= H - s."""

@@ -6,6 +6,12 @@ as ``ChunkPredictor.predict``, normalizes the leftover (raw units, (n, 7) with n
 with its last real action to the horizon) with the base's statistics and samples through
 :class:`~cueflow_rt.steer.sampling.SteeredSampler` with :class:`~cueflow_rt.steer.rtc.RtcInputs`:
 the first ``delay_steps`` actions are guided onto the leftover and left unmodulated by the cue.
+
+A base trained with committed prefixes (``BaseConfig.rtc_prefix_delays``: training-time real-time
+chunking) gets the leftover's first ``delay_steps`` rows as its clean prefix instead
+(:class:`~cueflow_rt.steer.rtc.CommittedPrefix`): no guidance, so a chunk costs what plain
+sampling costs. Policies trained without prefixes (LeRobot ones, our older bases) keep the
+guidance.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import numpy.typing as npt
 import torch
 
 from cueflow_rt.steer.predictor import ChunkPredictor, ImageLayout
-from cueflow_rt.steer.rtc import RtcInputs, pad_leftover
+from cueflow_rt.steer.rtc import CommittedPrefix, RtcInputs, pad_leftover
 from cueflow_rt.steer.sampling import SteerOptions
 
 
@@ -67,8 +73,13 @@ def predict_rtc(
     padded = torch.as_tensor(pad_leftover(real, c.horizon))[None].to(predictor.device)
     with torch.no_grad():
         target = predictor.base.normalize_actions(padded)
-    rtc = RtcInputs(target, int(delay_steps), s, max_guidance)
-    normalized = predictor.sampler.sample(
-        obs, cue_t, predictor.next_noise(), predictor.num_steps, SteerOptions(strength), rtc
-    )
+    noise, options = predictor.next_noise(), SteerOptions(strength)
+    if c.rtc_prefix_delays:  # trained with committed prefixes: the leftover is the prefix
+        committed = CommittedPrefix(target, int(delay_steps))
+        normalized = predictor.sampler.sample(
+            obs, cue_t, noise, predictor.num_steps, options, committed=committed
+        )
+    else:
+        rtc = RtcInputs(target, int(delay_steps), s, max_guidance)
+        normalized = predictor.sampler.sample(obs, cue_t, noise, predictor.num_steps, options, rtc)
     return predictor.to_raw(normalized)

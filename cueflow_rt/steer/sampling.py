@@ -14,7 +14,8 @@ arithmetic as a torch loop on the tensors' device (CUDA).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,16 @@ from cueflow_rt.integrate import F32Array, sample_chunk
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch, per_chunk_strength
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
-from cueflow_rt.steer.rtc import RtcInputs, frozen_modulation_mask, guidance_weight, prefix_weights
+from cueflow_rt.steer.rtc import (
+    CommittedPrefix,
+    RtcInputs,
+    frozen_modulation_mask,
+    guidance_weight,
+    prefix_weights,
+)
+
+# (prefix, x (B, H, D), tau) -> (velocity, feature): the policy's step as the loop calls it.
+StepFn = Callable[[object, torch.Tensor, float], tuple[torch.Tensor, torch.Tensor]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,9 +71,14 @@ class SteeredSampler:
         num_steps: int | None = None,
         options: SteerOptions = SteerOptions(),
         rtc: RtcInputs | None = None,
+        committed: CommittedPrefix | None = None,
     ) -> torch.Tensor:
         """(B, H, D) normalized actions from noise (B, H, D); with ``rtc``, inpainted onto the
-        previous chunk's leftover (see :mod:`cueflow_rt.steer.rtc`)."""
+        previous chunk's leftover (see :mod:`cueflow_rt.steer.rtc`); with ``committed``, the
+        leftover's first rows given as the chunk's clean prefix (a policy trained with prefixes;
+        no guidance)."""
+        if rtc is not None and committed is not None:
+            raise ValueError("guided (rtc) and committed-prefix sampling are two modes; pick one")
         n = num_steps or self.policy.spec.num_steps
         with torch.no_grad():
             prefix = self.policy.encode_prefix(obs)
@@ -74,9 +89,37 @@ class SteeredSampler:
                 context = self._context_for(self.adapter, cue, n)
             if rtc is not None:
                 return self._sample_guided(prefix, context, noise, n, options, rtc)
+            step: StepFn = self._plain_step
+            if committed is not None:
+                noise, options, step = self._committed(noise, options, committed)
             if self.integrator == "torch":
-                return self._sample_torch(prefix, context, noise, n, options)
-            return self._sample_rust(prefix, context, noise, n, options)
+                return self._sample_torch(prefix, context, noise, n, options, step)
+            return self._sample_rust(prefix, context, noise, n, options, step)
+
+    def _plain_step(
+        self, prefix: object, x: torch.Tensor, tau: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.policy.step(prefix, x, torch.full((x.shape[0],), tau, device=x.device))
+
+    def _committed(
+        self, noise: torch.Tensor, options: SteerOptions, committed: CommittedPrefix
+    ) -> tuple[torch.Tensor, SteerOptions, StepFn]:
+        """Start, mask and step for a committed prefix: the first d rows start at the leftover,
+        see flow time 0, get zero velocity (so Euler leaves them exactly as they are) and no
+        modulation (the mask is 0 there)."""
+        b, h, _ = noise.shape
+        d = committed.delay_steps
+        start = noise.clone()
+        start[:, :d] = committed.actions[:, :d].to(device=noise.device, dtype=noise.dtype)
+        mask = frozen_modulation_mask(b, h, d, options.mask, noise.device)
+        frozen = torch.arange(h, device=noise.device) < d
+
+        def step(prefix: object, x: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
+            t = torch.full((x.shape[0], h), tau, device=x.device).masked_fill(frozen, 0.0)
+            v, feature = self.policy.step(prefix, x, t)
+            return v.masked_fill(frozen[None, :, None], 0.0), feature
+
+        return start, replace(options, mask=mask), step
 
     def _context_for(self, adapter: CueAdapter, cue: torch.Tensor, n: int) -> CueContext:
         """The cue context, reused while the cue, N and the adapter's weights stay the same: the
@@ -101,14 +144,14 @@ class SteeredSampler:
         noise: torch.Tensor,
         n: int,
         options: SteerOptions,
+        step: StepFn,
     ) -> torch.Tensor:
         adapter = self.adapter
 
         def field(
             x: torch.Tensor, tau: float
         ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-            t = torch.full((x.shape[0],), tau, device=x.device)
-            v, feature = self.policy.step(prefix, x, t)
+            v, feature = step(prefix, x, tau)
             if adapter is None or context is None:
                 return v, None, None
             gamma, beta = adapter.modulation(context, feature, tau)
@@ -130,12 +173,12 @@ class SteeredSampler:
         noise: torch.Tensor,
         n: int,
         options: SteerOptions,
+        step: StepFn,
     ) -> torch.Tensor:
         adapter = self.adapter
 
         def field(x: F32Array, tau: float) -> F32Array | tuple[F32Array, F32Array, F32Array]:
-            t = torch.full((x.shape[0],), tau)
-            v, feature = self.policy.step(prefix, torch.from_numpy(x), t)
+            v, feature = step(prefix, torch.from_numpy(x), tau)
             if adapter is None or context is None:
                 return _f32(v)
             gamma, beta = adapter.modulation(context, feature, tau)
