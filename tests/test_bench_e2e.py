@@ -36,8 +36,8 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
             assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert set(results["components_us"]) >= {
         "grounding_system2", "prefix_encoding", "sampling_unsteered", "sampling_steered",
-        "sampling_steered_rtc", "rust_integrator", "queue_sample", "queue_push", "limits",
-        "ruckig", "codec", "bus_send_tick",
+        "sampling_steered_rtc", "sampling_steered_committed", "rust_integrator", "queue_sample",
+        "queue_push", "limits", "ruckig", "codec", "bus_send_tick",
     }  # fmt: skip
     assert results["components_us"]["ruckig"]["n"] > 0  # timed inside the live ticks
     table = e2e.write_outputs(results, tmp_path)

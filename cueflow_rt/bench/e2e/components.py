@@ -23,7 +23,7 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     from cueflow_rt.integrate import sample_chunk
     from cueflow_rt.policy.protocol import Observation
     from cueflow_rt.steer.adapter import cue_config_for
-    from cueflow_rt.steer.rtc import RtcInputs
+    from cueflow_rt.steer.rtc import CommittedPrefix, RtcInputs
     from cueflow_rt.steer.sampling import SteeredSampler
 
     torch.set_num_threads(1)
@@ -47,6 +47,7 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     leftover = torch.zeros(1, c.horizon, c.action_dim)
     d = min(2, c.horizon // 2)
     rtc = RtcInputs(leftover, d, max(1, d))
+    committed = CommittedPrefix(leftover, d)  # training-time RTC: what any base's step costs
     zeros = np.zeros((1, c.horizon, c.action_dim), np.float32)
     steered_rtc_unsteered = SteeredSampler(predictor.base, None, "rust")
 
@@ -63,6 +64,7 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
         "sampling_steered": lambda: steered.sample(obs, cue, noise),
         "sampling_unsteered_rtc": lambda: steered_rtc_unsteered.sample(obs, None, noise, rtc=rtc),
         "sampling_steered_rtc": lambda: steered.sample(obs, cue, noise, rtc=rtc),
+        "sampling_steered_committed": lambda: steered.sample(obs, cue, noise, committed=committed),
         "rust_integrator": lambda: sample_chunk(zeros, c.num_steps, lambda x, tau: zeros),
     }
     samples: dict[str, list[float]] = {k: [] for k in tasks}
