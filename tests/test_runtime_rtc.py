@@ -89,6 +89,9 @@ def test_the_server_inpaints_onto_the_leftover_as_predict_rtc_does(
     client = PolicyClient(server.uri)
     assert "rtc/leftover" in client.metadata["observation_spec"]["optional"]
     assert "rtc/delay_steps" in client.action_spec.extras["rtc_inputs"]
+    # A base trained without committed prefixes: inference-time (guided) RTC.
+    assert client.action_spec.extras["rtc_mode"] == "guided"
+    assert client.action_spec.extras["rtc_prefix_delays"] == []
     horizon = client.action_spec.horizon
 
     first = client.infer(task.obs("t", first=True))

@@ -198,6 +198,12 @@ def test_predict_rtc_uses_the_prefix_for_a_base_trained_with_prefixes() -> None:
         assert calls["guided"] == (0 if trained_mode else 1)
         if trained_mode:  # the committed rows come back as the robot's plan (raw units)
             np.testing.assert_allclose(chunk[:2], leftover[:2], atol=1e-5)
+            # A delay past what training drew (at most 2 here) commits only 2 rows.
+            longer = predict_rtc(
+                predictor, images, state, "give me the red bag", cue, leftover, 4, 4
+            )
+            np.testing.assert_allclose(longer[:2], leftover[:2], atol=1e-5)
+            assert not np.allclose(longer[2], leftover[2], atol=1e-3)
 
 
 def test_guided_and_committed_sampling_are_exclusive() -> None:
@@ -229,3 +235,16 @@ def test_train_base_with_prefix_delays_records_them_in_the_checkpoint(tmp_path: 
     assert load_base(out).config.rtc_prefix_delays == (1.0, 2.0, 1.0)
     with pytest.raises(SystemExit):
         cli.main([*argv[:5], "--rtc-prefix-delays", "one,two", *argv[7:]])
+
+
+def test_the_server_declares_the_mode_its_base_was_trained_for() -> None:
+    from cueflow_rt.grounding import OfflineBackend
+    from cueflow_rt.runtime.service import CueSteeredPolicy
+
+    trained = CueSteeredPolicy(
+        steered(tiny_base_config(rtc_prefix_delays=(1.0, 3.0))), OfflineBackend()
+    )
+    assert trained.action_spec.extras["rtc_mode"] == "trained"
+    assert trained.action_spec.extras["rtc_prefix_delays"] == [1.0, 3.0]
+    guided = CueSteeredPolicy(steered(tiny_base_config()), OfflineBackend())
+    assert guided.action_spec.extras["rtc_mode"] == "guided"

@@ -93,6 +93,10 @@ class CueSteeredPolicy:
                 "cameras": cameras,
                 "cue_grid": list(self._config.cue_grid),
                 "rtc_inputs": list(RTC_KEYS),  # accepted, optional: see runtime.rtc_fields
+                # "trained": the base was trained with committed prefixes of these delay weights
+                # (the leftover becomes the prefix, no guidance); "guided": inference-time RTC.
+                "rtc_mode": "trained" if self._config.rtc_prefix_delays else "guided",
+                "rtc_prefix_delays": list(self._config.rtc_prefix_delays),
             },
         )
 

@@ -75,7 +75,8 @@ def predict_rtc(
         target = predictor.base.normalize_actions(padded)
     noise, options = predictor.next_noise(), SteerOptions(strength)
     if c.rtc_prefix_delays:  # trained with committed prefixes: the leftover is the prefix
-        committed = CommittedPrefix(target, int(delay_steps))
+        # No longer a prefix than training drew: the queue drops the rows for steps already run.
+        committed = CommittedPrefix(target, min(int(delay_steps), len(c.rtc_prefix_delays) - 1))
         normalized = predictor.sampler.sample(
             obs, cue_t, noise, predictor.num_steps, options, committed=committed
         )
