@@ -1,16 +1,15 @@
 """The LeRobot flow-policy wrapper (policy/lerobot_flow.py), on the CPU STAND-IN of SmolVLA
 (policy/lerobot_standin.py), not on real lerobot: LeRobot 0.4.4, the last release for Python
-3.11, pins torch < 2.11 (this project runs 2.15) and its CUDA torch did not install in a
-10-minute box here, and SmolVLA's constructor reads its VLM config and processor from the
-model hub by name, which tests never touch. The stand-in has LeRobot 0.4.4's call signatures,
-tensor shapes, dict KV cache and sampling loop (accumulated float32 time, in-place Euler).
+3.11, pins torch < 2.11 and transformers < 5, so it cannot live in the project's environment.
+The stand-in has LeRobot 0.4.4's call signatures, tensor shapes, dict KV cache and sampling
+loop (time recomputed as 1 + k*dt each step, x_t = x_t + dt*v_t).
 
-Checked: the model's own loop driven through the wrapper equals its ``sample_actions`` bit for
-bit, and the runtime's integrators agree with it to float32 time round-off (mean 1e-5, max
-5e-5: LeRobot 0.4 accumulates its time, the runtime recomputes 1 - k/N); a zero-initialised
-adapter leaves the chunk bit for bit; the feature is exactly what ``action_out_proj`` receives; and ``cueflow train adapter
---base lerobot:DIR --dataset lerobot:ROOT`` runs 3 steps on a LeRobot v3.0 dataset (parquet +
-mp4) written here, changing only the adapter.
+Checked: the model's own loop driven through the wrapper, and the runtime's integrators, equal
+its ``sample_actions`` bit for bit; a zero-initialised adapter leaves the chunk bit for bit;
+the feature is exactly what ``action_out_proj`` receives; pi0's and SmolVLA's image padding,
+empty cameras, the normalization modes and the per-position flow time; and ``cueflow train
+adapter --base lerobot:DIR --dataset lerobot:ROOT`` runs 3 steps on a LeRobot v3.0 dataset
+(parquet + mp4) written here, changing only the adapter.
 """
 
 from __future__ import annotations
@@ -84,22 +83,52 @@ def test_spec_and_protocol(policy: LeRobotFlowPolicy) -> None:
     assert (s.feature_dim, s.num_steps, s.time_convention) == (24, 10, "noise_at_1")
 
 
-def lerobot_loop(
-    policy: LeRobotFlowPolicy, prefix: Any, eps: torch.Tensor, accumulate: bool
-) -> torch.Tensor:
-    """LeRobot 0.4's Euler loop driven through the wrapper's ``step``: float32 ``dt``, in-place
-    update, and the time either accumulated in float32 (``time += dt``, as the model does) or
-    recomputed as the runtime's ``1 - k/N``."""
+def lerobot_loop(policy: LeRobotFlowPolicy, prefix: Any, eps: torch.Tensor) -> torch.Tensor:
+    """LeRobot 0.4.4's Euler loop (``modeling_smolvla.py``'s ``sample_actions``) driven through
+    the wrapper's ``step``: ``dt = -1/N`` a Python float, the time recomputed as ``1 + k*dt``
+    and sent as float32, ``x_t = x_t + dt * v_t``."""
     n = policy.spec.num_steps
-    dt = torch.tensor(-1.0 / n, dtype=torch.float32)
-    x = eps.clone()
-    time = torch.tensor(1.0, dtype=torch.float32)
+    dt = -1.0 / n
+    x = eps
     for k in range(n):
-        t = time if accumulate else torch.tensor(1.0 - k / n, dtype=torch.float32)
-        v, _ = policy.step(prefix, x, t.expand(x.shape[0]))
-        x += dt * v
-        time += dt
+        time = torch.tensor(1.0 + k * dt, dtype=torch.float32).expand(x.shape[0])
+        v, _ = policy.step(prefix, x, time)
+        x = x + dt * v
     return x
+
+
+def accumulated_times(n: int) -> list[float]:
+    """The loop 0.4.4 does NOT run: float32 time from 1 accumulated by dt."""
+    dt = torch.tensor(-1.0 / n, dtype=torch.float32)
+    time, out = torch.tensor(1.0, dtype=torch.float32), []
+    for _ in range(n):
+        out.append(float(time))
+        time = time + dt
+    return out
+
+
+def test_standin_loop_recomputes_its_time(policy: LeRobotFlowPolicy) -> None:
+    model: Any = policy.model
+    seen: list[torch.Tensor] = []
+    original = model.denoise_step
+
+    def spy(**kwargs: Any) -> torch.Tensor:  # 0.4.4 calls denoise_step with keywords only
+        seen.append(kwargs["timestep"].clone())
+        velocity: torch.Tensor = original(**kwargs)
+        return velocity
+
+    model.__dict__["denoise_step"] = spy
+    try:
+        policy.model_sample(observation(), noise())
+    finally:
+        del model.__dict__["denoise_step"]
+    n = policy.spec.num_steps
+    assert all(t.dtype == torch.float32 and t.shape == (B,) for t in seen)
+    times = [float(t[0]) for t in seen]
+    expected = [float(torch.tensor(1.0 + k * (-1.0 / n), dtype=torch.float32)) for k in range(n)]
+    assert times == expected
+    # The check can fail: accumulating float32 time gives other values at some steps.
+    assert accumulated_times(n) != expected
 
 
 def test_wrapped_sampling_equals_the_models_own(policy: LeRobotFlowPolicy) -> None:
@@ -107,18 +136,12 @@ def test_wrapped_sampling_equals_the_models_own(policy: LeRobotFlowPolicy) -> No
     reference = policy.model_sample(obs, eps)
     prefix = policy.encode_prefix(obs)
     # The wrapper's prefix and step are the model's: its own loop through them, bit for bit.
-    assert torch.equal(lerobot_loop(policy, prefix, eps, accumulate=True), reference)
-    # The runtime's integrators (tau_k = 1 - k/N from integers) agree with the model's chunk
-    # to 1e-5 per element on average and 5e-5 at worst. The whole gap is the time values:
-    # LeRobot 0.4 accumulates float32 time (1 ulp-scale drift), and its time embedding's
-    # shortest period (4e-3) magnifies that. With the runtime's times the same loop matches
-    # the integrators to 1e-6.
-    fresh_loop = lerobot_loop(policy, prefix, eps, accumulate=False)
+    assert torch.equal(lerobot_loop(policy, prefix, eps), reference)
+    # The runtime's integrators (tau_k = 1 - k/N from integers: the same float32 times as
+    # 1 + k*dt) give the model's chunk bit for bit.
     for integrator in ("rust", "torch"):
         chunk = sample_actions(policy, prefix, eps, integrator=integrator)
-        torch.testing.assert_close(chunk, fresh_loop, atol=1e-6, rtol=0)
-        torch.testing.assert_close(chunk, reference, atol=5e-5, rtol=0)
-        assert float((chunk - reference).abs().mean()) < 1e-5
+        assert torch.equal(chunk, reference), integrator
     assert torch.equal(eps, noise())  # no loop wrote the caller's noise
     assert (reference - eps).abs().max() > 0.1  # the flow moved the chunk
 

@@ -7,21 +7,26 @@ Loading is strict: a missing or unexpected tensor is an error, never a silently 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cueflow_rt.policy.config import BaseConfig, read_config, write_config
+from cueflow_rt.policy.errors import CheckpointKindError
 from cueflow_rt.policy.model import CueflowVLA
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 TRAIN_STATE = "train_state.pt"
 BASE_KIND = "cueflow_base"
+LEROBOT_KIND = "lerobot"
+LEROBOT_PREFIX = "lerobot:"  # a base given as lerobot:DIR must be a LeRobot policy directory
+BaseCheckpointKind = Literal["cueflow_base", "lerobot"]
 
 C = TypeVar("C")
 
@@ -54,6 +59,36 @@ def load_base(directory: str | Path, device: torch.device | str = "cpu") -> Cuef
     model = CueflowVLA(config)
     model.load_state_dict(state, strict=True)
     return model.to(device).eval()
+
+
+def base_checkpoint_kind(reference: str | Path) -> tuple[BaseCheckpointKind, Path]:
+    """Which loader a base reference needs, and its directory: ``lerobot:DIR`` or a directory
+    whose ``config.json`` is LeRobot's (a policy ``type`` and ``input_features``) is a LeRobot
+    policy; a ``cueflow_base`` checkpoint is the built-in base. Anything else raises
+    :class:`CheckpointKindError` naming the file and the kinds a base can be."""
+    text = str(reference)
+    forced = text.startswith(LEROBOT_PREFIX)
+    path = Path(text[len(LEROBOT_PREFIX) :] if forced else text)
+    config_path = path / CONFIG
+    expected = f"expected a {BASE_KIND!r} checkpoint or a LeRobot policy (lerobot:DIR)"
+    try:
+        payload = json.loads(config_path.read_text())
+    except (OSError, ValueError) as error:
+        raise CheckpointKindError(
+            f"{config_path}: not readable as JSON ({error}); {expected}"
+        ) from error
+    if not isinstance(payload, dict):
+        raise CheckpointKindError(f"{config_path} holds no JSON object; {expected}")
+    lerobot = isinstance(payload.get("type"), str) and "input_features" in payload
+    if lerobot:
+        return LEROBOT_KIND, path
+    if forced:
+        raise CheckpointKindError(
+            f"{config_path} is not a LeRobot policy config (no 'type' and 'input_features')"
+        )
+    if payload.get("kind") == BASE_KIND:
+        return BASE_KIND, path
+    raise CheckpointKindError(f"{config_path} holds a {payload.get('kind')!r} config; {expected}")
 
 
 def save_train_state(directory: str | Path, state: dict[str, Any]) -> None:

@@ -50,6 +50,13 @@ import torch.nn.functional as F  # noqa: N812
 from safetensors.torch import load_file
 from torch import nn
 
+from cueflow_rt.policy.errors import (
+    CameraKeyError,
+    CheckpointKindError,
+    FlowTimeError,
+    NormalizationError,
+    PolicyInputError,
+)
 from cueflow_rt.policy.protocol import Observation, PolicySpec
 
 NORMALIZER_GLOB = "policy_preprocessor_step_*_normalizer_processor.safetensors"
@@ -76,47 +83,61 @@ class LeRobotPrefix:
     length: int | None
 
 
+# mode -> (low, high) statistics mapped to [-1, 1]; MEAN_STD and IDENTITY are handled apart.
+RANGE_STATS = {"MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90")}
+NORMALIZATION_MODES = ("IDENTITY", "MEAN_STD", *RANGE_STATS)
+
+
 @dataclass(frozen=True)
 class Normalizer:
-    """LeRobot's normalization of one feature: MEAN_STD, QUANTILES (q01/q99), MIN_MAX or
-    IDENTITY, over the feature's real dims; ``padded_dim`` zero-pads after normalizing."""
+    """LeRobot's normalization of one feature over its real dims (0.4.4's
+    ``normalize_processor``): MEAN_STD (x - mean) / (std + eps); MIN_MAX, QUANTILES (q01/q99)
+    and QUANTILE10 (q10/q90) map [low, high] to [-1, 1], a zero range becoming eps; IDENTITY.
+    ``padded_dim`` zero-pads after normalizing."""
 
     mode: str
     stats: dict[str, torch.Tensor]
     padded_dim: int
 
     def __post_init__(self) -> None:
-        need = {"MEAN_STD": ("mean", "std"), "QUANTILES": ("q01", "q99"), "MIN_MAX": ("min", "max")}
-        if self.mode != "IDENTITY" and self.mode not in need:
-            raise ValueError(f"normalization mode {self.mode!r} is not supported")
-        missing = [k for k in need.get(self.mode, ()) if k not in self.stats]
+        if self.mode not in NORMALIZATION_MODES:
+            raise NormalizationError(
+                f"normalization mode {self.mode!r} is not supported "
+                f"(supported: {', '.join(NORMALIZATION_MODES)})"
+            )
+        need = ("mean", "std") if self.mode == "MEAN_STD" else RANGE_STATS.get(self.mode, ())
+        missing = [k for k in need if k not in self.stats]
         if missing:
-            raise ValueError(f"{self.mode} normalization needs statistics {missing}")
+            raise NormalizationError(f"{self.mode} normalization needs statistics {missing}")
 
-    def _affine(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """(offset, scale) with normalized = (x - offset) / scale."""
-        s = {k: v.to(device=device, dtype=torch.float32) for k, v in self.stats.items()}
-        if self.mode == "MEAN_STD":
-            return s["mean"], s["std"] + EPS
-        if self.mode == "QUANTILES":  # 2 (x - q01) / (q99 - q01) - 1
-            half = (s["q99"] - s["q01"] + EPS) / 2
-            return s["q01"] + half, half
-        if self.mode == "MIN_MAX":
-            half = (s["max"] - s["min"] + EPS) / 2
-            return s["min"] + half, half
-        return None
+    def _stats(self, device: torch.device) -> dict[str, torch.Tensor]:
+        return {k: v.to(device=device, dtype=torch.float32) for k, v in self.stats.items()}
+
+    def _range(self, s: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(low, high - low) of a range mode, a zero range replaced by eps as LeRobot does."""
+        low_name, high_name = RANGE_STATS[self.mode]
+        low, span = s[low_name], s[high_name] - s[low_name]
+        return low, torch.where(span == 0, torch.full_like(span, EPS), span)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(torch.float32)
-        affine = self._affine(x.device)
-        if affine is not None:
-            x = (x - affine[0]) / affine[1]
+        s = self._stats(x.device)
+        if self.mode == "MEAN_STD":
+            x = (x - s["mean"]) / (s["std"] + EPS)
+        elif self.mode in RANGE_STATS:
+            low, span = self._range(s)
+            x = 2.0 * (x - low) / span - 1.0
         return _pad_last(x, self.padded_dim)
 
     def unnormalize(self, x: torch.Tensor, real_dim: int) -> torch.Tensor:
         x = x[..., :real_dim].to(torch.float32)
-        affine = self._affine(x.device)
-        return x if affine is None else x * affine[1] + affine[0]
+        s = self._stats(x.device)
+        if self.mode == "MEAN_STD":  # LeRobot's inverse leaves eps out
+            return x * s["std"] + s["mean"]
+        if self.mode in RANGE_STATS:
+            low, span = self._range(s)
+            return (x + 1.0) * span / 2.0 + low
+        return x
 
 
 def _pad_last(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -125,16 +146,40 @@ def _pad_last(x: torch.Tensor, dim: int) -> torch.Tensor:
     return F.pad(x, (0, dim - x.shape[-1]))
 
 
-def resize_with_pad(images: torch.Tensor, size: int) -> torch.Tensor:
-    """(N, 3, h, w) float in [0, 1] -> (N, 3, size, size): aspect kept, bilinear, padded with
-    black on the left and top (where LeRobot's SmolVLA/pi0 pad)."""
+@dataclass(frozen=True)
+class ImagePadding:
+    """How a LeRobot policy letterboxes a camera image into its input resolution (0.4.4):
+    ``centred`` or on the left and top, with ``value`` in the [0, 1] image space (the image is
+    scaled to [-1, 1] after padding, so the pad ends at 2 * value - 1)."""
+
+    centred: bool
+    value: float
+
+
+# SmolVLA's ``resize_with_pad(..., pad_value=0)``: left and top, -1 after scaling.
+SMOLVLA_PADDING = ImagePadding(centred=False, value=0.0)
+# pi0's ``resize_with_pad_torch`` on float images: centred (an odd remainder goes to the bottom
+# and right), padded with -1 before the scaling, so -3 after it.
+PI0_PADDING = ImagePadding(centred=True, value=-1.0)
+
+
+def resize_with_pad(
+    images: torch.Tensor, height: int, width: int, padding: ImagePadding = SMOLVLA_PADDING
+) -> torch.Tensor:
+    """(N, 3, h, w) float in [0, 1] -> (N, 3, height, width): aspect kept (the sizes truncated
+    as LeRobot truncates them), bilinear without antialiasing, then padded."""
     h, w = images.shape[-2:]
-    if (h, w) == (size, size):
-        return images
-    ratio = max(w / size, h / size)
+    if (h, w) == (height, width):
+        return images  # LeRobot's resize to the same size is the identity
+    ratio = max(w / width, h / height)
     nh, nw = int(h / ratio), int(w / ratio)
     out = F.interpolate(images, size=(nh, nw), mode="bilinear", align_corners=False)
-    return F.pad(out, (size - nw, 0, size - nh, 0), value=0.0)
+    pad_h, pad_w = height - nh, width - nw
+    top, left = (pad_h // 2, pad_w // 2) if padding.centred else (pad_h, pad_w)
+    return F.pad(out, (left, pad_w - left, top, pad_h - top), value=padding.value)
+
+
+EMPTY_CAMERA_VALUE = -1.0  # an empty camera's pixels after scaling, both pi0 and SmolVLA
 
 
 @dataclass(frozen=True)
@@ -142,11 +187,15 @@ class InputConverter:
     """``Observation`` -> ``sample_actions``' positional arguments:
     (images, img_masks, tokens, token_mask[, state]).
 
-    ``visual_keep``, when given, is per camera (B, cameras): LeRobot masks whole images
-    (``img_masks``), not single image tokens."""
+    The observation's cameras are the policy's real ``image_features`` in their order (see
+    :func:`match_cameras`); ``empty_cameras`` more are appended after them as LeRobot appends
+    the features it finds missing: every pixel -1, mask False. ``visual_keep``, when given, is
+    per real camera (B, cameras): LeRobot masks whole images (``img_masks``), not tokens."""
 
     image_size: int | None
     state: Normalizer | None  # None: the model takes no state argument (pi0.5)
+    padding: ImagePadding = SMOLVLA_PADDING
+    empty_cameras: int = 0
 
     def __call__(self, obs: Observation) -> tuple[Any, ...]:
         b, cams = obs.images.shape[:2]
@@ -160,11 +209,14 @@ class InputConverter:
         for c in range(cams):
             img = obs.images[:, c].to(torch.float32) / 255.0
             if self.image_size is not None:
-                img = resize_with_pad(img, self.image_size)
+                img = resize_with_pad(img, self.image_size, self.image_size, self.padding)
             images.append(img * 2.0 - 1.0)
             masks.append(
                 torch.ones(b, dtype=torch.bool, device=device) if keep is None else keep[:, c]
             )
+        for _ in range(self.empty_cameras):
+            images.append(torch.full_like(images[-1], EMPTY_CAMERA_VALUE))
+            masks.append(torch.zeros(b, dtype=torch.bool, device=device))
         args: tuple[Any, ...] = (images, masks, obs.tokens, obs.token_mask.to(torch.bool))
         if self.state is not None:
             args = (*args, self.state.normalize(obs.state))
@@ -188,6 +240,7 @@ class LeRobotFlowPolicy:
         actions: Normalizer | None = None,
         execution_horizon: int | None = None,
         action_rate_hz: float = 15.0,
+        per_position_time: bool = False,
     ) -> None:
         out_proj = getattr(model, "action_out_proj", None)
         if not isinstance(out_proj, nn.Linear):
@@ -203,6 +256,7 @@ class LeRobotFlowPolicy:
         self._flow: Any = model  # its methods vary by LeRobot version: called dynamically
         self.inputs = inputs
         self.actions = actions
+        self.per_position_time = per_position_time
         self._out_proj = out_proj
         self._step_signature = inspect.signature(_method(model, "denoise_step"))
         self._spec = PolicySpec(
@@ -254,15 +308,12 @@ class LeRobotFlowPolicy:
     def step(
         self, prefix: LeRobotPrefix, x: torch.Tensor, tau: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """tau (B,), or (B, H) when it is the same at every position (LeRobot 0.4's
-        ``denoise_step`` takes one time per sample)."""
-        tau = tau.to(device=x.device, dtype=torch.float32)
-        if tau.dim() == 2:
-            if not bool(torch.all(tau == tau[:, :1])):
-                raise ValueError("this LeRobot denoise_step takes one time per sample, not (B, H)")
-            tau = tau[:, 0]
-        if tau.shape != (x.shape[0],):
-            raise ValueError(f"tau {tuple(tau.shape)} for a batch of {x.shape[0]}")
+        """tau (B,) or (B, H). A (B, H) time reaches the model as it is when the model takes
+        a time per position (``per_position_time``: a denoise_step whose time embedding takes
+        (B, H), as training-time real-time chunking needs); otherwise it must be the same at
+        every position and goes as (B,) - LeRobot 0.4.4's pi0 and SmolVLA take one time per
+        sample."""
+        tau = self._model_time(tau.to(device=x.device, dtype=torch.float32), x)
         features: list[torch.Tensor] = []
 
         def grab(module: nn.Module, inputs: tuple[torch.Tensor, ...]) -> None:
@@ -279,6 +330,21 @@ class LeRobotFlowPolicy:
         if len(features) != 1:
             raise RuntimeError(f"action_out_proj ran {len(features)} times in one step")
         return velocity.to(torch.float32), features[0].to(torch.float32)
+
+    def _model_time(self, tau: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        b, h = x.shape[:2]
+        if tau.dim() == 2 and tuple(tau.shape) == (b, h):
+            if self.per_position_time:
+                return tau
+            if bool(torch.all(tau == tau[:, :1])):
+                return tau[:, 0]
+            raise FlowTimeError(
+                "this model's denoise_step takes one time per sample, not a time per position "
+                "(B, H); wrap a model that takes (B, H) with per_position_time=True"
+            )
+        if tuple(tau.shape) != (b,):
+            raise FlowTimeError(f"tau {tuple(tau.shape)} for x {tuple(x.shape)}: need (B,) or (B, H)")
+        return tau
 
     # ---- action space ----------------------------------------------------------------------
 
@@ -328,12 +394,48 @@ def _restore_cache(prefix: LeRobotPrefix) -> None:
 # ---- loading a pretrained directory ---------------------------------------------------------
 
 
+EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # LeRobot's validate_features names
+
+
 @dataclass(frozen=True)
 class LoadedLeRobot:
     policy: LeRobotFlowPolicy
     tokenizer: TextTokenizer
-    num_cameras: int
+    camera_keys: tuple[str, ...]  # the policy's real cameras, in the order the model takes them
     weights: Path  # the file whose hash identifies the base
+    config: dict[str, Any]  # the policy's config.json
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.camera_keys)
+
+
+def policy_camera_keys(config: dict[str, Any]) -> tuple[str, ...]:
+    """The VISUAL ``input_features`` keys a caller must supply, in the config's order (the
+    order LeRobot's ``prepare_images`` feeds them): all of them but the ``empty_cameras``
+    placeholders LeRobot adds itself."""
+    empty = {f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(int(config.get("empty_cameras") or 0))}
+    features: dict[str, Any] = config.get("input_features") or {}
+    keys = tuple(
+        k for k, f in features.items() if f.get("type") == "VISUAL" and k not in empty
+    )
+    if not keys:
+        raise CameraKeyError("the policy's input_features name no camera (type VISUAL)")
+    return keys
+
+
+def match_cameras(policy_keys: Sequence[str], available: Sequence[str]) -> tuple[str, ...]:
+    """The policy's camera keys, each of which ``available`` (a dataset's or a request's
+    cameras) must hold, and nothing more: a missing key would leave the model a camera short
+    and an extra one means the two disagree on what the cameras are."""
+    missing = [k for k in policy_keys if k not in available]
+    extra = [k for k in available if k not in policy_keys]
+    if missing or extra:
+        raise CameraKeyError(
+            f"cameras {list(available)} do not match the policy's image_features "
+            f"{list(policy_keys)}: missing {missing}, extra {extra}"
+        )
+    return tuple(policy_keys)
 
 
 def read_normalizer_stats(directory: Path) -> dict[str, dict[str, torch.Tensor]]:
@@ -367,11 +469,16 @@ def _feature_normalizer(
     if mode == "IDENTITY":
         return Normalizer("IDENTITY", {}, padded_dim)
     if feature not in stats:
-        raise ValueError(
+        raise NormalizationError(
             f"{kind} uses {mode} normalization but no statistics for {feature!r} were found "
             "(neither the policy's saved normalizer nor the dataset's meta/stats.json)"
         )
     return Normalizer(mode, stats[feature], padded_dim)
+
+
+LEROBOT_TYPES = ("smolvla", "pi0")  # loadable with lerobot installed; plus the stand-in
+PROMPT_NEWLINE_TYPES = ("smolvla", "pi0")  # their processors end each task with a newline
+PADDING_BY_TYPE = {"pi0": PI0_PADDING, "smolvla": SMOLVLA_PADDING}
 
 
 def load_lerobot_policy(
@@ -385,6 +492,7 @@ def load_lerobot_policy(
     config: dict[str, Any] = json.loads((path / "config.json").read_text())
     kind = str(config.get("type"))
     stats = read_normalizer_stats(path) or dict(dataset_stats or {})
+    cameras = policy_camera_keys(config)
     model, tokenizer = _build(kind, path, config)
     model = model.to(device)
     action_dim = int(config["max_action_dim"])
@@ -394,11 +502,14 @@ def load_lerobot_policy(
         state = _feature_normalizer(
             config, stats, "observation.state", "STATE", int(config["max_state_dim"])
         )
-    size = config.get("resize_imgs_with_padding") or config.get("image_resolution")
-    inputs = InputConverter(None if size is None else int(size[0]), state)
+    inputs = InputConverter(
+        _model_resolution(config),
+        state,
+        PADDING_BY_TYPE.get(kind, SMOLVLA_PADDING),
+        int(config.get("empty_cameras") or 0),
+    )
     actions = _feature_normalizer(config, stats, "action", "ACTION", action_dim)
     steps = config.get("num_steps") or config.get("num_inference_steps") or 10
-    cameras = [k for k, f in config.get("input_features", {}).items() if f.get("type") == "VISUAL"]
     policy = LeRobotFlowPolicy(
         model,
         horizon=int(config["chunk_size"]),
@@ -408,8 +519,20 @@ def load_lerobot_policy(
         inputs=inputs,
         actions=actions,
         execution_horizon=max(1, int(config.get("n_action_steps") or config["chunk_size"]) // 2),
+        per_position_time=bool(config.get("per_position_time", False)),
     )
-    return LoadedLeRobot(policy, tokenizer, max(1, len(cameras)), path / "model.safetensors")
+    return LoadedLeRobot(policy, tokenizer, cameras, path / "model.safetensors", config)
+
+
+def _model_resolution(config: dict[str, Any]) -> int | None:
+    """The square side images are resized with padding to: SmolVLA's
+    ``resize_imgs_with_padding`` (width, height), pi0's ``image_resolution`` (height, width)."""
+    size = config.get("resize_imgs_with_padding") or config.get("image_resolution")
+    if size is None:
+        return None
+    if int(size[0]) != int(size[1]):
+        raise PolicyInputError(f"a model resolution of {list(size)}: only square ones are handled")
+    return int(size[0])
 
 
 def _build(kind: str, path: Path, config: dict[str, Any]) -> tuple[nn.Module, TextTokenizer]:
@@ -420,8 +543,8 @@ def _build(kind: str, path: Path, config: dict[str, Any]) -> tuple[nn.Module, Te
         standin = StandinSmolVLAPolicy.from_pretrained(path)
         c = standin.config
         return standin.model, WordTokenizer(c.vocab, c.tokenizer_max_length)
-    if kind not in ("smolvla", "pi0"):
-        raise ValueError(
+    if kind not in LEROBOT_TYPES:
+        raise CheckpointKindError(
             f"policy type {kind!r}: supported are smolvla and pi0 (pi0.5 needs its state "
             "discretized into the prompt; wrap its model with LeRobotFlowPolicy and your own "
             f"InputConverter), or {STANDIN_TYPE}"
@@ -437,29 +560,40 @@ def _build(kind: str, path: Path, config: dict[str, Any]) -> tuple[nn.Module, Te
     tokenizer = HFTokenizer(
         tokenizer_name or "google/paligemma-3b-pt-224",
         int(config.get("tokenizer_max_length", 48)),
-        newline=kind == "smolvla",
+        newline=kind in PROMPT_NEWLINE_TYPES,
+        pad_to_longest=config.get("pad_language_to") == "longest",
     )
     model: nn.Module = policy.model
     return model, tokenizer
 
 
-class HFTokenizer:
-    """A Hugging Face tokenizer from the local cache only (``local_files_only``), padded to
-    ``max_length`` on the right as LeRobot's processors pad. Needs transformers; not exercised
-    by the tests (the stand-in uses ``WordTokenizer``)."""
+def with_trailing_newline(texts: Sequence[str]) -> list[str]:
+    """Each task ending in exactly the newline pi0's and SmolVLA's processors add (one is
+    added only where none ends it)."""
+    return [t if t.endswith("\n") else t + "\n" for t in texts]
 
-    def __init__(self, name: str, max_length: int, newline: bool = False) -> None:
+
+class HFTokenizer:
+    """A Hugging Face tokenizer from the local cache only (``local_files_only``), padded on the
+    right as LeRobot's processors pad: to ``max_length``, or to the longest prompt of the batch
+    (SmolVLA's ``pad_language_to="longest"``). Needs transformers and the tokenizer's files;
+    the tests cover its prompt rule (:func:`with_trailing_newline`), not the tokenizer."""
+
+    def __init__(
+        self, name: str, max_length: int, newline: bool = False, pad_to_longest: bool = False
+    ) -> None:
         auto = importlib.import_module("transformers").AutoTokenizer
         self.tokenizer = auto.from_pretrained(name, local_files_only=True)
         self.max_length = max_length
-        self.newline = newline  # SmolVLA ends each task with a newline before tokenizing
+        self.newline = newline
+        self.padding = "longest" if pad_to_longest else "max_length"
 
     def __call__(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         if self.newline:
-            texts = [t if t.endswith("\n") else t + "\n" for t in texts]
+            texts = with_trailing_newline(texts)
         out = self.tokenizer(
             list(texts),
-            padding="max_length",
+            padding=self.padding,
             truncation=True,
             max_length=self.max_length,
             return_tensors="pt",

@@ -1,10 +1,9 @@
 """A STAND-IN for LeRobot's SmolVLA flow model, small enough for CPU tests. Not LeRobot code.
 
-Why a stand-in: LeRobot 0.4.4 (the last release for Python 3.11) pins torch < 2.11 and pulls a
-multi-GB CUDA torch (its install did not finish in a 10-minute box here), and SmolVLA's
-constructor fetches its VLM config and processor from the model hub by name even with random
-weights. Tests never touch the hub, so they run :mod:`cueflow_rt.policy.lerobot_flow` against
-this module instead.
+Why a stand-in: LeRobot 0.4.4 (the last release for Python 3.11) pins torch < 2.11 and
+transformers < 5, so it cannot share the project's environment (its own takes about 8.4 GB),
+and SmolVLA's constructor reads its VLM config and processor by name even with random weights.
+The project's tests run :mod:`cueflow_rt.policy.lerobot_flow` against this module instead.
 
 What it reproduces (LeRobot 0.4.4's ``VLAFlowMatching``, learned from its source, written anew):
 the call signatures and tensor shapes the wrapper depends on.
@@ -21,9 +20,15 @@ the call signatures and tensor shapes the wrapper depends on.
   interleaves them. The expert's final norm ends the suffix stack.
 - ``denoise_step(prefix_pad_masks, past_key_values, x_t, timestep)``: the last ``chunk_size``
   suffix tokens, cast to float32, through ``action_out_proj`` - whose input is the feature.
-- ``sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise=None)``: LeRobot's
-  own loop - time from 1.0 accumulated by ``dt = -1/N`` (float32), ``while time >= -dt/2``,
-  ``x_t += dt * v_t`` in place.
+- ``sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise=None)``: LeRobot
+  0.4.4's own loop - ``dt = -1/N`` (a Python float); for step k in 0..N-1 the time is
+  recomputed as ``1 + k*dt`` (not accumulated) and passed as a float32 tensor; ``denoise_step``
+  is called with keyword arguments; ``x_t = x_t + dt * v_t`` (a new tensor, not in place).
+- ``empty_cameras``: extra ``observation.images.empty_camera_{i}`` features in the saved
+  config, as LeRobot's ``validate_features`` adds them; the model takes one more image each.
+- ``per_position_time`` (off by default, as in 0.4.4): the time embedding takes a (B, H) time,
+  one per action token, as LeRobot's pi0.5 does for training-time real-time chunking. Off, a
+  (B, H) time raises as 0.4.4's embedding does.
 - ``forward(...)`` the training loss: x_t = t*noise + (1-t)*actions, target noise - actions.
 
 :class:`StandinSmolVLAPolicy` is the policy-level shell (``.model``, ``.config``) with
@@ -63,6 +68,8 @@ class StandinConfig:
     state_dim: int = 7
     num_steps: int = 10
     num_cameras: int = 1
+    empty_cameras: int = 0  # placeholder cameras the model takes after the real ones
+    per_position_time: bool = False
     image_size: int = 32  # the model's input resolution (images are resized with padding)
     patch: int = 8
     vlm_width: int = 32
@@ -266,10 +273,17 @@ class StandinVLAFlowMatching(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         c = self.config
         emb = self.action_in_proj(noisy_actions)
-        time = sincos_time(timestep, emb.shape[-1], c.min_period, c.max_period).to(emb.dtype)
-        fused = torch.cat([emb, time[:, None, :].expand_as(emb)], dim=2)
+        b, h = emb.shape[:2]
+        if timestep.dim() == 2 and c.per_position_time:  # one time per action token
+            flat = sincos_time(timestep.reshape(-1), emb.shape[-1], c.min_period, c.max_period)
+            time = flat.reshape(b, h, -1).to(emb.dtype)
+        elif timestep.dim() == 1:
+            time = sincos_time(timestep, emb.shape[-1], c.min_period, c.max_period).to(emb.dtype)
+            time = time[:, None, :].expand_as(emb)
+        else:
+            raise ValueError("The time tensor must be of shape (batch_size, )")
+        fused = torch.cat([emb, time], dim=2)
         fused = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(fused)))
-        b, h = fused.shape[:2]
         pad = torch.ones(b, h, dtype=torch.bool, device=fused.device)
         att = torch.ones(b, h, dtype=fused.dtype, device=fused.device)  # each action its own block
         return fused, pad, att
@@ -309,13 +323,19 @@ class StandinVLAFlowMatching(nn.Module):
         prefix_pad_masks, past_key_values = self._prefix_cache(
             images, img_masks, lang_tokens, lang_masks, state
         )
-        dt = torch.tensor(-1.0 / self.config.num_steps, dtype=torch.float32, device=state.device)
+        num_steps = self.config.num_steps
+        dt = -1.0 / num_steps
         x_t = noise
-        time = torch.tensor(1.0, dtype=torch.float32, device=state.device)
-        while time >= -dt / 2:
-            v_t = self.denoise_step(prefix_pad_masks, past_key_values, x_t, time.expand(b))
-            x_t += dt * v_t
-            time += dt
+        for step in range(num_steps):
+            time = 1.0 + step * dt  # recomputed each step, as 0.4.4 does
+            timestep = torch.tensor(time, dtype=torch.float32, device=state.device).expand(b)
+            v_t = self.denoise_step(
+                x_t=x_t,
+                prefix_pad_masks=prefix_pad_masks,
+                past_key_values=past_key_values,
+                timestep=timestep,
+            )
+            x_t = x_t + dt * v_t
         return x_t
 
     def denoise_step(
@@ -393,6 +413,13 @@ class StandinSmolVLAPolicy(nn.Module):
                         "shape": [3, c.image_size, c.image_size],
                     }
                     for i in range(c.num_cameras)
+                },
+                **{
+                    f"observation.images.empty_camera_{i}": {
+                        "type": "VISUAL",
+                        "shape": [3, c.image_size, c.image_size],
+                    }
+                    for i in range(c.empty_cameras)
                 },
             },
             "output_features": {"action": {"type": "ACTION", "shape": [c.action_dim]}},

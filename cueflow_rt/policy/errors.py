@@ -1,0 +1,26 @@
+"""Typed errors of loading and driving a policy. Each is also a ``ValueError``: the input (a
+directory, a config, a call's arguments) is what is wrong, and nothing has been changed."""
+
+from __future__ import annotations
+
+from cueflow_rt._rust import CueflowError
+
+
+class PolicyInputError(CueflowError, ValueError):
+    """Base of the policy package's input errors."""
+
+
+class CheckpointKindError(PolicyInputError):
+    """A directory given as a base is neither a built-in base checkpoint nor a LeRobot policy."""
+
+
+class CameraKeyError(PolicyInputError):
+    """A dataset's or request's cameras do not match the policy's ``image_features`` keys."""
+
+
+class NormalizationError(PolicyInputError):
+    """A normalization mode the wrapper does not implement, or one missing its statistics."""
+
+
+class FlowTimeError(PolicyInputError):
+    """A flow time of a shape the wrapped model cannot take."""
