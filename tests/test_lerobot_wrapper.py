@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -377,7 +378,9 @@ def test_train_adapter_cli_on_a_lerobot_policy_and_dataset(
 
     torch.manual_seed(0)
     # No saved normalizer: the statistics come from the dataset's meta/stats.json.
-    base = StandinSmolVLAPolicy(CONFIG).save_pretrained(tmp_path / "base")
+    base = StandinSmolVLAPolicy(replace(CONFIG, camera_keys=(KEY,))).save_pretrained(
+        tmp_path / "base"
+    )
     before = sha256(base / "model.safetensors")
     out = tmp_path / "adapter"
     argv = [

@@ -37,6 +37,7 @@ from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import Batch
+from cueflow_rt.policy.errors import CheckpointKindError
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.sim.scene import Scene
@@ -203,6 +204,11 @@ class VisualPromptMethod:
     ) -> None:
         if predictor.adapter is not None:
             raise ValueError("the visual-prompt baseline runs the base alone, no adapter")
+        if not isinstance(predictor.base, CueflowVLA):
+            raise CheckpointKindError(
+                "the visual-prompt baseline is trained on a 'cueflow_base' checkpoint only"
+            )
+        self._config = predictor.base.config
         self.predictor = predictor
         self.backend = backend
         self.style = style or PromptStyle()
@@ -216,7 +222,7 @@ class VisualPromptMethod:
 
     @property
     def policy_config(self) -> BaseConfig:
-        return self.predictor.base.config
+        return self._config
 
     def begin(
         self,

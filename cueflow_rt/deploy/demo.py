@@ -89,7 +89,10 @@ class DemoResult:
 
 
 def check_checkpoints(options: DemoOptions) -> None:
-    for role, path in (("base", options.base), ("adapter", options.adapter)):
+    # A LeRobot base may come as lerobot:DIR (policy.checkpoint.LEROBOT_PREFIX; not imported
+    # here, as it brings torch before the check).
+    base = Path(str(options.base).removeprefix("lerobot:"))
+    for role, path in (("base", base), ("adapter", options.adapter)):
         if not path.is_dir():
             raise MissingCheckpointError(
                 f"no {role} checkpoint at {path}: train one (docs/policy.md) or pass --{role} DIR"
@@ -313,7 +316,12 @@ def demo_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cueflow demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("instruction", nargs="?", default=DEFAULT_INSTRUCTION)
-    p.add_argument("--base", type=Path, default=DEFAULT_BASE, help="base checkpoint directory")
+    p.add_argument(
+        "--base",
+        type=Path,
+        default=DEFAULT_BASE,
+        help="base checkpoint directory, or lerobot:DIR (a LeRobot policy)",
+    )
     p.add_argument("--adapter", type=Path, default=DEFAULT_ADAPTER, help="adapter checkpoint")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="scene and noise seed")
     p.add_argument("--setting", choices=("I", "II", "III"), help="default: the instruction's")

@@ -87,7 +87,11 @@ def parser() -> argparse.ArgumentParser:
         prog="cueflow eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
     m = p.add_argument_group("methods (rows)")
-    m.add_argument("--base", type=Path, help="base checkpoint: the Base row (and Ours' base)")
+    m.add_argument(
+        "--base",
+        type=str,
+        help="base checkpoint, or lerobot:DIR (a LeRobot policy): the Base row (and Ours' base)",
+    )
     m.add_argument("--base-l", type=Path, help="a base fine-tuned on paraphrased prompts: Base-L")
     m.add_argument("--adapter", type=Path, help="adapter checkpoint: the Ours row")
     m.add_argument("--vp", type=Path, help="a base trained with --visual-prompt: the VP-VLA row")

@@ -33,12 +33,11 @@ from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import GroundingBackend
-from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.adapter import cue_config_for
-from cueflow_rt.steer.predictor import ChunkPredictor
+from cueflow_rt.steer.predictor import ChunkPredictor, ServedView
 
 ORACLE_TAG = "(oracle)"
 
@@ -71,7 +70,7 @@ class PolicyMethod:
         return self.oracle_renderer is not None or bool(self.backend and self.backend.is_oracle)
 
     @property
-    def policy_config(self) -> BaseConfig:
+    def policy_config(self) -> ServedView:
         return self.predictor.base.config
 
     def begin(

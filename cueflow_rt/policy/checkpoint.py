@@ -81,13 +81,13 @@ def base_checkpoint_kind(reference: str | Path) -> tuple[BaseCheckpointKind, Pat
         raise CheckpointKindError(f"{config_path} holds no JSON object; {expected}")
     lerobot = isinstance(payload.get("type"), str) and "input_features" in payload
     if lerobot:
-        return LEROBOT_KIND, path
+        return "lerobot", path
     if forced:
         raise CheckpointKindError(
             f"{config_path} is not a LeRobot policy config (no 'type' and 'input_features')"
         )
     if payload.get("kind") == BASE_KIND:
-        return BASE_KIND, path
+        return "cueflow_base", path
     raise CheckpointKindError(f"{config_path} holds a {payload.get('kind')!r} config; {expected}")
 
 

@@ -38,6 +38,7 @@ import numpy.typing as npt
 from torch.utils.data import Dataset
 
 from cueflow_rt.policy.data import FlowSample
+from cueflow_rt.policy.errors import CameraKeyError
 
 CUES_FILE = "meta/cueflow_cues.npy"
 
@@ -60,6 +61,17 @@ def _read_parquet(paths: list[Path]) -> dict[str, list[Any]]:
     return out
 
 
+def camera_features(info: dict[str, Any]) -> list[str]:
+    """The camera features (``video`` or ``image`` dtype) of an ``info.json``, in its order."""
+    features: dict[str, Any] = info["features"]
+    return [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
+
+
+def read_info(root: str | Path) -> dict[str, Any]:
+    info: dict[str, Any] = json.loads((Path(root) / "meta" / "info.json").read_text())
+    return info
+
+
 class LeRobotFormatDataset(Dataset[FlowSample]):
     def __init__(
         self,
@@ -71,7 +83,7 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
         image_size: int | None = None,
     ) -> None:
         self.root = Path(root)
-        self.info: dict[str, Any] = json.loads((self.root / "meta" / "info.json").read_text())
+        self.info = read_info(self.root)
         self.version = str(self.info.get("codebase_version", ""))
         if not self.version.startswith(("v3", "v2")):
             raise ValueError(f"{self.root}: codebase_version {self.version!r}, expected v2.x/v3.x")
@@ -79,11 +91,11 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
         self.horizon = horizon
         self.image_size = image_size
         features: dict[str, Any] = self.info["features"]
-        visual = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
+        visual = camera_features(self.info)
         self.camera_keys = camera_keys or visual
-        unknown = set(self.camera_keys) - set(visual)
+        unknown = [k for k in self.camera_keys if k not in visual]
         if unknown or not self.camera_keys:
-            raise ValueError(f"camera keys {sorted(unknown) or '[]'} not among {visual}")
+            raise CameraKeyError(f"camera keys {unknown or '[]'} not among {visual}")
         self._v3 = self.version.startswith("v3")
         self._episodes = self._read_episodes()
         self._tasks = self._read_tasks()

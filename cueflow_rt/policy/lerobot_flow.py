@@ -343,7 +343,9 @@ class LeRobotFlowPolicy:
                 "(B, H); wrap a model that takes (B, H) with per_position_time=True"
             )
         if tuple(tau.shape) != (b,):
-            raise FlowTimeError(f"tau {tuple(tau.shape)} for x {tuple(x.shape)}: need (B,) or (B, H)")
+            raise FlowTimeError(
+                f"tau {tuple(tau.shape)} for x {tuple(x.shape)}: need (B,) or (B, H)"
+            )
         return tau
 
     # ---- action space ----------------------------------------------------------------------
@@ -416,9 +418,7 @@ def policy_camera_keys(config: dict[str, Any]) -> tuple[str, ...]:
     placeholders LeRobot adds itself."""
     empty = {f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(int(config.get("empty_cameras") or 0))}
     features: dict[str, Any] = config.get("input_features") or {}
-    keys = tuple(
-        k for k, f in features.items() if f.get("type") == "VISUAL" and k not in empty
-    )
+    keys = tuple(k for k, f in features.items() if f.get("type") == "VISUAL" and k not in empty)
     if not keys:
         raise CameraKeyError("the policy's input_features name no camera (type VISUAL)")
     return keys

@@ -67,7 +67,7 @@ class StandinConfig:
     action_dim: int = 7  # the dataset's (un-padded) action and state dims
     state_dim: int = 7
     num_steps: int = 10
-    num_cameras: int = 1
+    camera_keys: tuple[str, ...] = ("observation.images.cam0",)  # the real cameras, in order
     empty_cameras: int = 0  # placeholder cameras the model takes after the real ones
     per_position_time: bool = False
     image_size: int = 32  # the model's input resolution (images are resized with padding)
@@ -85,6 +85,10 @@ class StandinConfig:
     normalization_mapping: dict[str, str] = field(
         default_factory=lambda: {"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"}
     )
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.camera_keys)
 
     @property
     def num_patches(self) -> int:
@@ -402,17 +406,15 @@ class StandinSmolVLAPolicy(nn.Module):
         c = self.config
         fields = asdict(c)
         fields["vocab"] = list(c.vocab)
+        fields["camera_keys"] = list(c.camera_keys)
         config = {
             "type": STANDIN_TYPE,
             **fields,
             "input_features": {
                 "observation.state": {"type": "STATE", "shape": [c.state_dim]},
                 **{
-                    f"observation.images.cam{i}": {
-                        "type": "VISUAL",
-                        "shape": [3, c.image_size, c.image_size],
-                    }
-                    for i in range(c.num_cameras)
+                    key: {"type": "VISUAL", "shape": [3, c.image_size, c.image_size]}
+                    for key in c.camera_keys
                 },
                 **{
                     f"observation.images.empty_camera_{i}": {
@@ -442,6 +444,7 @@ class StandinSmolVLAPolicy(nn.Module):
         names = set(StandinConfig.__dataclass_fields__)
         kwargs = {k: v for k, v in raw.items() if k in names}
         kwargs["vocab"] = tuple(kwargs.get("vocab", DEFAULT_VOCAB))
+        kwargs["camera_keys"] = tuple(kwargs.get("camera_keys", StandinConfig.camera_keys))
         config = StandinConfig(**kwargs)
         stats_path = path / NORMALIZER_FILE
         stats = load_file(str(stats_path)) if stats_path.exists() else None

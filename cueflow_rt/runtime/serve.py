@@ -1,6 +1,10 @@
 """``cueflow serve``: the steered policy behind openpi's websocket protocol.
 
     cueflow serve --base CKPT_DIR [--adapter CKPT_DIR] [--host 127.0.0.1] [--port 8000]
+    cueflow serve --base lerobot:POLICY_DIR [--adapter CKPT_DIR] ...
+
+``--base`` is a built-in base checkpoint or a LeRobot flow policy directory (SmolVLA, pi0,
+with its saved normalizer statistics), with or without the ``lerobot:`` prefix.
 
 Binds loopback by default; any other address needs ``--api-key`` (or ``CUEFLOW_API_KEY``).
 Torch gets one thread by default: on a 2-core robot bridge the control loop needs the other.
@@ -16,7 +20,9 @@ from pathlib import Path
 
 def serve_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cueflow serve", description=__doc__)
-    parser.add_argument("--base", type=Path, required=True, help="base checkpoint directory")
+    parser.add_argument(
+        "--base", required=True, help="base checkpoint directory, or lerobot:DIR (a LeRobot policy)"
+    )
     parser.add_argument("--adapter", type=Path, help="adapter checkpoint directory (steering)")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)

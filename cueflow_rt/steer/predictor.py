@@ -6,6 +6,13 @@ holds its statistics), draws the chunk's noise from its own seeded generator, sa
 without the adapter and returns (H, 7) float32 in raw units (rad, m). It takes the steering
 strength per call (the runtime sets it from the rollout's phase, see ``schedule``) and an
 optional real-time-chunking mask (0 on frozen positions).
+
+The base is the built-in ``CueflowVLA`` or a LeRobot flow policy (:class:`LeRobotBase`):
+:meth:`ChunkPredictor.from_checkpoints` dispatches on the checkpoint's kind
+(``policy.checkpoint.base_checkpoint_kind``), so ``--base DIR`` and ``--base lerobot:DIR`` reach
+serving, evaluation and the demo through the same call. Both answer ``.config`` with the view the
+runtime needs (cameras, square view, cue grid, dims, horizons); the chunk's noise has the
+model's (padded) action dims, its result the robot's.
 """
 
 from __future__ import annotations
@@ -17,7 +24,10 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from cueflow_rt.policy.checkpoint import load_base
+from cueflow_rt.policy.checkpoint import BASE_KIND, base_checkpoint_kind, load_base
+from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.policy.lerobot_base import LeRobotBase, LeRobotView, load_lerobot_base
+from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.protocol import Observation
 from cueflow_rt.policy.sampling import Integrator
@@ -26,25 +36,47 @@ from cueflow_rt.steer.adapter import CueAdapter, load_adapter
 from cueflow_rt.steer.sampling import SteeredSampler, SteerOptions
 
 ImageLayout = Literal["chw", "hwc"]
+ServedBase = CueflowVLA | LeRobotBase
+ServedView = BaseConfig | LeRobotView  # what ``ServedBase.config`` answers
+
+
+def load_served_base(
+    reference: str | Path,
+    device: str = "cpu",
+    cue_grid: tuple[int, int] | None = None,
+) -> ServedBase:
+    """The base a reference names: a built-in checkpoint or a LeRobot policy (``lerobot:DIR``
+    or a directory holding LeRobot's config.json); ``cue_grid`` (the adapter's) places the cue
+    on a LeRobot policy's view. A directory that is neither raises ``CheckpointKindError``."""
+    kind, path = base_checkpoint_kind(reference)
+    if kind == BASE_KIND:
+        return load_base(path, device)
+    return load_lerobot_base(path, device, cue_grid)
+
+
+def _tokenizer_for(base: ServedBase) -> TextTokenizer:
+    if isinstance(base, LeRobotBase):
+        return base.tokenizer
+    return WordTokenizer(base.config.vocab, base.config.max_tokens)
 
 
 class ChunkPredictor:
     def __init__(
         self,
-        base: CueflowVLA,
+        base: ServedBase,
         adapter: CueAdapter | None = None,
         *,
         integrator: Integrator | None = None,
         num_steps: int | None = None,
         seed: int = 0,
     ) -> None:
-        self.base = base.eval()
+        self.base: ServedBase = base.eval()
         self.adapter = None if adapter is None else adapter.eval()
         self.device = next(base.parameters()).device
         # The Rust integrator works on host memory; on a GPU the torch loop keeps it there.
         chosen: Integrator = integrator or ("rust" if self.device.type == "cpu" else "torch")
         self.sampler = SteeredSampler(base, self.adapter, chosen)
-        self.tokenizer = WordTokenizer(base.config.vocab, base.config.max_tokens)
+        self.tokenizer = _tokenizer_for(base)
         self.num_steps = num_steps or base.config.num_steps
         self.seed = seed
         self.reset()
@@ -60,7 +92,9 @@ class ChunkPredictor:
         seed: int = 0,
     ) -> ChunkPredictor:
         adapter = None if adapter_dir is None else load_adapter(adapter_dir, device)
-        return cls(load_base(base_dir, device), adapter, integrator=integrator, seed=seed)
+        cue_grid = None if adapter is None else adapter.config.cue_grid
+        base = load_served_base(base_dir, device, cue_grid)
+        return cls(base, adapter, integrator=integrator, seed=seed)
 
     def reset(self) -> None:
         """Re-seed the noise: the next chunks repeat those after construction."""
@@ -118,8 +152,8 @@ class ChunkPredictor:
 
     def next_noise(self) -> torch.Tensor:
         """The next chunk's (1, H, D) noise from the seeded generator, on the model's device."""
-        c = self.base.config
-        noise = torch.randn(1, c.horizon, c.action_dim, generator=self._generator)
+        s = self.base.spec
+        noise = torch.randn(1, s.horizon, s.action_dim, generator=self._generator)
         return noise.to(self.device)
 
     def to_raw(self, normalized: torch.Tensor) -> npt.NDArray[np.float32]:

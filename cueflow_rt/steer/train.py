@@ -286,8 +286,13 @@ def _lerobot_inputs(
     ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset with the policy's chunk size as
     the horizon (``--dataset-arg cues=PATH`` / ``image_size=N`` pass through); any other spec
     resolves as usual (``module:factory``)."""
-    from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset
-    from cueflow_rt.policy.lerobot_flow import load_lerobot_policy, stats_from_json
+    from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset, camera_features, read_info
+    from cueflow_rt.policy.lerobot_flow import (
+        load_lerobot_policy,
+        match_cameras,
+        policy_camera_keys,
+        stats_from_json,
+    )
 
     extra = parse_dataset_args(args.dataset_arg)
     config = json.loads((base_dir / CONFIG).read_text())
@@ -296,10 +301,14 @@ def _lerobot_inputs(
             "--base lerobot:DIR trains on a LeRobot-format dataset: --dataset lerobot:ROOT"
         )
     size = extra.get("image_size")
+    root = args.dataset[len(LEROBOT_PREFIX) :]
+    # The dataset's cameras are fed in the policy's image_features order, matched by key.
+    cameras = match_cameras(policy_camera_keys(config), camera_features(read_info(root)))
     dataset = LeRobotFormatDataset(
-        args.dataset[len(LEROBOT_PREFIX) :],
+        root,
         horizon=int(config["chunk_size"]),
         cues=extra.get("cues") or None,
+        camera_keys=list(cameras),
         image_size=int(size) if size else None,
     )
     loaded = load_lerobot_policy(base_dir, args.device, stats_from_json(dataset.stats()))

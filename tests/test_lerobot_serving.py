@@ -1,0 +1,207 @@
+"""A LeRobot policy served, evaluated and steered through the same loader as the built-in base
+(``ChunkPredictor.from_checkpoints``: ``lerobot:DIR`` or a LeRobot directory), on the CPU
+stand-in of SmolVLA (policy/lerobot_standin.py) with two cameras, saved here with its
+normalizer statistics, and an adapter saved here; the server is the real websocket server on
+127.0.0.1, the episode the simulator's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.config import load_arm_profile
+from cueflow_rt.eval.methods import MethodSpec, PolicyMethod, build_method
+from cueflow_rt.eval.rollout import run_episode
+from cueflow_rt.grounding import OfflineBackend
+from cueflow_rt.policy.checkpoint import base_checkpoint_kind, save_base
+from cueflow_rt.policy.config import tiny_base_config
+from cueflow_rt.policy.errors import CheckpointKindError
+from cueflow_rt.policy.lerobot_base import LeRobotBase
+from cueflow_rt.policy.lerobot_flow import load_lerobot_policy
+from cueflow_rt.policy.lerobot_standin import StandinConfig, StandinSmolVLAPolicy
+from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.policy.protocol import Observation
+from cueflow_rt.runtime.client import PolicyClient
+from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
+from cueflow_rt.runtime.service import CueSteeredPolicy
+from cueflow_rt.sim.record import RecordConfig, Recorder
+from cueflow_rt.sim.render import Renderer
+from cueflow_rt.sim.scene import Setting, Viewpoint
+from cueflow_rt.sim.setup import CameraSetup, build_scene
+from cueflow_rt.steer.adapter import CueAdapter, save_adapter
+from cueflow_rt.steer.config import AdapterConfig
+from cueflow_rt.steer.predictor import ChunkPredictor
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+torch.set_num_threads(1)
+
+CAMERAS = ("observation.images.front", "observation.images.wrist")
+CONFIG = StandinConfig(camera_keys=CAMERAS)  # 32 px views, chunk 8, actions padded 7 -> 8
+CUE_GRID = (8, 8)  # 4 px patches on the 32 px view
+
+
+def stats() -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    return {
+        "observation.state.mean": torch.randn(7, generator=g) * 0.1,
+        "observation.state.std": torch.rand(7, generator=g) + 0.5,
+        "action.mean": torch.randn(7, generator=g) * 0.1,
+        "action.std": torch.rand(7, generator=g) * 0.2 + 0.1,
+    }
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(LeRobot policy directory, adapter directory); the adapter's head is non-zero, so it
+    moves the chunk."""
+    root = tmp_path_factory.mktemp("lerobot_serving")
+    torch.manual_seed(0)
+    policy = StandinSmolVLAPolicy(CONFIG, stats()).save_pretrained(root / "policy")
+    spec = load_lerobot_policy(policy).policy.spec
+    adapter = CueAdapter(AdapterConfig.for_policy(spec, CUE_GRID, "per_dim"))
+    with torch.no_grad():
+        for p in adapter.film.parameters():
+            p.add_(0.05)
+    save_adapter(root / "adapter", adapter)
+    return policy, root / "adapter"
+
+
+def views(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 256, (2, 3, 32, 32), dtype=np.uint8)
+
+
+def test_the_loader_dispatches_on_the_checkpoint_kind(
+    checkpoints: tuple[Path, Path], tmp_path: Path
+) -> None:
+    policy, adapter = checkpoints
+    assert base_checkpoint_kind(f"lerobot:{policy}") == ("lerobot", policy)
+    assert base_checkpoint_kind(policy) == ("lerobot", policy)  # LeRobot's config.json says so
+    builtin = save_base(tmp_path / "builtin", CueflowVLA(tiny_base_config()))
+    assert base_checkpoint_kind(builtin) == ("cueflow_base", builtin)
+    assert isinstance(ChunkPredictor.from_checkpoints(builtin).base, CueflowVLA)
+    for reference in (f"lerobot:{policy}", str(policy)):
+        predictor = ChunkPredictor.from_checkpoints(reference, adapter)
+        assert isinstance(predictor.base, LeRobotBase)
+        c = predictor.base.config
+        assert (c.camera_keys, c.image_size, c.cue_grid) == (CAMERAS, 32, CUE_GRID)
+        assert (c.action_dim, predictor.base.spec.action_dim, c.horizon) == (7, 8, 8)
+    # Neither kind: a typed error naming the file and the kinds a base can be.
+    (tmp_path / "empty").mkdir()
+    cases = [
+        (adapter, "'cueflow_adapter' config"),
+        (tmp_path / "empty", "not readable"),
+        (f"lerobot:{builtin}", "not a LeRobot policy config"),
+    ]
+    for reference, reason in cases:
+        with pytest.raises(CheckpointKindError, match=reason) as error:
+            ChunkPredictor.from_checkpoints(reference)
+        message = str(error.value)
+        assert "config.json" in message
+        if reason != "not a LeRobot policy config":
+            assert "'cueflow_base'" in message and "LeRobot" in message
+
+
+def test_an_unsteered_chunk_is_the_models_own_in_raw_units(checkpoints: tuple[Path, Path]) -> None:
+    policy, _ = checkpoints
+    predictor = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", seed=3)
+    state = np.linspace(-0.5, 0.5, 7, dtype=np.float32)
+    chunk = predictor.predict(views(), state, "pick up the red bag")
+    assert chunk.shape == (8, 7) and chunk.dtype == np.float32
+    # The same chunk by hand: the model's own sample_actions from the predictor's first noise,
+    # un-padded and un-normalized with the saved statistics.
+    base = predictor.base
+    assert isinstance(base, LeRobotBase)
+    tokens, mask = base.tokenizer(["pick up the red bag"])
+    obs = Observation(torch.as_tensor(views())[None], torch.as_tensor(state)[None], tokens, mask)
+    noise = torch.randn(1, 8, 8, generator=torch.Generator().manual_seed(3))
+    own = base.flow.model_sample(obs, noise)[0, :, :7]
+    s = stats()
+    np.testing.assert_array_equal(chunk, (own * s["action.std"] + s["action.mean"]).numpy())
+    predictor.reset()
+    np.testing.assert_array_equal(predictor.predict(views(), state, "pick up the red bag"), chunk)
+
+
+def test_the_adapter_steers_a_lerobot_base(checkpoints: tuple[Path, Path]) -> None:
+    policy, adapter = checkpoints
+    frozen = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", seed=1)
+    steered = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", adapter, seed=1)
+    cue = np.zeros(CUE_GRID, np.float32)
+    cue[2, 5] = 1.0
+    state = np.zeros(7, np.float32)
+    a = frozen.predict(views(1), state, "pick up the bag")
+    b = steered.predict(views(1), state, "pick up the bag", cue)
+    assert np.isfinite(b).all() and np.abs(a - b).max() > 1e-4
+    # Strength 0 is the frozen base again.
+    steered.reset()
+    np.testing.assert_allclose(
+        steered.predict(views(1), state, "pick up the bag", cue, strength=0.0), a, atol=1e-6
+    )
+
+
+@pytest.fixture(scope="module")
+def scene_frame() -> tuple[Any, np.ndarray]:
+    scene = build_scene(Setting.III, 4, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    frame = Renderer(PiperKinematics.from_profile("piper")).render(
+        scene.world, scene.third_person.camera(0)
+    )
+    return scene, frame.rgb
+
+
+@pytest.fixture()
+def server(checkpoints: tuple[Path, Path]) -> Iterator[tuple[ServerThread, ChunkPredictor]]:
+    policy, adapter = checkpoints
+    predictor = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", adapter, seed=0)
+    served = CueSteeredPolicy(predictor, OfflineBackend())
+    with ServerThread(PolicyServer(served, ServerConfig(port=0))) as running:
+        yield running, predictor
+
+
+def test_serving_a_steered_lerobot_policy(
+    server: tuple[ServerThread, ChunkPredictor], scene_frame: tuple[Any, np.ndarray]
+) -> None:
+    scene, frame = scene_frame
+    running, predictor = server
+    client = PolicyClient(running.uri)
+    spec = client.action_spec
+    assert spec.horizon == 8 and spec.extras["cue_grid"] == list(CUE_GRID)
+    assert spec.extras["image_size"] == 32 and spec.extras["cameras"] == 2
+    # The policy's view of the frame, through the served base's own transform.
+    view = predictor.base.config.image_transform(frame.shape[1], frame.shape[0]).apply(frame)
+    obs = {
+        "observation/images": np.stack([view, view]).astype(np.uint8),
+        "observation/state": np.zeros(7, np.float32),
+        "prompt": f"Give me the bag with order number {scene.target_bag.spec.tag_value}",
+        "task/id": "t1",
+        "task/first_frame": frame,
+    }
+    reply = client.infer(obs)
+    assert reply["grounding"]["status"] == "ready"
+    assert reply["actions"].shape == (8, 7) and np.isfinite(reply["actions"]).all()
+    assert reply["cue"].shape == CUE_GRID and float(reply["cue"].max()) > 0
+
+
+def test_evaluating_a_lerobot_policy_through_the_eval_loader(
+    checkpoints: tuple[Path, Path],
+) -> None:
+    policy, adapter = checkpoints
+    method = build_method(MethodSpec("Ours", "policy", f"lerobot:{policy}", str(adapter)))
+    assert isinstance(method, PolicyMethod) and isinstance(method.predictor.base, LeRobotBase)
+    config = method.policy_config
+    recorder = Recorder(
+        PiperKinematics.from_profile("piper"),
+        load_arm_profile("piper"),
+        RecordConfig(image_size=config.image_size, cue_patch=config.cue_patch),
+    )
+    scene = build_scene(Setting.II, 2, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    instruction = f"give me the {scene.target_bag.spec.descriptor.value} bag"
+    result = run_episode(scene, method, recorder, instruction, max_steps=16)
+    assert result.refusal is None and result.outcome is not None
+    assert result.steps == 16 and result.chunks == 2  # 8 actions a chunk
