@@ -55,6 +55,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "corpora_main",
         "generate the demonstration corpora (pretrain, finetune, counterfactual)",
     ),
+    "export-lerobot": (
+        "cueflow_rt.sim.lerobot_export",
+        "export_lerobot_main",
+        "write a demonstration corpus as a LeRobot v3.0 dataset (parquet, PNG cameras)",
+    ),
     "eval": (
         "cueflow_rt.eval.cli",
         "eval_main",

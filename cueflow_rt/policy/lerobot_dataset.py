@@ -18,12 +18,14 @@ training runs; a decoded cache is the obvious next step.
 What LeRobot datasets do not carry, the cue: one (rows, cols) heatmap per episode, grounded
 once from the episode's first frame as the runtime grounds, stored beside the dataset as
 ``meta/cueflow_cues.npy`` (E, rows, cols) float32 (or given by path). No deployment prompt
-either: adapter training falls back to ``--generic-prompt``.
+either, unless the episodes table has a ``deploy_instruction`` column (``cueflow
+export-lerobot`` writes one); otherwise adapter training falls back to ``--generic-prompt``.
 
 A sample: the frame's camera images (cameras, 3, h, w) uint8 (cameras in ``info.json``
 order, or ``camera_keys``; resized to ``image_size`` when given), ``observation.state``, the
 next ``horizon`` actions (the last repeated past the episode's end), the task string, the
-episode's cue and index.
+episode's cue and index, and the deployment prompt where the episodes table has a
+``deploy_instruction`` column.
 """
 
 from __future__ import annotations
@@ -226,7 +228,7 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
             raise IndexError(i)
         rows = np.minimum(np.arange(i, i + self.horizon), self._last[i])
         episode = int(self._episode[i])
-        return FlowSample(
+        sample = FlowSample(
             images=np.stack([self._frame(k, i) for k in self.camera_keys]),
             state=self._state[i].copy(),
             instruction=self._tasks[int(self._task[i])],
@@ -234,6 +236,10 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
             cue=self._cues[episode].copy(),
             episode=episode,
         )
+        deploy = self._episodes.get(episode, {}).get("deploy_instruction")
+        if deploy is not None:  # an episode column ``cueflow export-lerobot`` writes
+            sample["deploy_instruction"] = str(deploy)
+        return sample
 
     def stats(self) -> dict[str, Any]:
         """``meta/stats.json`` ({} when absent)."""
