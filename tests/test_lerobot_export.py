@@ -7,6 +7,8 @@ stand-in). Real ``LeRobotDataset`` is not installed here (see docs/policy.md).""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -155,6 +157,26 @@ def test_an_adapter_trains_on_the_export_through_a_lerobot_policy(
             "--out", str(out), "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]  # fmt: skip
     assert main(argv) == 0
     assert load_adapter(out).config.cue_grid == (16, 16)
+
+
+LEROBOT_PYTHON = os.environ.get("CUEFLOW_LEROBOT_PYTHON")
+
+
+@pytest.mark.skipif(
+    not LEROBOT_PYTHON,
+    reason="CUEFLOW_LEROBOT_PYTHON names no interpreter with lerobot (or datasets and pandas)",
+)
+def test_lerobots_loader_opens_the_export(exported: Path) -> None:
+    """scripts/check_lerobot_dataset.py in the environment CUEFLOW_LEROBOT_PYTHON names: real
+    LeRobotDataset there, or LeRobot's loading calls with datasets and pandas."""
+    script = Path(__file__).parents[1] / "scripts" / "check_lerobot_dataset.py"
+    assert LEROBOT_PYTHON is not None
+    done = subprocess.run(
+        [LEROBOT_PYTHON, str(script), str(exported)], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result.get("frames", result.get("frames_read")) and result["episodes"] == 2
 
 
 def test_a_fractional_fps_is_refused(
