@@ -205,3 +205,42 @@ def test_evaluating_a_lerobot_policy_through_the_eval_loader(
     result = run_episode(scene, method, recorder, instruction, max_steps=16)
     assert result.refusal is None and result.outcome is not None
     assert result.steps == 16 and result.chunks == 2  # 8 actions a chunk
+
+
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+def test_the_demo_runs_on_a_lerobot_base(tmp_path: Path) -> None:
+    """``cueflow demo --base lerobot:DIR``: a short episode on the emulated arm, the stand-in's
+    action statistics at the demo scene's waiting pose so its random chunks stay near it."""
+    import uuid
+
+    from cueflow_rt.deploy.demo import DEFAULT_SEED, DemoOptions, run_demo
+
+    scene = build_scene(Setting.III, DEFAULT_SEED, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    q = torch.tensor([*scene.world.arm.q, 0.03], dtype=torch.float32)
+    demo_stats = {
+        "observation.state.mean": q,
+        "observation.state.std": torch.full((7,), 0.5),
+        "action.mean": q.clone(),
+        "action.std": torch.tensor([0.05] * 6 + [0.005]),
+    }
+    torch.manual_seed(0)
+    policy = StandinSmolVLAPolicy(CONFIG, demo_stats).save_pretrained(tmp_path / "policy")
+    spec = load_lerobot_policy(policy).policy.spec
+    save_adapter(tmp_path / "adapter", CueAdapter(AdapterConfig.for_policy(spec, CUE_GRID)))
+    options = DemoOptions(
+        base=Path(f"lerobot:{policy}"),
+        adapter=tmp_path / "adapter",
+        out=tmp_path / "run",
+        time_limit_s=2.0,
+        channel=f"demo_lerobot_{uuid.uuid4().hex[:8]}",
+        feedback_timeout_s=2.0,
+        request_timeout_s=5.0,
+        first_request_timeout_s=120.0,
+        video=False,
+    )
+    result = run_demo(options)
+    assert result.error is None, result.error
+    assert result.grounding is not None and result.grounding["status"] == "ready"
+    accepted, stale = result.timing["chunks_accepted"], result.timing["stale_steps_dropped"]
+    assert isinstance(accepted, int) and isinstance(stale, int)
+    assert accepted > 0 or stale >= CONFIG.chunk_size

@@ -24,7 +24,6 @@ WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 TRAIN_STATE = "train_state.pt"
 BASE_KIND = "cueflow_base"
-LEROBOT_KIND = "lerobot"
 LEROBOT_PREFIX = "lerobot:"  # a base given as lerobot:DIR must be a LeRobot policy directory
 BaseCheckpointKind = Literal["cueflow_base", "lerobot"]
 
