@@ -17,6 +17,7 @@ import torch
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
+from cueflow_rt.deploy.check import check_server
 from cueflow_rt.eval.methods import MethodSpec, PolicyMethod, build_method
 from cueflow_rt.eval.rollout import run_episode
 from cueflow_rt.grounding import OfflineBackend
@@ -28,6 +29,7 @@ from cueflow_rt.policy.lerobot_flow import load_lerobot_policy
 from cueflow_rt.policy.lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.protocol import Observation
+from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 from cueflow_rt.runtime.client import PolicyClient
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
 from cueflow_rt.runtime.service import CueSteeredPolicy
@@ -45,6 +47,7 @@ torch.set_num_threads(1)
 CAMERAS = ("observation.images.front", "observation.images.wrist")
 CONFIG = StandinConfig(camera_keys=CAMERAS)  # 32 px views, chunk 8, actions padded 7 -> 8
 CUE_GRID = (8, 8)  # 4 px patches on the 32 px view
+UNNORMALIZED = {"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ACTION": "IDENTITY"}
 
 
 def stats() -> dict[str, torch.Tensor]:
@@ -182,10 +185,23 @@ def test_serving_a_steered_lerobot_policy(
         "task/id": "t1",
         "task/first_frame": frame,
     }
+    # The bridge's own check of the served specs passes for the emulated PiPER.
+    contract = check_server(spec, client.observation_spec, load_arm_profile("piper_emulated"))
+    assert (contract.image_size, contract.horizon) == (32, 8)
     reply = client.infer(obs)
     assert reply["grounding"]["status"] == "ready"
     assert reply["actions"].shape == (8, 7) and np.isfinite(reply["actions"]).all()
     assert reply["cue"].shape == CUE_GRID and float(reply["cue"].max()) > 0
+
+
+def test_a_base_of_other_action_dims_is_not_served_as_piper(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    six = StandinConfig(camera_keys=CAMERAS, action_dim=6, normalization_mapping=UNNORMALIZED)
+    policy = StandinSmolVLAPolicy(six).save_pretrained(tmp_path / "six")
+    predictor = ChunkPredictor.from_checkpoints(f"lerobot:{policy}")
+    assert predictor.predict(views(), np.zeros(7, np.float32), "pick").shape == (8, 6)
+    with pytest.raises(ActionSpecMismatchError, match="acts in 6 dims"):
+        CueSteeredPolicy(predictor, OfflineBackend())
 
 
 def test_evaluating_a_lerobot_policy_through_the_eval_loader(

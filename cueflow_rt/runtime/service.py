@@ -29,6 +29,7 @@ import numpy.typing as npt
 
 from cueflow_rt.grounding.system2 import CueReady, NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
+from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 from cueflow_rt.runtime.rtc_fields import RTC_ARRAYS, RTC_KEYS, RtcRequest, rtc_request
 from cueflow_rt.runtime.spec import (
     PIPER_JOINT_NAMES,
@@ -66,6 +67,12 @@ class CueSteeredPolicy:
         self.predictor = predictor
         self.backend = backend
         self._config = predictor.base.config
+        if self._config.action_dim != len(PIPER_JOINT_NAMES):
+            # A base of another robot (a LeRobot policy may be): its actions are not PiPER's.
+            raise ActionSpecMismatchError(
+                f"the base acts in {self._config.action_dim} dims; this server speaks PiPER's "
+                f"{len(PIPER_JOINT_NAMES)} ({', '.join(PIPER_JOINT_NAMES)})"
+            )
         self._tasks: OrderedDict[str, _Task] = OrderedDict()  # bounded: oldest tasks forgotten
         self._max_tasks = max_tasks
         side, cameras = self._config.image_size, self._config.num_cameras
