@@ -149,6 +149,24 @@ def test_the_adapter_steers_a_lerobot_base(checkpoints: tuple[Path, Path]) -> No
     )
 
 
+def test_real_time_chunking_on_a_lerobot_base(checkpoints: tuple[Path, Path]) -> None:
+    """The leftover comes in the robot's 7 dims and is normalized and padded to the model's 8;
+    guidance pulls the frozen steps towards it."""
+    from cueflow_rt.steer.rtc_predict import predict_rtc
+
+    policy, adapter = checkpoints
+    predictor = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", adapter, seed=2)
+    cue = np.zeros(CUE_GRID, np.float32)
+    state = np.zeros(7, np.float32)
+    free = predictor.predict(views(2), state, "pick up the bag", cue)
+    leftover = free[::-1].copy()  # a plan the free chunk does not follow
+    predictor.reset()
+    guided = predict_rtc(predictor, views(2), state, "pick up the bag", cue, leftover, 2, 4)
+    assert guided.shape == (8, 7) and np.isfinite(guided).all()
+    before = np.abs(free[:2] - leftover[:2]).mean()
+    assert np.abs(guided[:2] - leftover[:2]).mean() < 0.5 * before
+
+
 @pytest.fixture(scope="module")
 def scene_frame() -> tuple[Any, np.ndarray]:
     scene = build_scene(Setting.III, 4, Viewpoint.TRAINING, CameraSetup.from_profiles())
