@@ -144,6 +144,7 @@ def test_the_reader_gets_every_frame_back(
     np.testing.assert_array_equal(restored.astype(bool), demos[1].target_mask)
 
 
+@pytest.mark.slow
 def test_an_adapter_trains_on_the_export_through_a_lerobot_policy(
     exported: Path, tmp_path: Path
 ) -> None:

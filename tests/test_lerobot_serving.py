@@ -222,6 +222,7 @@ def test_a_base_of_other_action_dims_is_not_served_as_piper(tmp_path: Path) -> N
         CueSteeredPolicy(predictor, OfflineBackend())
 
 
+@pytest.mark.slow
 def test_evaluating_a_lerobot_policy_through_the_eval_loader(
     checkpoints: tuple[Path, Path],
 ) -> None:
@@ -241,6 +242,7 @@ def test_evaluating_a_lerobot_policy_through_the_eval_loader(
     assert result.steps == 16 and result.chunks == 2  # 8 actions a chunk
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
 def test_the_demo_runs_on_a_lerobot_base(tmp_path: Path) -> None:
     """``cueflow demo --base lerobot:DIR``: a short episode on the emulated arm, the stand-in's
