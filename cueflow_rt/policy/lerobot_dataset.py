@@ -18,12 +18,14 @@ training runs; a decoded cache is the obvious next step.
 What LeRobot datasets do not carry, the cue: one (rows, cols) heatmap per episode, grounded
 once from the episode's first frame as the runtime grounds, stored beside the dataset as
 ``meta/cueflow_cues.npy`` (E, rows, cols) float32 (or given by path). No deployment prompt
-either: adapter training falls back to ``--generic-prompt``.
+either, unless the episodes table has a ``deploy_instruction`` column (``cueflow
+export-lerobot`` writes one); otherwise adapter training falls back to ``--generic-prompt``.
 
 A sample: the frame's camera images (cameras, 3, h, w) uint8 (cameras in ``info.json``
 order, or ``camera_keys``; resized to ``image_size`` when given), ``observation.state``, the
 next ``horizon`` actions (the last repeated past the episode's end), the task string, the
-episode's cue and index.
+episode's cue and index, and the deployment prompt where the episodes table has a
+``deploy_instruction`` column.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import numpy.typing as npt
 from torch.utils.data import Dataset
 
 from cueflow_rt.policy.data import FlowSample
+from cueflow_rt.policy.errors import CameraKeyError
 
 CUES_FILE = "meta/cueflow_cues.npy"
 
@@ -60,6 +63,17 @@ def _read_parquet(paths: list[Path]) -> dict[str, list[Any]]:
     return out
 
 
+def camera_features(info: dict[str, Any]) -> list[str]:
+    """The camera features (``video`` or ``image`` dtype) of an ``info.json``, in its order."""
+    features: dict[str, Any] = info["features"]
+    return [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
+
+
+def read_info(root: str | Path) -> dict[str, Any]:
+    info: dict[str, Any] = json.loads((Path(root) / "meta" / "info.json").read_text())
+    return info
+
+
 class LeRobotFormatDataset(Dataset[FlowSample]):
     def __init__(
         self,
@@ -71,7 +85,7 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
         image_size: int | None = None,
     ) -> None:
         self.root = Path(root)
-        self.info: dict[str, Any] = json.loads((self.root / "meta" / "info.json").read_text())
+        self.info = read_info(self.root)
         self.version = str(self.info.get("codebase_version", ""))
         if not self.version.startswith(("v3", "v2")):
             raise ValueError(f"{self.root}: codebase_version {self.version!r}, expected v2.x/v3.x")
@@ -79,11 +93,11 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
         self.horizon = horizon
         self.image_size = image_size
         features: dict[str, Any] = self.info["features"]
-        visual = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
+        visual = camera_features(self.info)
         self.camera_keys = camera_keys or visual
-        unknown = set(self.camera_keys) - set(visual)
+        unknown = [k for k in self.camera_keys if k not in visual]
         if unknown or not self.camera_keys:
-            raise ValueError(f"camera keys {sorted(unknown) or '[]'} not among {visual}")
+            raise CameraKeyError(f"camera keys {unknown or '[]'} not among {visual}")
         self._v3 = self.version.startswith("v3")
         self._episodes = self._read_episodes()
         self._tasks = self._read_tasks()
@@ -214,7 +228,7 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
             raise IndexError(i)
         rows = np.minimum(np.arange(i, i + self.horizon), self._last[i])
         episode = int(self._episode[i])
-        return FlowSample(
+        sample = FlowSample(
             images=np.stack([self._frame(k, i) for k in self.camera_keys]),
             state=self._state[i].copy(),
             instruction=self._tasks[int(self._task[i])],
@@ -222,6 +236,10 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
             cue=self._cues[episode].copy(),
             episode=episode,
         )
+        deploy = self._episodes.get(episode, {}).get("deploy_instruction")
+        if deploy is not None:  # an episode column ``cueflow export-lerobot`` writes
+            sample["deploy_instruction"] = str(deploy)
+        return sample
 
     def stats(self) -> dict[str, Any]:
         """``meta/stats.json`` ({} when absent)."""
