@@ -248,3 +248,81 @@ def test_aggregator_feeds_and_reads_from_two_threads() -> None:
     assert agg.counters["updated"] == fed
     assert len(seen) >= 20
     assert all(v == expected[0] for v in seen)
+
+
+BAD_CAN_IDS = [-1, 2**32, 2**63, -(2**63) - 1, 2**100]
+
+
+@pytest.mark.parametrize("can_id", BAD_CAN_IDS)
+def test_a_can_id_outside_u32_is_a_typed_error_naming_it(can_id: int) -> None:
+    agg = r.ArmStateAggregator()
+    named = rf"can_id {can_id}: not a CAN identifier"
+    batch = [(0x2A1, bytes.fromhex("0100010000000000"), 1.0), (can_id, bytes(8), 1.0)]
+    calls = [
+        lambda: r.decode_frame(can_id, bytes(8)),
+        lambda: r.encode_frame(can_id, {}),
+        lambda: r.Frame(can_id, {}),
+        lambda: r.NotOurs(can_id),
+        lambda: agg.feed(can_id, bytes(8), 1.0),
+        lambda: agg.feed_many(batch),
+    ]
+    for call in calls:
+        with pytest.raises(r.ValueRangeError, match=named):
+            call()
+    # Nothing was fed, not even the good first frame of the batch.
+    assert agg.counters["frames"] == 0 and agg.state(1.0).status is None
+    assert issubclass(r.ValueRangeError, r.CueflowError)
+    with pytest.raises(TypeError):  # a wrong type stays Python's usual signal
+        r.decode_frame("0x2A1", bytes(8))  # type: ignore[arg-type]
+
+
+def test_a_python_can_message_with_an_id_outside_u32_is_a_typed_error() -> None:
+    can = pytest.importorskip("can")
+    agg = r.ArmStateAggregator()
+    msg = can.Message(arbitration_id=0x2A1, data=bytes(8), is_extended_id=False, timestamp=1.0)
+    msg.arbitration_id = 2**32  # python-can checks IDs only when asked to
+    with pytest.raises(r.ValueRangeError, match=r"can_id 4294967296"):
+        agg.feed_message(msg)
+
+
+def test_an_integer_list_field_too_large_is_a_typed_error() -> None:
+    with pytest.raises(r.ValueRangeError, match="levels: integer too large"):
+        r.encode_frame(0x47A, {"levels": [2**63, 0, 0, 0, 0, 0]})
+
+
+@pytest.mark.parametrize(
+    ("can_id", "hexdata", "field"),
+    [
+        (0x474, "0105DCFA24CE4000", r"max_speed_radps = 52\.8 is outside \[0, 3\]"),
+        (0x474, "0105DCFA240BB900", r"max_speed_radps = 3\.001"),
+        (0x475, "0100AE01F5000000", r"max_acc_radps2 = 5\.01 is outside \[0, 5\]"),
+        (0x479, "80007FFF7FFF7FFF", r"linear_vel_mps = 32\.768 is outside \[0, 32\.766\]"),
+        (0x47D, "1146010000000000", r"pendant_gain_percent = 17 is outside \[100, 200\]"),
+        (0x47D, "6432010000000000", "max_stroke_mm"),
+        (0x47D, "6446000000000000", "pendant_friction"),
+    ],
+)
+def test_a_host_command_the_encoder_would_refuse_does_not_decode(
+    can_id: int, hexdata: str, field: str
+) -> None:
+    with pytest.raises(r.FrameDecodeError, match=field):
+        r.decode_frame(can_id, bytes.fromhex(hexdata))
+
+
+def test_replies_of_the_arm_are_readings_whatever_they_hold() -> None:
+    # 0x473 is laid out as 0x474: the same 52.8 rad/s is a reading, not an error.
+    limits = frame(0x473, "0105DCFA24CE4000")
+    assert limits["max_speed_radps"] == 52.8
+    assert limits.encode() == bytes.fromhex("0105DCFA24CE4000")
+    pendant = frame(0x47E, "1132000000000000")
+    assert (pendant["pendant_gain_percent"], pendant["max_stroke_mm"]) == (17, 50)
+    assert r.encode_frame(0x47E, pendant.fields) == bytes.fromhex("1132000000000000")
+    with pytest.raises(r.ValueRangeError, match="pendant_gain_percent"):
+        r.encode_frame(0x47D, pendant.fields)  # the setting keeps its range
+    agg = r.ArmStateAggregator()
+    assert feed_hex(agg, 0x473, "0105DCFA24CE4000", 1.0) == "updated"
+    with pytest.raises(r.FrameDecodeError):
+        feed_hex(agg, 0x474, "0105DCFA24CE4000", 1.0)
+    reading = agg.state(1.0).motor_limits[0]
+    assert reading is not None and reading["max_speed_radps"] == 52.8
+    assert agg.counters["decode_errors"] == 1

@@ -33,7 +33,7 @@ create_exception!(
     cueflow_rt._rust,
     FrameDecodeError,
     CueflowError,
-    "A CAN frame of a known ID is malformed (wrong DLC, bad checksum, impossible enum value)."
+    "A CAN frame of a known ID is malformed (wrong DLC, bad checksum, impossible enum value, a host command carrying a value outside the range its encoder accepts)."
 );
 create_exception!(cueflow_rt._rust, QueueMisuseError, CueflowError, "The action-chunk queue was used against its contract (wrong action size, a chunk from the future, ...).");
 

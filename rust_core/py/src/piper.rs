@@ -10,7 +10,7 @@ use std::sync::{Mutex, MutexGuard};
 use cueflow_core::piper::{
     self as core, CodecError, Decoded, FeedOutcome, Fields, GripperEnable, Value, WireEnum,
 };
-use pyo3::exceptions::PyTypeError;
+use pyo3::exceptions::{PyOverflowError, PyTypeError};
 use pyo3::prelude::*;
 use pyo3::types::{
     PyBool, PyByteArray, PyBytes, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple,
@@ -44,11 +44,35 @@ pub fn codec_err(e: CodecError) -> PyErr {
         | CodecError::NotEncodable { .. } => ValueRangeError::new_err(msg),
         CodecError::WrongLength { .. }
         | CodecError::BadChecksum { .. }
-        | CodecError::InvalidEnum { .. } => FrameDecodeError::new_err(msg),
+        | CodecError::InvalidEnum { .. }
+        | CodecError::ReadOutOfRange { .. } => FrameDecodeError::new_err(msg),
         // Misuse of the Python field interface: the usual Python signal for a bad argument.
         CodecError::MissingField { .. }
         | CodecError::WrongType { .. }
         | CodecError::UnknownField { .. } => PyTypeError::new_err(msg),
+    }
+}
+
+/// A CAN identifier argument. Python ints have no bound: one outside u32 (-1, 2**32, ...) is a
+/// `ValueRangeError` that names it, not the `OverflowError` of a plain `u32` argument.
+#[derive(Clone, Copy)]
+struct CanId(u32);
+
+impl<'a, 'py> FromPyObject<'a, 'py> for CanId {
+    type Error = PyErr;
+
+    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        match obj.extract::<u32>() {
+            Ok(id) => Ok(CanId(id)),
+            Err(e) if e.is_instance_of::<PyOverflowError>(obj.py()) => {
+                Err(ValueRangeError::new_err(format!(
+                    "can_id {}: not a CAN identifier (outside [0, 0x{:X}])",
+                    obj.str()?,
+                    u32::MAX
+                )))
+            }
+            Err(e) => Err(e),
+        }
     }
 }
 
@@ -222,7 +246,8 @@ fn py_to_value(key: &str, obj: &Bound<'_, PyAny>) -> PyResult<Value> {
             let ints = items
                 .iter()
                 .map(|i| i.extract::<i64>())
-                .collect::<PyResult<Vec<_>>>()?;
+                .collect::<PyResult<Vec<_>>>()
+                .map_err(|_| ValueRangeError::new_err(format!("{key}: integer too large")))?;
             return Ok(Value::Ints(ints));
         }
         let floats = items
@@ -307,10 +332,10 @@ impl Frame {
     /// Build the frame of `can_id` from fields (as `encode_frame`, without encoding yet).
     #[new]
     #[pyo3(signature = (can_id, fields=None, protocol=Protocol::V2))]
-    fn new(can_id: u32, fields: Option<&Bound<'_, PyAny>>, protocol: Protocol) -> PyResult<Self> {
+    fn new(can_id: CanId, fields: Option<&Bound<'_, PyAny>>, protocol: Protocol) -> PyResult<Self> {
         let f = dict_to_fields(fields)?;
         let p = protocol.into();
-        let inner = core::Frame::from_fields(can_id, &f, p).map_err(codec_err)?;
+        let inner = core::Frame::from_fields(can_id.0, &f, p).map_err(codec_err)?;
         Ok(Frame { inner, protocol: p })
     }
 
@@ -377,8 +402,8 @@ pub struct NotOurs {
 #[pymethods]
 impl NotOurs {
     #[new]
-    fn new(can_id: u32) -> Self {
-        NotOurs { can_id }
+    fn new(can_id: CanId) -> Self {
+        NotOurs { can_id: can_id.0 }
     }
     fn __repr__(&self) -> String {
         format!("NotOurs(0x{:03X})", self.can_id)
@@ -386,15 +411,17 @@ impl NotOurs {
 }
 
 /// Decode one received frame: a `Frame`, or `NotOurs` for IDs we do not decode. A malformed
-/// frame of a known ID raises `FrameDecodeError`.
+/// frame of a known ID raises `FrameDecodeError` (a host command carrying a value its encoder
+/// refuses included); a `can_id` outside u32 raises `ValueRangeError`.
 #[pyfunction]
 #[pyo3(signature = (can_id, data, protocol=Protocol::V2))]
 fn decode_frame(
     py: Python<'_>,
-    can_id: u32,
+    can_id: CanId,
     data: &Bound<'_, PyAny>,
     protocol: Protocol,
 ) -> PyResult<Py<PyAny>> {
+    let CanId(can_id) = can_id;
     let payload = Payload::from_py(data)?;
     let p = protocol.into();
     match core::decode(can_id, payload.bytes(), p).map_err(codec_err)? {
@@ -409,13 +436,13 @@ fn decode_frame(
 #[pyo3(signature = (can_id, fields=None, protocol=Protocol::V2))]
 fn encode_frame<'py>(
     py: Python<'py>,
-    can_id: u32,
+    can_id: CanId,
     fields: Option<&Bound<'py, PyAny>>,
     protocol: Protocol,
 ) -> PyResult<Bound<'py, PyBytes>> {
     let f = dict_to_fields(fields)?;
     let p = protocol.into();
-    let frame = core::Frame::from_fields(can_id, &f, p).map_err(codec_err)?;
+    let frame = core::Frame::from_fields(can_id.0, &f, p).map_err(codec_err)?;
     let raw = frame.encode(p).map_err(codec_err)?;
     Ok(PyBytes::new(py, raw.bytes()))
 }
@@ -892,10 +919,15 @@ impl ArmStateAggregator {
     /// Feed one received frame (`timestamp` in seconds, monotonic). Returns "updated",
     /// "ignored" (a command frame seen on the bus) or "not_ours". A malformed frame is counted
     /// and then raised as FrameDecodeError (NonFiniteError for a NaN timestamp); the state is
-    /// left as it was.
-    fn feed(&self, can_id: u32, data: &Bound<'_, PyAny>, timestamp: f64) -> PyResult<&'static str> {
+    /// left as it was. A `can_id` outside u32 is not a frame: ValueRangeError, nothing counted.
+    fn feed(
+        &self,
+        can_id: CanId,
+        data: &Bound<'_, PyAny>,
+        timestamp: f64,
+    ) -> PyResult<&'static str> {
         let payload = Payload::from_py(data)?;
-        let outcome = self.lock().feed(can_id, payload.bytes(), timestamp);
+        let outcome = self.lock().feed(can_id.0, payload.bytes(), timestamp);
         outcome.map(outcome_name).map_err(codec_err)
     }
 
@@ -908,7 +940,7 @@ impl ArmStateAggregator {
                 Err(_) => Ok(false),
             }
         };
-        let id: u32 = message.getattr("arbitration_id")?.extract()?;
+        let CanId(id) = message.getattr("arbitration_id")?.extract()?;
         let t: f64 = message.getattr("timestamp")?.extract()?;
         if flag("is_extended_id")? || flag("is_remote_frame")? || flag("is_error_frame")? {
             // Counted through the core so the counters stay consistent: any ID above 0x7FF
@@ -921,13 +953,15 @@ impl ArmStateAggregator {
         outcome.map(outcome_name).map_err(codec_err)
     }
 
-    /// Feed many `(can_id, data, timestamp)` frames without raising; returns the number of
-    /// decode errors among them (see `state().last_error`). Releases the GIL while decoding.
+    /// Feed many `(can_id, data, timestamp)` frames without raising on their contents; returns
+    /// the number of decode errors among them (see `state().last_error`). An item that is not
+    /// a frame at all (a CAN ID outside u32, a payload over 64 bytes, not a triple) raises
+    /// before anything is fed. Releases the GIL while decoding.
     fn feed_many(&self, py: Python<'_>, frames: &Bound<'_, PyAny>) -> PyResult<u64> {
         let mut batch: Vec<(u32, Payload, f64)> = Vec::new();
         for item in frames.try_iter()? {
             let item = item?;
-            let (id, data, t): (u32, Bound<'_, PyAny>, f64) = item.extract()?;
+            let (CanId(id), data, t): (CanId, Bound<'_, PyAny>, f64) = item.extract()?;
             batch.push((id, Payload::from_py(&data)?, t));
         }
         Ok(py.detach(|| {

@@ -7,6 +7,7 @@ use super::body::FrameBody;
 use super::codes::*;
 use super::error::{CodecError, Result};
 use super::fields::{name, opt, Fields, Value};
+use super::frame::ids::GRIPPER_PENDANT_SET;
 use super::protocol::{Mounting, MoveMode, Protocol};
 use super::units::*;
 
@@ -539,6 +540,8 @@ pub struct MotorLimitSet {
 
 impl MotorLimitSet {
     pub const MAX_SPEED_RADPS: f64 = 3.0;
+    /// [`Self::MAX_SPEED_RADPS`] in wire units (0.001 rad/s).
+    const MAX_SPEED_WIRE: u16 = 3_000;
 }
 
 fn put_opt_angle(d: &mut [u8; 8], at: usize, field: &'static str, v: Option<f64>) -> Result<()> {
@@ -571,9 +574,31 @@ fn get_opt_angle(d: &[u8; 8], at: usize) -> Option<f64> {
     (raw != UNCHANGED as i16).then(|| from_wire(raw as i64, DECIDEG_PER_RAD))
 }
 
-fn get_opt_u16(d: &[u8; 8], at: usize, scale: f64) -> Option<f64> {
+/// A u16 field of a received command, 0x7FFF = unchanged. A value above `max` (the encoder's
+/// limit, in wire units) is [`CodecError::ReadOutOfRange`]: a command we would refuse to send
+/// is not one to act on.
+fn get_opt_u16_in(
+    id: u32,
+    d: &[u8; 8],
+    at: usize,
+    field: &'static str,
+    scale: f64,
+    max: u16,
+) -> Result<Option<f64>> {
     let raw = get_u16(d, at);
-    (raw != UNCHANGED).then(|| from_wire(raw as i64, scale))
+    if raw == UNCHANGED {
+        return Ok(None);
+    }
+    if raw > max {
+        return Err(CodecError::ReadOutOfRange {
+            id,
+            field,
+            value: from_wire(raw as i64, scale),
+            min: 0.0,
+            max: from_wire(max as i64, scale),
+        });
+    }
+    Ok(Some(from_wire(raw as i64, scale)))
 }
 
 impl FrameBody for MotorLimitSet {
@@ -581,7 +606,8 @@ impl FrameBody for MotorLimitSet {
         d[0] = joint_motor("motor", self.motor as i64)?;
         put_opt_angle(d, 1, "max_angle_rad", self.max_angle_rad)?;
         put_opt_angle(d, 3, "min_angle_rad", self.min_angle_rad)?;
-        put_opt_u16(d, 5, "max_speed_radps", self.max_speed_radps, MILLI, 3_000)?;
+        let max = Self::MAX_SPEED_WIRE as i64;
+        put_opt_u16(d, 5, "max_speed_radps", self.max_speed_radps, MILLI, max)?;
         Ok(())
     }
     fn read(id: u32, _: u8, d: &[u8; 8], _: Protocol) -> Result<Self> {
@@ -589,7 +615,14 @@ impl FrameBody for MotorLimitSet {
             motor: joint_motor_rx(id, d[0])?,
             max_angle_rad: get_opt_angle(d, 1),
             min_angle_rad: get_opt_angle(d, 3),
-            max_speed_radps: get_opt_u16(d, 5, MILLI),
+            max_speed_radps: get_opt_u16_in(
+                id,
+                d,
+                5,
+                "max_speed_radps",
+                MILLI,
+                Self::MAX_SPEED_WIRE,
+            )?,
         })
     }
     fn to_fields(&self, _: Protocol, f: &mut Fields) {
@@ -622,6 +655,8 @@ pub struct JointConfig {
 
 impl JointConfig {
     pub const MAX_ACC_RADPS2: f64 = 5.0;
+    /// [`Self::MAX_ACC_RADPS2`] in wire units (0.01 rad/s²).
+    const MAX_ACC_WIRE: u16 = 500;
 }
 
 fn motor_or_all(field: &'static str, m: i64) -> Result<u8> {
@@ -636,7 +671,8 @@ impl FrameBody for JointConfig {
         d[0] = motor_or_all("motor", self.motor as i64)?;
         d[1] = ae_byte(self.set_zero);
         d[2] = ae_byte(self.apply_acc);
-        put_opt_u16(d, 3, "max_acc_radps2", self.max_acc_radps2, CENTI, 500)?;
+        let max = Self::MAX_ACC_WIRE as i64;
+        put_opt_u16(d, 3, "max_acc_radps2", self.max_acc_radps2, CENTI, max)?;
         d[5] = ae_byte(self.clear_errors);
         Ok(())
     }
@@ -652,7 +688,7 @@ impl FrameBody for JointConfig {
             motor: d[0],
             set_zero: ae_flag(id, "set_zero", d[1])?,
             apply_acc: ae_flag(id, "apply_acc", d[2])?,
-            max_acc_radps2: get_opt_u16(d, 3, CENTI),
+            max_acc_radps2: get_opt_u16_in(id, d, 3, "max_acc_radps2", CENTI, Self::MAX_ACC_WIRE)?,
             clear_errors: ae_flag(id, "clear_errors", d[5])?,
         })
     }
@@ -744,6 +780,10 @@ pub struct EndVelAccSet {
     pub angular_acc_radps2: Option<f64>,
 }
 
+/// The largest 0x479 value (wire units of 0.001): 0x7FFF means unchanged, and the u16 values
+/// above it are not sent.
+const END_VEL_ACC_MAX_WIRE: u16 = 0x7FFE;
+
 const END_VEL_ACC_NAMES: [&str; 4] = [
     "linear_vel_mps",
     "angular_vel_radps",
@@ -773,14 +813,18 @@ impl EndVelAccSet {
 impl FrameBody for EndVelAccSet {
     fn write(&self, _: Protocol, d: &mut [u8; 8]) -> Result<()> {
         for (i, v) in self.values().into_iter().enumerate() {
-            put_opt_u16(d, 2 * i, END_VEL_ACC_NAMES[i], v, MILLI, 0x7FFE)?;
+            let max = END_VEL_ACC_MAX_WIRE as i64;
+            put_opt_u16(d, 2 * i, END_VEL_ACC_NAMES[i], v, MILLI, max)?;
         }
         Ok(())
     }
-    fn read(_: u32, _: u8, d: &[u8; 8], _: Protocol) -> Result<Self> {
-        Ok(Self::from_values(std::array::from_fn(|i| {
-            get_opt_u16(d, 2 * i, MILLI)
-        })))
+    fn read(id: u32, _: u8, d: &[u8; 8], _: Protocol) -> Result<Self> {
+        let mut v = [None; 4];
+        for (i, slot) in v.iter_mut().enumerate() {
+            let name = END_VEL_ACC_NAMES[i];
+            *slot = get_opt_u16_in(id, d, 2 * i, name, MILLI, END_VEL_ACC_MAX_WIRE)?;
+        }
+        Ok(Self::from_values(v))
     }
     fn to_fields(&self, _: Protocol, f: &mut Fields) {
         for (i, v) in self.values().into_iter().enumerate() {
@@ -841,9 +885,12 @@ impl FrameBody for CrashLevels {
 
 /// 0x47D (set) and 0x47E (reply): gripper / teach-pendant parameters.
 ///
-/// Setting validates the documented ranges (gain 100-200 %, max stroke 0/70/100 mm, friction
-/// 1-10); a reply is read as it comes, since older firmware reports 0 for what it lacks
-/// (friction before fw 1.5-8, max stroke before it was ever configured).
+/// The setting (0x47D) has documented ranges: gain 100-200 %, max stroke 0/70/100 mm, friction
+/// 1-10. Encoding a 0x47D checks them ([`GripperPendant::check_setting`]), and so does decoding
+/// one (the emulator, playing the firmware, must not take a setting we would refuse to send).
+/// A reply (0x47E) is read and written as it comes, any byte: older firmware reports 0 for what
+/// it lacks (friction before fw 1.5-8, max stroke before it was ever configured), and configure
+/// compares the reply with what it wrote.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GripperPendant {
     pub pendant_gain_percent: u8,
@@ -852,30 +899,79 @@ pub struct GripperPendant {
     pub pendant_friction: u8,
 }
 
-impl FrameBody for GripperPendant {
-    fn write(&self, _: Protocol, d: &mut [u8; 8]) -> Result<()> {
-        d[0] = int_in(
+impl GripperPendant {
+    pub const GAIN_PERCENT: (u8, u8) = (100, 200);
+    pub const MAX_STROKE_SETTINGS_MM: [u8; 3] = [0, 70, 100];
+    pub const FRICTION: (u8, u8) = (1, 10);
+
+    /// The 0x47D ranges, as an encode-side error.
+    pub fn check_setting(&self) -> Result<()> {
+        let within = |field, value: u8, (lo, hi): (u8, u8)| {
+            int_in(field, value as i64, lo as i64, hi as i64).map(|_| ())
+        };
+        within(
             "pendant_gain_percent",
-            self.pendant_gain_percent as i64,
-            100,
-            200,
-        )? as u8;
-        if ![0, 70, 100].contains(&self.max_stroke_mm) {
+            self.pendant_gain_percent,
+            Self::GAIN_PERCENT,
+        )?;
+        if !Self::MAX_STROKE_SETTINGS_MM.contains(&self.max_stroke_mm) {
             return Err(CodecError::UnknownCode {
                 field: "max_stroke_mm",
                 code: self.max_stroke_mm as i64,
             });
         }
+        within("pendant_friction", self.pendant_friction, Self::FRICTION)
+    }
+
+    /// The 0x47D ranges, as a decode-side error of frame `id`.
+    fn check_received_setting(&self, id: u32) -> Result<()> {
+        let out_of = |field, value: u8, (lo, hi): (u8, u8)| {
+            if (lo..=hi).contains(&value) {
+                Ok(())
+            } else {
+                Err(CodecError::ReadOutOfRange {
+                    id,
+                    field,
+                    value: value as f64,
+                    min: lo as f64,
+                    max: hi as f64,
+                })
+            }
+        };
+        out_of(
+            "pendant_gain_percent",
+            self.pendant_gain_percent,
+            Self::GAIN_PERCENT,
+        )?;
+        if !Self::MAX_STROKE_SETTINGS_MM.contains(&self.max_stroke_mm) {
+            return Err(CodecError::InvalidEnum {
+                id,
+                field: "max_stroke_mm",
+                value: self.max_stroke_mm,
+            });
+        }
+        out_of("pendant_friction", self.pendant_friction, Self::FRICTION)
+    }
+}
+
+impl FrameBody for GripperPendant {
+    /// Any byte: [`Frame::encode`](super::Frame::encode) checks a 0x47D first.
+    fn write(&self, _: Protocol, d: &mut [u8; 8]) -> Result<()> {
+        d[0] = self.pendant_gain_percent;
         d[1] = self.max_stroke_mm;
-        d[2] = int_in("pendant_friction", self.pendant_friction as i64, 1, 10)? as u8;
+        d[2] = self.pendant_friction;
         Ok(())
     }
-    fn read(_: u32, _: u8, d: &[u8; 8], _: Protocol) -> Result<Self> {
-        Ok(GripperPendant {
+    fn read(id: u32, _: u8, d: &[u8; 8], _: Protocol) -> Result<Self> {
+        let g = GripperPendant {
             pendant_gain_percent: d[0],
             max_stroke_mm: d[1],
             pendant_friction: d[2],
-        })
+        };
+        if id == GRIPPER_PENDANT_SET {
+            g.check_received_setting(id)?;
+        }
+        Ok(g)
     }
     fn to_fields(&self, _: Protocol, f: &mut Fields) {
         f.push(

@@ -8,8 +8,8 @@ use thiserror::Error;
 /// Encode-side variants ([`CodecError::NonFinite`], [`CodecError::OutOfRange`],
 /// [`CodecError::UnknownCode`], [`CodecError::UnknownName`]) mean the caller asked for something
 /// the wire cannot carry. Decode-side variants ([`CodecError::WrongLength`],
-/// [`CodecError::BadChecksum`], [`CodecError::InvalidEnum`]) mean a frame of an ID we do decode
-/// arrived malformed. The field-access variants come from the generic field interface
+/// [`CodecError::BadChecksum`], [`CodecError::InvalidEnum`], [`CodecError::ReadOutOfRange`])
+/// mean a frame of an ID we do decode arrived malformed. The field-access variants come from the generic field interface
 /// ([`super::Fields`]) used by the Python bindings.
 #[derive(Clone, Debug, PartialEq, Error)]
 pub enum CodecError {
@@ -52,6 +52,16 @@ pub enum CodecError {
         field: &'static str,
         value: u8,
     },
+    /// A host command carrying a number outside the range its encoder accepts (see the policy
+    /// on out-of-range readings in [`super`]).
+    #[error("frame 0x{id:03X}: {field} = {value} is outside [{min}, {max}]")]
+    ReadOutOfRange {
+        id: u32,
+        field: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
     /// `encode` was asked for a CAN ID that is not in the catalogue.
     #[error("0x{id:03X} is not a frame this codec encodes")]
     NotEncodable { id: u32 },
@@ -77,6 +87,7 @@ impl CodecError {
             CodecError::WrongLength { .. }
                 | CodecError::BadChecksum { .. }
                 | CodecError::InvalidEnum { .. }
+                | CodecError::ReadOutOfRange { .. }
         )
     }
 }

@@ -407,6 +407,9 @@ impl Frame {
     /// Encode for the bus. Range and enum checks happen here; nothing is wrapped or clamped.
     pub fn encode(&self, protocol: Protocol) -> Result<RawFrame> {
         self.check_index()?;
+        if let Frame::GripperPendantSet(g) = self {
+            g.check_setting()?; // the reply 0x47E shares the layout and carries any byte
+        }
         let mut data = [0u8; 8];
         with_body!(self,
             b => b.write(protocol, &mut data)?,

@@ -27,6 +27,22 @@
 //! | MIT torque ±8 (code) vs ±18 (docstring) on V2 | ±8, 8 bit | the SDK's code is what firmware was tested against ([`mit`]) |
 //! | MIT rounding | truncation (the SDK's `int()`) | byte-identical output; decode returns the step centre |
 //! | 0x4AF: query or reply? | `01 00 00 00 00 00 00 00` is the query | text never starts with 0x01 + seven NULs ([`decode`]) |
+//!
+//! ## Out-of-range readings, per frame
+//!
+//! A frame can carry values our encoder refuses (0x474 has room for a 65 rad/s max speed, the
+//! setter's range is 0-3). What [`decode`] does with one depends on who sends the frame:
+//!
+//! | frames | sent by | an out-of-range value is | why |
+//! |---|---|---|---|
+//! | host configuration writes: 0x474 max speed (0-3 rad/s), 0x475 acceleration (0-5 rad/s²), 0x479 end velocity/acceleration (at most 32.766), 0x47D gain (100-200 %), max stroke (0/70/100 mm), friction (1-10) | the host only | an error ([`CodecError::ReadOutOfRange`], or `InvalidEnum` for the max stroke) | decoding one is playing the firmware (the emulator): it must not take a setting we would never send, nor answer it with a reply that no encoder can write. The bridge's receive filters drop these IDs, and where one gets through its drain counts it and goes on |
+//! | 0x159 gripper command | the host, and a leader arm on a shared bus | fine: read as it comes (a 6 N·m effort) | a real arm's frame must not become a decode error |
+//! | configuration replies: 0x473, 0x47C, 0x47E | the arm | fine: read as it comes, any value the bytes hold; their encoders (the emulator's) take the same range | a real arm's reply never faults the bridge's drain. Configure compares each reply with what it wrote, so a reply out of range (52.8 rad/s after writing 3) refuses the arm there (`FirmwareLimitsMismatchError`) |
+//! | feedback: 0x2A2-0x2A8, 0x251-0x256, 0x261-0x266 | the arm | fine: every field takes its whole wire range, both ways | no encoder limit is narrower than the field |
+//!
+//! Enumerated fields are different: a code the protocol does not define (0x2A1 arm status
+//! 0x10, 0x47B crash level 9) is `InvalidEnum` in every frame, a malformed frame that the
+//! aggregator counts and the bridge's drain skips.
 
 pub mod body;
 pub mod codes;

@@ -140,8 +140,9 @@ proptest! {
             Ok(Decoded::Frame(f)) => {
                 prop_assert_eq!(f.id(), id);
                 let fields = f.to_fields(p);
-                // Numeric fields are read leniently, so a decoded frame may be outside what we
-                // agree to send (e.g. a leader's 6 N·m gripper effort); then encode says so.
+                // Decoding is as strict as encoding (the policy in `super`), with one
+                // exception: 0x159, which a leader arm also sends, is read as it comes (e.g. a
+                // 6 N·m gripper effort); then encode says so.
                 match f.encode(p) {
                     Ok(raw) => {
                         prop_assert_eq!(raw.id, id);
@@ -155,7 +156,10 @@ proptest! {
                         prop_assert_eq!(decode(raw.id, raw.bytes(), p), Ok(Decoded::Frame(f)));
                         prop_assert_eq!(Frame::from_fields(id, &fields, p), Ok(f));
                     }
-                    Err(e) => prop_assert!(!e.is_decode_error(), "{e:?}"),
+                    Err(e) => {
+                        prop_assert!(!e.is_decode_error(), "{e:?}");
+                        prop_assert_eq!(id, 0x159, "0x{:03X} {:02X?} decodes, but {:?}", id, data, e);
+                    }
                 }
             }
         }

@@ -873,3 +873,153 @@ fn hand_made_frames_with_a_bad_index_are_refused_not_panicking() {
         );
     }
 }
+
+/// The per-frame policy on out-of-range readings (module docs of [`super`]).
+#[test]
+fn host_commands_decode_only_what_they_encode() {
+    let err = |id: u32, data: &str| decode(id, &hex(data), Protocol::V2).unwrap_err();
+    // 0x474: max speed 0xCE40 = 52.8 rad/s, the setter takes 0-3 rad/s.
+    let e = err(0x474, "01 05 DC FA 24 CE 40 00");
+    assert!(e.is_decode_error());
+    assert_eq!(
+        e,
+        CodecError::ReadOutOfRange {
+            id: 0x474,
+            field: "max_speed_radps",
+            value: 52.8,
+            min: 0.0,
+            max: 3.0
+        }
+    );
+    assert_eq!(
+        e.to_string(),
+        "frame 0x474: max_speed_radps = 52.8 is outside [0, 3]"
+    );
+    let Frame::MotorLimitSet(m) = decoded(0x474, "01 05 DC FA 24 0B B8 00") else {
+        panic!()
+    };
+    assert_eq!(m.max_speed_radps, Some(3.0));
+    assert!(matches!(
+        err(0x474, "01 05 DC FA 24 0B B9 00"),
+        CodecError::ReadOutOfRange { .. }
+    ));
+    let Frame::MotorLimitSet(m) = decoded(0x474, "06 7F FF 7F FF 7F FF 00") else {
+        panic!()
+    };
+    assert_eq!(m.max_speed_radps, None); // 0x7FFF: unchanged, not 32.767 rad/s
+                                         // 0x475: acceleration 5.01 rad/s², the setter takes 0-5.
+    assert!(matches!(
+        err(0x475, "01 00 AE 01 F5 00 00 00"),
+        CodecError::ReadOutOfRange {
+            field: "max_acc_radps2",
+            ..
+        }
+    ));
+    check(
+        Frame::JointConfig(JointConfig {
+            motor: 1,
+            set_zero: false,
+            apply_acc: true,
+            max_acc_radps2: Some(5.0),
+            clear_errors: false,
+        }),
+        0x475,
+        "01 00 AE 01 F4 00 00 00",
+    );
+    // 0x479: 0x8000 = 32.768 m/s is above the largest value sent (0x7FFE = 32.766).
+    assert!(matches!(
+        err(0x479, "80 00 7F FF 7F FF 7F FF"),
+        CodecError::ReadOutOfRange {
+            field: "linear_vel_mps",
+            ..
+        }
+    ));
+    assert!(matches!(
+        err(0x479, "7F FF 7F FF 7F FF FF FF"),
+        CodecError::ReadOutOfRange {
+            field: "angular_acc_radps2",
+            ..
+        }
+    ));
+    let Frame::EndVelAccSet(v) = decoded(0x479, "7F FE 7F FF 7F FF 7F FF") else {
+        panic!()
+    };
+    assert_eq!(v.linear_vel_mps, Some(32.766));
+    // 0x47D: gain 17 % (100-200), max stroke 50 mm (0/70/100), friction 0 (1-10).
+    assert!(matches!(
+        err(0x47D, "11 46 01 00 00 00 00 00"),
+        CodecError::ReadOutOfRange {
+            field: "pendant_gain_percent",
+            value: 17.0,
+            ..
+        }
+    ));
+    assert!(matches!(
+        err(0x47D, "64 32 01 00 00 00 00 00"),
+        CodecError::InvalidEnum {
+            field: "max_stroke_mm",
+            value: 50,
+            ..
+        }
+    ));
+    assert!(matches!(
+        err(0x47D, "64 46 00 00 00 00 00 00"),
+        CodecError::ReadOutOfRange {
+            field: "pendant_friction",
+            ..
+        }
+    ));
+    let pendant = GripperPendant {
+        pendant_gain_percent: 17,
+        max_stroke_mm: 70,
+        pendant_friction: 1,
+    };
+    assert!(matches!(
+        Frame::GripperPendantSet(pendant).encode(Protocol::V2),
+        Err(CodecError::OutOfRange {
+            field: "pendant_gain_percent",
+            ..
+        })
+    ));
+}
+
+#[test]
+fn replies_and_feedback_are_read_as_they_come() {
+    // 0x473 with a 52.8 rad/s max speed: a reading, which configure compares with its write.
+    check(
+        Frame::MotorLimits(MotorLimits {
+            motor: 1,
+            max_angle_rad: 1500.0 / units::DECIDEG_PER_RAD,
+            min_angle_rad: -1500.0 / units::DECIDEG_PER_RAD,
+            max_speed_radps: 52.8,
+        }),
+        0x473,
+        "01 05 DC FA 24 CE 40 00",
+    );
+    // 0x47E with a 17 % gain, a 50 mm max stroke and friction 0: read, and the emulator can
+    // send it.
+    check(
+        Frame::GripperPendant(GripperPendant {
+            pendant_gain_percent: 17,
+            max_stroke_mm: 50,
+            pendant_friction: 0,
+        }),
+        0x47E,
+        "11 32 00 00 00 00 00 00",
+    );
+    // 0x159 is also a leader arm's frame: a 6 N·m effort decodes (and we would not send it).
+    let Frame::GripperCtrl(g) = decoded(0x159, "00 00 C3 50 17 70 01 00") else {
+        panic!()
+    };
+    assert_eq!(g.effort_nm, 6.0);
+    // In the aggregator, the reply updates the state; the out-of-range command is a counted
+    // decode error that changes nothing.
+    let mut agg = ArmStateAggregator::new(Protocol::V2);
+    let reply = hex("01 05 DC FA 24 CE 40 00");
+    assert_eq!(agg.feed(0x473, &reply, 1.0), Ok(FeedOutcome::Updated));
+    assert!(agg.feed(0x474, &reply, 2.0).unwrap_err().is_decode_error());
+    let s = agg.state(3.0);
+    let limits = s.motor_limits[0].unwrap();
+    assert_eq!((limits.value.max_speed_radps, limits.age_s), (52.8, 2.0));
+    assert_eq!((s.counters.updated, s.counters.decode_errors), (1, 1));
+}
