@@ -293,6 +293,30 @@ def test_firmware_limits_that_do_not_read_back_are_refused(rig: Rig) -> None:
     assert not {i for _, i, _ in rig.frames()} & {0x471, 0x151, 0x155}
 
 
+def test_a_limit_read_back_outside_the_setters_range_is_refused(rig: Rig) -> None:
+    # The arm answers 0x472 with a max speed the 0x474 setter cannot take (52.8 rad/s, range
+    # 0-3). The codec reads the reply as it comes, so the drain keeps it; the comparison refuses.
+    rig.emulator.faults.reply_fields[0x473] = {"max_speed_radps": 52.8}
+    with pytest.raises(
+        FirmwareLimitsMismatchError, match=r"joint1 max speed: wrote 1\.5000, read 52\.8000"
+    ):
+        rig.bridge.configure()
+    assert rig.bridge.state is BridgeState.UNCONFIGURED
+    assert rig.bridge.link.decode_errors == 0
+    assert not {i for _, i, _ in rig.frames()} & {0x471, 0x151, 0x155}
+
+
+def test_a_pendant_gain_read_back_outside_its_range_is_refused(rig: Rig) -> None:
+    # 0x47E with a 17 % gain (the 0x47D setter takes 100-200): configure wrote 100.
+    rig.emulator.faults.reply_fields[0x47E] = {"pendant_gain_percent": 17}
+    with pytest.raises(
+        FirmwareLimitsMismatchError, match="gripper pendant gain: wrote 100 %, read 17 %"
+    ):
+        rig.bridge.configure()
+    assert rig.bridge.state is BridgeState.UNCONFIGURED
+    assert rig.bridge.link.decode_errors == 0
+
+
 # A pose the limp emulated arm keeps (every gravity torque well under the joints' stiction),
 # inside the safe limits and clear of the keep-out boxes: upper arm up, forearm folded back.
 BALANCED_Q = [0.0, 1.4, -2.8, 0.0, 0.0, 0.0]

@@ -202,6 +202,29 @@ def test_configuration_is_written_and_read_back(
     assert state.motor_limits[0] is None  # only what was asked for is answered
 
 
+def test_a_setting_our_encoder_refuses_is_not_taken(rig: Rig) -> None:
+    # Raw frames, past our encoder: a 52.8 rad/s max speed (0x474 takes 0-3) and a 17 % pendant
+    # gain (0x47D takes 100-200). The emulator counts them as malformed, acks neither, and keeps
+    # answering with what it had (it used to store the gain, then fail encoding the 0x47E reply).
+    def send_raw(can_id: int, hexdata: str) -> None:
+        data = bytes.fromhex(hexdata)
+        rig.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    before = rig.emulator.dynamics.firmware_max_speed[0]
+    send_raw(0x474, "01 05 DC FA 24 CE 40 00")
+    send_raw(0x47D, "11 46 01 00 00 00 00 00")
+    rig.send(0x472, {"motor": 1, "kind": "angle_and_speed"})
+    rig.send(0x477, {"query": "gripper_pendant"})
+    state = rig.wait(lambda s: s.motor_limits[0] is not None and s.gripper_pendant is not None)
+    assert rig.emulator.counters.decode_errors == 2
+    limits, pendant = state.motor_limits[0], state.gripper_pendant
+    assert limits is not None and limits["max_speed_radps"] == pytest.approx(before)
+    assert pendant is not None and pendant["pendant_gain_percent"] == 100
+    assert pendant["max_stroke_mm"] == 0
+    acked = {f["command_low"] for f in decoded(rig, 0x476)}
+    assert not acked & {0x74, 0x7D}
+
+
 def test_estop_descends_and_reset_drops_and_needs_two_enables(
     rig: Rig,
 ) -> None:

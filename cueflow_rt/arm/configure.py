@@ -6,6 +6,10 @@
 3. The firmware-side limits are written (0x474 angle and speed, 0x475 acceleration, 0x47A crash
    protection, 0x47D gripper max stroke) and read back (0x473, 0x47C, 0x47B, 0x47E), so the arm
    itself enforces a second layer under the bridge's own limits.
+
+The codec reads the replies as they come, whatever the bytes hold (a reply of the real arm must
+never fault the drain), so a reply outside what the setters accept (a 52.8 rad/s max speed after
+writing 3) is a reading like any other, and it is this comparison that refuses it.
 """
 
 from __future__ import annotations
@@ -30,6 +34,9 @@ N_JOINTS = 6
 ANGLE_TOLERANCE = 0.1 * 3.141592653589793 / 180.0
 SPEED_TOLERANCE = 1e-3
 ACCELERATION_TOLERANCE = 1e-2
+# 0x47D's other two bytes, written as piper-sdk's defaults.
+PENDANT_GAIN_PERCENT = 100
+PENDANT_FRICTION = 1
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,8 @@ class FirmwareLimitsReadBack:
     max_acceleration: tuple[float, ...]
     crash_levels: tuple[int, ...]
     gripper_max_stroke_mm: int
+    pendant_gain_percent: int
+    pendant_friction: int  # 0 on firmware without the setting (before S-V1.5-8)
 
 
 def wait_for_feedback(link: ArmLink, profile: ArmProfile, timeout: float) -> ArmState:
@@ -111,9 +120,9 @@ def write_firmware_limits(
     link.send_fields(
         0x47D,
         {
-            "pendant_gain_percent": 100,
+            "pendant_gain_percent": PENDANT_GAIN_PERCENT,
             "max_stroke_mm": grip.max_stroke_setting_mm,
-            "pendant_friction": 1,
+            "pendant_friction": PENDANT_FRICTION,
         },
     )
     link.drain()  # replies already queued are older than the write: drained before the stamp
@@ -157,6 +166,8 @@ def _read_back(state: ArmState) -> FirmwareLimitsReadBack:
         max_acceleration=tuple(number(r, "max_acc_radps2") for r in acc),
         crash_levels=tuple(int(v) for v in numbers(state.crash_levels, "levels")),
         gripper_max_stroke_mm=int(number(state.gripper_pendant, "max_stroke_mm")),
+        pendant_gain_percent=int(number(state.gripper_pendant, "pendant_gain_percent")),
+        pendant_friction=int(number(state.gripper_pendant, "pendant_friction")),
     )
 
 
@@ -179,6 +190,14 @@ def _compare(read: FirmwareLimitsReadBack, profile: ArmProfile) -> None:
         wrong.append(
             f"gripper max stroke: wrote {profile.gripper.max_stroke_setting_mm} mm, "
             f"read {read.gripper_max_stroke_mm} mm"
+        )
+    if read.pendant_gain_percent != PENDANT_GAIN_PERCENT:
+        wrong.append(
+            f"gripper pendant gain: wrote {PENDANT_GAIN_PERCENT} %, read {read.pendant_gain_percent} %"
+        )
+    if read.pendant_friction not in (0, PENDANT_FRICTION):  # 0: firmware without the setting
+        wrong.append(
+            f"gripper pendant friction: wrote {PENDANT_FRICTION}, read {read.pendant_friction}"
         )
     if wrong:
         raise FirmwareLimitsMismatchError(

@@ -29,7 +29,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from types import FrameType, TracebackType
 
@@ -62,6 +62,9 @@ class EmulatorFaults:
     silent_ids: frozenset[int] = frozenset()  # these feedback IDs are never sent
     feedback_delay_s: float = 0.0  # every feedback frame leaves this much later
     ignore_limit_writes: bool = False  # 0x474 is acked but not applied (a read-back mismatch)
+    # Fields replaced in the configuration replies (0x473, 0x47C, 0x47B, 0x47E), by CAN ID: a
+    # firmware that reads back something other than what was written, out of range included.
+    reply_fields: dict[int, dict[str, object]] = field(default_factory=dict)
 
 
 @dataclass
@@ -367,18 +370,21 @@ class PiperEmulator:
                     "min_angle_rad": float(d.firmware_lower[j]),
                     "max_speed_radps": float(d.firmware_max_speed[j]),
                 }
-                out.append((0x473, encode_frame(0x473, fields)))
+                out.append(self._reply(0x473, fields))
             else:
                 fields = {"motor": j + 1, "max_acc_radps2": float(d.firmware_max_acceleration[j])}
-                out.append((0x47C, encode_frame(0x47C, fields)))
+                out.append(self._reply(0x47C, fields))
         return out
 
     def _param_replies(self, query: str) -> list[tuple[int, bytes]]:
         if query == "crash_levels":
-            return [(0x47B, encode_frame(0x47B, {"levels": self._crash_levels})), _ack(0x77)]
+            return [self._reply(0x47B, {"levels": self._crash_levels}), _ack(0x77)]
         if query == "gripper_pendant":
-            return [(0x47E, encode_frame(0x47E, dict(self._pendant))), _ack(0x77)]
+            return [self._reply(0x47E, dict(self._pendant)), _ack(0x77)]
         return [_ack(0x77)]
+
+    def _reply(self, can_id: int, fields: Mapping[str, object]) -> tuple[int, bytes]:
+        return can_id, encode_frame(can_id, {**fields, **self.faults.reply_fields.get(can_id, {})})
 
 
 def _ack(command_low: int) -> tuple[int, bytes]:
