@@ -1,7 +1,9 @@
 //! Host → arm frames (what the bridge sends; the emulator decodes them, and a leader arm sends
 //! 0x151/0x155-0x157/0x159 on a shared bus).
 //!
-//! Reserved bytes are written as zero and ignored when reading.
+//! Reserved bytes are written as zero and ignored when reading. A received configuration write
+//! (0x474, 0x475, 0x479, 0x47D) carrying a value its encoder refuses is a decode error; 0x159,
+//! which a leader arm sends too, is read as it comes (the policy table is in [`super`]).
 
 use super::body::FrameBody;
 use super::codes::*;
