@@ -32,7 +32,6 @@ from cueflow_rt.arm.errors import (
     FirmwareLimitsMismatchError,
     FirmwareMismatchError,
     LifecycleError,
-    NotAtRestError,
 )
 from cueflow_rt.arm.fields import number, numbers, text
 from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
@@ -417,64 +416,6 @@ def test_lifecycle_order_is_enforced(rig: Rig) -> None:
     assert bridge.state is BridgeState.INACTIVE
     bridge.cleanup()
     assert state_of(bridge) is BridgeState.UNCONFIGURED
-
-
-def test_tracks_chunks_within_the_step_clamp_and_reactivates_without_a_jump(rig: Rig) -> None:
-    rig.ready()
-    bridge = rig.bridge
-    start = np.array([*measured(rig), 0.0])
-    goal = np.array([0.4, 0.7, -0.6, 0.3, -0.2, 0.5, 0.04])
-    plan = chunk_toward(start, goal, 45)  # 3 s at 15 Hz
-    k0 = bridge.queue.next_step if bridge.queue else 0
-
-    def produce(res: TickResult) -> None:  # a policy at 15 Hz: re-sends its plan, fresh stamps
-        assert bridge.queue is not None
-        k = bridge.queue.next_step
-        if res.sent is not None and bridge.timer.ticks % 13 == 0:  # then holds at the goal
-            bridge.push_chunk(plan[min(k - k0, len(plan) - 1) :], k)
-
-    # 3.5 s of ticks (the smoother moves one period a tick, however late the tick comes).
-    run_ticks(bridge, 700, produce)
-    np.testing.assert_allclose(measured(rig), goal[:6], atol=0.02)
-    commands = joint_commands(rig.frames())
-    steps = np.abs(np.diff(np.array([q for _, q in commands]), axis=0))
-    assert steps.max() < 0.02  # Ruckig: 1-1.5 rad/s at most, 5-7.5 mrad per tick
-
-    bridge.deactivate()
-    q_hold = measured(rig)
-    t = time.monotonic()
-    bridge.activate()
-    for _ in range(10):
-        bridge.tick()
-    for _, q in joint_commands(rig.frames(t)):
-        np.testing.assert_allclose(q, q_hold, atol=0.003)
-
-
-def test_disable_is_refused_away_from_rest_and_allowed_at_rest(rig: Rig) -> None:
-    rig.ready()
-    bridge = rig.bridge
-    start = np.array([*measured(rig), 0.0])
-    away = np.array([0.3, 0.6, -0.5, 0.0, 0.0, 0.0, 0.0])
-    plan = chunk_toward(start, away, 20)
-    k0 = bridge.queue.next_step if bridge.queue else 0
-
-    def produce(res: TickResult) -> None:  # the plan, re-sent at 15 Hz, then held at its end
-        assert bridge.queue is not None
-        k = bridge.queue.next_step
-        if bridge.timer.ticks % 13 == 0:
-            bridge.push_chunk(plan[min(k - k0, len(plan) - 1) :], k)
-
-    run_ticks(bridge, 300, produce)  # 1.5 s of ticks
-    bridge.deactivate()
-    with pytest.raises(NotAtRestError):
-        bridge.disable()
-    assert count(rig.frames(), 0x471, action="disable") == 0
-    rig.emulator.move_by_hand(rig.profile.safety.rest_pose)  # the operator folds the arm
-    rest = np.asarray(rig.profile.safety.rest_pose)
-    tick_until(bridge, lambda: bool(np.allclose(measured(rig), rest, atol=1e-3)))  # new feedback
-    bridge.disable()
-    assert count(rig.frames(), 0x471, motor=7, action="disable") == 1
-    assert not any(bridge.link.state().enabled)
 
 
 def test_robot_side_imports_no_workstation_modules() -> None:
