@@ -115,7 +115,7 @@ def test_geometric_baseline_plans_from_pixels_not_from_the_world(recorder: Recor
         for a, b in zip(x, y, strict=True)
     )
     with pytest.raises(ValueError, match="pixel"):
-        from cueflow_rt.grounding import OracleBackend
+        from cueflow_rt.sim.oracle import OracleBackend
 
         oracle = OracleBackend(
             s.world, recorder.renderer.render(s.world, s.third_person.camera(0), with_ids=True)

@@ -11,13 +11,14 @@ import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.bench.grounding import tag_occlusion
+from cueflow_rt.domain import Descriptor
 from cueflow_rt.grounding.digits import find_tags, read_glyph, scan_tags
 from cueflow_rt.grounding.instruction import TargetSpec
 from cueflow_rt.grounding.offline import OfflineBackend
-from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.types import Ambiguous, Grounded, NotFound
 from cueflow_rt.sim.geometry import Pose
-from cueflow_rt.sim.objects import Bag, BagSpec, Descriptor
+from cueflow_rt.sim.objects import Bag, BagSpec
+from cueflow_rt.sim.oracle import OracleBackend
 from cueflow_rt.sim.render import Frame, Renderer, RenderOptions
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.domain import Descriptor
 from cueflow_rt.sim.camera import Camera, Intrinsics
 from cueflow_rt.sim.geometry import Pose, look_at
-from cueflow_rt.sim.objects import Descriptor
 from cueflow_rt.sim.render import ARM_ID, Renderer
 from cueflow_rt.sim.scene import Setting, Viewpoint, wrist_camera
 from cueflow_rt.sim.setup import CameraSetup, build_scene

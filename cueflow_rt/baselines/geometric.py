@@ -31,13 +31,14 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.domain import Descriptor
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend, TargetMask
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.camera import Camera
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
 from cueflow_rt.sim.geometry import Pose
-from cueflow_rt.sim.objects import ArmState, Bag, BagSpec, Descriptor, DropBox, WorldState
+from cueflow_rt.sim.objects import ArmState, Bag, BagSpec, DropBox, WorldState
 from cueflow_rt.sim.scene import Scene
 
 FloatArray = npt.NDArray[np.float64]

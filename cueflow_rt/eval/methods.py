@@ -29,11 +29,11 @@ import numpy.typing as npt
 
 from cueflow_rt.eval.phase import STRENGTH_NAMES, ConstantRule, StrengthRule, strength_rule
 from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
-from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import GroundingBackend
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
+from cueflow_rt.sim.oracle import OracleBackend, bag_matches
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.adapter import cue_config_for
@@ -166,8 +166,6 @@ class ExpertMethod:
 
 
 def _bag_named_by(scene: Scene, instruction: str) -> str | None:
-    from cueflow_rt.grounding.oracle import bag_matches
-
     parsed = parse_instruction(instruction)
     if isinstance(parsed, ParseFailure):
         return None

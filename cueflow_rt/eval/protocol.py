@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cueflow_rt.domain import TARGET_DESCRIPTORS
 from cueflow_rt.grounding.templates import (
     NUMBER_WORDS,
     PAPER_DESCRIPTOR_TEMPLATES,
@@ -38,7 +39,7 @@ from cueflow_rt.grounding.templates import (
     PARAPHRASE_TAG_TEMPLATES,
 )
 from cueflow_rt.sim.objects import Bag
-from cueflow_rt.sim.scene import TARGET_DESCRIPTORS, Scene, Setting, Viewpoint
+from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
 
 if TYPE_CHECKING:
     from cueflow_rt.sim.setup import CameraSetup

@@ -1,9 +1,9 @@
 """System 2: instruction parsing and rewriting, grounding backends, and the spatial cue.
 
 ``parse_instruction`` turns a request into a ``TargetSpec`` plus the standardized command; a
-``GroundingBackend`` (``OfflineBackend`` from pixels; ``OracleBackend`` from the simulator, for
-training and labelled oracle rows; ``grounding.vlm.VlmBackend``, a VLM plus a segmenter from
-local weights) returns ``Grounded``, ``NotFound`` or ``Ambiguous``; ``make_cue`` maps the mask
+``GroundingBackend`` (``OfflineBackend`` from pixels; ``sim.oracle.OracleBackend`` from the
+simulator's state, for training and labelled oracle rows; ``grounding.vlm.VlmBackend``, a VLM
+plus a segmenter from local weights) returns ``Grounded``, ``NotFound`` or ``Ambiguous``; ``make_cue`` maps the mask
 through the policy's ``PolicyImageTransform`` onto its patch grid.
 
 ``ground_instruction`` does all of it in one call and returns ``CueReady`` or ``NoCue``.
@@ -34,7 +34,6 @@ from cueflow_rt.grounding.instruction import (
     parse_instruction,
 )
 from cueflow_rt.grounding.offline import OfflineBackend, OfflineConfig
-from cueflow_rt.grounding.oracle import OracleBackend
 from cueflow_rt.grounding.system2 import CueReady, NoCue, NoCueKind, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import (
@@ -62,7 +61,6 @@ __all__ = [
     "NotFound",
     "OfflineBackend",
     "OfflineConfig",
-    "OracleBackend",
     "ParseFailure",
     "ParseFailureKind",
     "ParsedInstruction",

@@ -14,7 +14,7 @@ import enum
 import re
 from dataclasses import dataclass
 
-from cueflow_rt.sim.scene import Setting
+from cueflow_rt.domain import Setting
 
 # The fixed training command. The fine-tuning demonstrations and the rewriting both use it, so
 # they cannot drift apart.

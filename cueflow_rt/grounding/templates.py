@@ -9,7 +9,7 @@ table of the paper's sentences.
 
 from __future__ import annotations
 
-from cueflow_rt.sim.scene import Setting
+from cueflow_rt.domain import Setting
 
 # {d}: a descriptor word (black / plastic for setting I, red / brown for setting II).
 PAPER_DESCRIPTOR_TEMPLATES: tuple[str, ...] = (

@@ -7,26 +7,14 @@ mutable state objects so a step (or a test moving the target mid-episode) change
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from cueflow_rt.domain import Descriptor
 from cueflow_rt.sim.geometry import Array, Cuboid, Pose
 
 RGB = tuple[int, int, int]
-
-
-class Descriptor(enum.Enum):
-    """What a user may call a bag. BLACK and PLASTIC are the fine-tuning bags (setting I), RED and
-    BROWN unseen bags with words the base policy knows (setting II), TAGGED the order-number bags
-    (setting III: unseen objects, novel language)."""
-
-    BLACK = "black"
-    PLASTIC = "plastic"
-    RED = "red"
-    BROWN = "brown"
-    TAGGED = "tagged"
 
 
 # Base colours (RGB). Chosen so that no two descriptor classes, the arm, the table, the crate and

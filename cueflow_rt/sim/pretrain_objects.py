@@ -13,7 +13,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from cueflow_rt.sim.objects import RGB, Bag, BagSpec, Descriptor
+from cueflow_rt.domain import Descriptor
+from cueflow_rt.sim.objects import RGB, Bag, BagSpec
 from cueflow_rt.sim.scene import Scene
 
 # Colour words the policy's tokenizer knows; red and brown (setting II's words) drawn twice as

@@ -17,6 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# Setting is re-exported: scenes are built per setting, and their callers name both together.
+from cueflow_rt.domain import TARGET_DESCRIPTORS, Descriptor
+from cueflow_rt.domain import Setting as Setting
 from cueflow_rt.sim.camera import Camera, Intrinsics
 from cueflow_rt.sim.geometry import Array, Cuboid, Pose, rot_z, rpy_matrix, small_rotation
 from cueflow_rt.sim.objects import (
@@ -26,28 +29,14 @@ from cueflow_rt.sim.objects import (
     BagSpec,
     Clutter,
     ClutterItem,
-    Descriptor,
     DropBox,
     WorldState,
 )
 
 
-class Setting(enum.Enum):
-    I = "I"  # noqa: E741 - the paper's name
-    II = "II"
-    III = "III"
-
-
 class Viewpoint(enum.Enum):
     TRAINING = "training"
     MOBILE_BASE = "mobile_base"
-
-
-TARGET_DESCRIPTORS: dict[Setting, tuple[Descriptor, ...]] = {
-    Setting.I: (Descriptor.BLACK, Descriptor.PLASTIC),
-    Setting.II: (Descriptor.RED, Descriptor.BROWN),
-    Setting.III: (Descriptor.TAGGED,),
-}
 
 
 @dataclass(frozen=True)

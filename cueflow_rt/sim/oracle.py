@@ -1,4 +1,5 @@
-"""The ground-truth backend (an ORACLE): reads the simulator's state and id buffer, not pixels.
+"""The ground-truth grounding backend (an ORACLE): reads the simulator's state and id buffer, not
+pixels. It lives with the simulator it reads; System 2 knows it only as a ``GroundingBackend``.
 
 For training cues, dataset target masks and oracle rows in evaluations, which must say so. The
 masks are what the camera sees of the object (occlusion included), the same quantity the
@@ -7,6 +8,7 @@ pixel-based backends estimate.
 
 from __future__ import annotations
 
+from cueflow_rt.domain import Descriptor
 from cueflow_rt.grounding.instruction import TargetSpec
 from cueflow_rt.grounding.types import (
     Ambiguous,
@@ -16,7 +18,7 @@ from cueflow_rt.grounding.types import (
     RgbImage,
     TargetMask,
 )
-from cueflow_rt.sim.objects import Bag, Descriptor, WorldState
+from cueflow_rt.sim.objects import Bag, WorldState
 from cueflow_rt.sim.render import Frame
 
 
