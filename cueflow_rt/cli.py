@@ -85,7 +85,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 # Two-word commands: `cueflow train base`, `cueflow train adapter`.
 GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
     "train": {
-        "base": ("cueflow_rt.policy.train", "train_base_main", "pretrain or fine-tune the base"),
+        "base": ("cueflow_rt.cli", "train_base_main", "pretrain or fine-tune the base"),
         "adapter": (
             "cueflow_rt.steer.train",
             "train_adapter_main",
@@ -98,6 +98,16 @@ GROUPS: dict[str, dict[str, tuple[str, str, str]]] = {
 def _load(module: str, function: str) -> Callable[[list[str]], int]:
     entry: Callable[[list[str]], int] = getattr(importlib.import_module(module), function)
     return entry
+
+
+def train_base_main(argv: list[str]) -> int:
+    """``cueflow train base``: the base trainer, with the baselines' objectives as its flags
+    (``--visual-prompt``). Composed here, above both: the policy does not import the baselines."""
+    # Inside the function, as every command's module is: they load torch.
+    from cueflow_rt.baselines.visual_prompt import VisualPromptOption
+    from cueflow_rt.policy.train import train_base_main as train
+
+    return train(argv, [VisualPromptOption()])
 
 
 def run_benchmarks(argv: list[str]) -> int:

@@ -223,14 +223,14 @@ def test_train_base_visual_prompt_tiny_run_and_its_method(
 
 
 def test_visual_prompt_training_resumes_exactly_and_differs_from_plain(tmp_path: Path) -> None:
-    from cueflow_rt.baselines.visual_prompt import load_head
+    from cueflow_rt.baselines.visual_prompt import VisualPromptObjective, load_head
     from cueflow_rt.policy.loop import LoopConfig
     from cueflow_rt.policy.train import BaseTrainConfig, train_base
 
     cfg = tiny_base_config()
     ds = SyntheticFlowDataset(cfg, episodes=4, frames_per_episode=2)
     loop = LoopConfig(steps=4, batch_size=4, lr=1e-3, warmup_steps=1, save_every=100)
-    vp = BaseTrainConfig(loop=loop, visual_prompt=True, grounding_weight=0.5)
+    vp = BaseTrainConfig(loop=loop, objective=VisualPromptObjective(grounding_weight=0.5))
     straight = train_base(ds, cfg, vp, tmp_path / "straight")
     train_base(ds, cfg, vp, tmp_path / "resumed", stop_after=2)
     resumed = train_base(ds, cfg, vp, tmp_path / "resumed")

@@ -137,7 +137,7 @@ def test_entry_functions_smoke(tmp_path: Path) -> None:
 
 def test_generic_prompt_replacement_never_silently_skips() -> None:
     from cueflow_rt.policy import collate_samples
-    from cueflow_rt.policy.train import choose_instructions
+    from cueflow_rt.policy.flow_loss import choose_instructions
 
     cfg = tiny_base_config()
     samples = [SyntheticFlowDataset(cfg, episodes=4, frames_per_episode=1)[i] for i in range(4)]

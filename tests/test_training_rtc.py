@@ -21,8 +21,8 @@ from cueflow_rt.policy.flow import (
     sample_prefix_delays,
     velocity_target,
 )
+from cueflow_rt.policy.flow_loss import base_flow_loss, prefix_masked_mse
 from cueflow_rt.policy.tokenizer import WordTokenizer
-from cueflow_rt.policy.train import base_flow_loss, prefix_masked_mse
 from cueflow_rt.steer import AdapterConfig, CueAdapter
 from cueflow_rt.steer.predictor import ChunkPredictor
 from cueflow_rt.steer.rtc import CommittedPrefix, RtcInputs

@@ -13,34 +13,39 @@ as visual input and training the policy with an auxiliary grounding objective. H
   visual token predicts the ``f x f`` cells it covers); the loss is the cross-entropy between
   the softmax over the grid and the normalized cue. It trains the prefix to locate the prompted
   region; it is not used at inference.
-- ``cueflow train base --visual-prompt`` (``policy/train.py``) trains such a base from the
-  fine-tune corpus: flow loss on overlaid images plus ``--grounding-weight`` times this loss.
-  The run writes ``visual_prompt.json`` beside the weights; :class:`VisualPromptMethod` refuses
-  a base without it (a plain base is not the VP-VLA row).
+- :class:`VisualPromptObjective`: the base trainer's objective for such a base (``cueflow train
+  base --visual-prompt``, the flags in :class:`VisualPromptOption`): flow loss on overlaid
+  images plus ``--grounding-weight`` times this loss. The run writes ``visual_prompt.json``
+  beside the weights; :class:`VisualPromptMethod` refuses a base without it (a plain base is not
+  the VP-VLA row).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import torch
 import torch.nn.functional as F  # noqa: N812
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.types import GroundingBackend
-from cueflow_rt.policy.checkpoint import write_file
+from cueflow_rt.policy.checkpoint import save_base, write_file
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.errors import CheckpointKindError
+from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
+from cueflow_rt.policy.train import BaseObjective, BaseTrainConfig, ObjectiveParts
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.predictor import ChunkPredictor
 
@@ -283,8 +288,6 @@ def visual_prompt_loss(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The base's flow loss on images carrying the visual prompt of each sample's cue, plus
     ``grounding_weight`` times the auxiliary grounding loss on the same prefix."""
-    from cueflow_rt.policy.train import base_flow_loss
-
     prompted = replace(batch, images=overlay_images(batch.images, batch.cue, style))
     tap.memory = None
     flow, metrics = base_flow_loss(
@@ -298,8 +301,6 @@ def visual_prompt_loss(
 
 
 def save_head(directory: str | Path, head: GroundingHead) -> None:
-    from safetensors.torch import save_file
-
     path = Path(directory)
     path.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}
@@ -309,8 +310,67 @@ def save_head(directory: str | Path, head: GroundingHead) -> None:
 
 
 def load_head(directory: str | Path, config: BaseConfig) -> GroundingHead:
-    from safetensors.torch import load_file
-
     head = GroundingHead(config)
     head.load_state_dict(load_file(str(Path(directory) / HEAD_FILE)), strict=True)
     return head
+
+
+@dataclass(frozen=True)
+class VisualPromptObjective:
+    """The base trainer's objective for the VP-VLA-style base: :func:`visual_prompt_loss`, the
+    grounding head trained beside the base, and a checkpoint with the head and the marker."""
+
+    grounding_weight: float = 0.1
+    style: PromptStyle = field(default_factory=PromptStyle)
+
+    def parts(
+        self,
+        model: CueflowVLA,
+        tokenizer: WordTokenizer,
+        config: BaseTrainConfig,
+        out: Path,
+        resuming: bool,
+    ) -> ObjectiveParts:
+        head = load_head(out, model.config) if resuming else GroundingHead(model.config)
+        head = head.to(next(model.parameters()).device).train()
+        tap = PrefixTap(model)
+
+        def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+            return visual_prompt_loss(
+                model,
+                head,
+                tap,
+                tokenizer,
+                batch,
+                g,
+                grounding_weight=self.grounding_weight,
+                generic_prompt_prob=config.generic_prompt_prob,
+                generic_prompt=config.generic_prompt,
+                style=self.style,
+            )
+
+        def save(directory: Path) -> None:
+            save_base(directory, model)
+            save_head(directory, head)
+            write_marker(directory, self.style, self.grounding_weight)
+
+        return ObjectiveParts(loss_fn, list(head.parameters()), save)
+
+
+class VisualPromptOption:
+    """``--visual-prompt`` and ``--grounding-weight`` for ``cueflow train base``."""
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument(
+            "--visual-prompt",
+            action="store_true",
+            help="the VP-VLA-style baseline: cue drawn into the image + auxiliary grounding loss",
+        )
+        parser.add_argument(
+            "--grounding-weight", type=float, default=VisualPromptObjective.grounding_weight
+        )
+
+    def objective(self, args: argparse.Namespace) -> BaseObjective | None:
+        if not args.visual_prompt:
+            return None
+        return VisualPromptObjective(grounding_weight=args.grounding_weight)

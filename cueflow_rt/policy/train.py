@@ -6,38 +6,90 @@ space. Language dropout (``--generic-prompt-prob``) replaces the instruction wit
 deployment prompt (the target descriptor removed) for that fraction of samples; the feasibility
 study found it gives the base a "pick the object" prior that a cue can then disambiguate.
 
-``--visual-prompt`` trains the VP-VLA-style baseline instead (``baselines/visual_prompt.py``):
-each sample's cue is drawn into its third-person view as a visual prompt, and an auxiliary
-grounding head on the prefix adds ``--grounding-weight`` times its loss.
+What a run minimizes is a ``BaseObjective`` (``BaseTrainConfig.objective``): the flow loss
+(``FlowObjective``, the default) or one plugged in from outside the policy, as the VP-VLA-style
+baseline's (``baselines/visual_prompt.py``; ``cueflow train base --visual-prompt`` selects it
+through an ``ObjectiveOption``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Protocol
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 from torch.utils.data import Dataset
 
 from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, load_base, save_base
 from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
-from cueflow_rt.policy.flow import (
-    committed_positions,
-    noisy_actions,
-    prefix_flow_times,
-    sample_prefix_delays,
-    sample_training_tau,
-    velocity_target,
-)
+from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
+
+
+@dataclass(frozen=True)
+class ObjectiveParts:
+    """What one run minimizes: the step loss, parameters of the objective's own (trained beside
+    the base's), and the checkpoint writer."""
+
+    loss: StepLoss
+    extra_params: list[torch.nn.Parameter]
+    save: Callable[[Path], object]
+
+
+class BaseObjective(Protocol):
+    """A loss strategy for the base trainer, built once per run after the model is made or
+    loaded (``resuming``: ``out`` already holds the run's checkpoint, the objective's own state
+    included)."""
+
+    def parts(
+        self,
+        model: CueflowVLA,
+        tokenizer: WordTokenizer,
+        config: BaseTrainConfig,
+        out: Path,
+        resuming: bool,
+    ) -> ObjectiveParts: ...
+
+
+@dataclass(frozen=True)
+class FlowObjective:
+    """The base's own objective: the flow loss on the batch as it is."""
+
+    def parts(
+        self,
+        model: CueflowVLA,
+        tokenizer: WordTokenizer,
+        config: BaseTrainConfig,
+        out: Path,
+        resuming: bool,
+    ) -> ObjectiveParts:
+        def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+            return base_flow_loss(
+                model, tokenizer, batch, g, config.generic_prompt_prob, config.generic_prompt
+            )
+
+        def save(directory: Path) -> object:
+            return save_base(directory, model)
+
+        return ObjectiveParts(loss_fn, [], save)
+
+
+class ObjectiveOption(Protocol):
+    """Flags of ``cueflow train base`` that select an objective other than the flow loss."""
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None: ...
+
+    def objective(self, args: argparse.Namespace) -> BaseObjective | None:
+        """The objective the parsed flags ask for; None when they do not select this one."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -45,69 +97,7 @@ class BaseTrainConfig:
     loop: LoopConfig = field(default_factory=lambda: LoopConfig())
     generic_prompt_prob: float = 0.0
     generic_prompt: str | None = None  # for samples without a deploy_instruction
-    visual_prompt: bool = False  # the VP-VLA-style baseline: prompt overlay + grounding loss
-    grounding_weight: float = 0.1
-
-
-def choose_instructions(
-    batch: Batch, prob: float, generator: torch.Generator, fallback: str | None = None
-) -> list[str]:
-    """Each sample's instruction, replaced with its deployment prompt with probability ``prob``.
-
-    A sample drawn for replacement that has no ``deploy_instruction`` takes ``fallback``; with
-    no fallback either it is an error, not a silent no-op (the feasibility study's adapter
-    stayed at 0 % on unseen targets without this replacement)."""
-    if prob <= 0:
-        return list(batch.instructions)
-    draw = torch.rand(batch.size, generator=generator, device=generator.device).tolist()
-    out = []
-    for u, own, deploy in zip(draw, batch.instructions, batch.deploy_instructions, strict=True):
-        if u >= prob:
-            out.append(own)
-            continue
-        generic = deploy if deploy is not None else fallback
-        if generic is None:
-            raise ValueError(
-                "generic-prompt replacement needs each sample's deploy_instruction "
-                "(or a fallback prompt); set the probability to 0 to train without it"
-            )
-        out.append(generic)
-    return out
-
-
-def base_flow_loss(
-    model: CueflowVLA,
-    tokenizer: WordTokenizer,
-    batch: Batch,
-    generator: torch.Generator,
-    generic_prompt_prob: float = 0.0,
-    generic_prompt: str | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    instructions = choose_instructions(batch, generic_prompt_prob, generator, generic_prompt)
-    prefix = model.prefix(batch.observation(tokenizer, instructions))
-    actions = model.normalize_actions(batch.actions)
-    noise = torch.randn(actions.shape, generator=generator, device=actions.device)
-    tau = sample_training_tau(batch.size, generator, actions.device)
-    weights = model.config.rtc_prefix_delays
-    if not weights:
-        velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau), tau)
-        loss = F.mse_loss(velocity, velocity_target(actions, noise))
-        return loss, {"flow": float(loss.detach())}
-    delays = sample_prefix_delays(batch.size, weights, generator, actions.device)
-    committed = committed_positions(delays, actions.shape[1])
-    tau_bh = prefix_flow_times(tau, committed)
-    velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau_bh), tau_bh)
-    loss = prefix_masked_mse(velocity, velocity_target(actions, noise), committed)
-    return loss, {"flow": float(loss.detach()), "prefix_delay": float(delays.float().mean())}
-
-
-def prefix_masked_mse(
-    velocity: torch.Tensor, target: torch.Tensor, committed: torch.Tensor
-) -> torch.Tensor:
-    """The flow loss over the positions not committed (the prefix is given, not predicted)."""
-    keep = (~committed).to(velocity.dtype)[:, :, None]
-    squared = (velocity - target) ** 2 * keep
-    return squared.sum() / (keep.sum() * velocity.shape[-1]).clamp(min=1.0)
+    objective: BaseObjective = field(default_factory=FlowObjective)
 
 
 def train_base(
@@ -145,78 +135,20 @@ def train_base(
     model.train()
     tokenizer = WordTokenizer(model.config.vocab, model.config.max_tokens)
 
-    def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-        return base_flow_loss(
-            model,
-            tokenizer,
-            batch,
-            g,
-            train_config.generic_prompt_prob,
-            train_config.generic_prompt,
-        )
-
-    def save(directory: Path) -> object:
-        return save_base(directory, model)
-
-    params = list(model.parameters())
-    step_loss: StepLoss = loss_fn
-    writer: Callable[[Path], object] = save
-    if train_config.visual_prompt:
-        step_loss, extra, writer = _visual_prompt_parts(
-            model, tokenizer, train_config, out, resuming
-        )
-        params += extra
+    parts = train_config.objective.parts(model, tokenizer, train_config, out, resuming)
     run_loop(
-        params=params,
-        loss_fn=step_loss,
+        params=[*model.parameters(), *parts.extra_params],
+        loss_fn=parts.loss,
         dataset=dataset,
         cfg=train_config.loop,
         out_dir=out,
-        save=writer,
+        save=parts.save,
         resume=resuming,
         device=device,
         desc="train base",
         stop_after=stop_after,
     )
     return model.eval()
-
-
-def _visual_prompt_parts(
-    model: CueflowVLA,
-    tokenizer: WordTokenizer,
-    train_config: BaseTrainConfig,
-    out: Path,
-    resuming: bool,
-) -> tuple[StepLoss, list[torch.nn.Parameter], Callable[[Path], object]]:
-    """The VP-VLA-style run's loss, extra parameters (the grounding head) and checkpoint writer
-    (the base's weights, the head, and the visual-prompt marker the evaluation checks)."""
-    from cueflow_rt.baselines import visual_prompt as vp
-
-    head = vp.load_head(out, model.config) if resuming else vp.GroundingHead(model.config)
-    head = head.to(next(model.parameters()).device).train()
-    tap = vp.PrefixTap(model)
-    style = vp.PromptStyle()
-
-    def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-        return vp.visual_prompt_loss(
-            model,
-            head,
-            tap,
-            tokenizer,
-            batch,
-            g,
-            grounding_weight=train_config.grounding_weight,
-            generic_prompt_prob=train_config.generic_prompt_prob,
-            generic_prompt=train_config.generic_prompt,
-            style=style,
-        )
-
-    def save(directory: Path) -> None:
-        save_base(directory, model)
-        vp.save_head(directory, head)
-        vp.write_marker(directory, style, train_config.grounding_weight)
-
-    return loss_fn, list(head.parameters()), save
 
 
 def _set_stats(model: CueflowVLA, dataset: Dataset[FlowSample]) -> None:
@@ -266,7 +198,7 @@ def _weights(text: str) -> tuple[float, ...]:
         ) from error
 
 
-def train_base_main(argv: list[str] | None = None) -> int:
+def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOption] = ()) -> int:
     parser = argparse.ArgumentParser(prog="cueflow train base", description=__doc__)
     add_loop_arguments(parser, LoopConfig())
     parser.add_argument("--init", type=Path, help="pretrained checkpoint to fine-tune")
@@ -276,19 +208,18 @@ def train_base_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model-config", type=Path, help="JSON of BaseConfig fields to override")
     parser.add_argument("--tiny", action="store_true", help="the tiny test model (smoke runs)")
     parser.add_argument(
-        "--visual-prompt",
-        action="store_true",
-        help="the VP-VLA-style baseline: cue drawn into the image + auxiliary grounding loss",
-    )
-    parser.add_argument("--grounding-weight", type=float, default=0.1)
-    parser.add_argument(
         "--rtc-prefix-delays",
         type=_weights,
         metavar="W0,W1,...",
         help="training-time real-time chunking: weights of the delays d = 0, 1, ... steps (the "
         "first d actions given clean, no loss on them); with --init, fine-tunes that base so",
     )
+    for option in options:
+        option.add_arguments(parser)
     args = parser.parse_args(argv)
+    chosen = [o for o in (option.objective(args) for option in options) if o is not None]
+    if len(chosen) > 1:
+        parser.error("the flags select more than one training objective")
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = json.loads(args.model_config.read_text()) if args.model_config else {}
@@ -302,8 +233,7 @@ def train_base_main(argv: list[str] | None = None) -> int:
         loop=loop_config_from(args, LoopConfig()),
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
-        visual_prompt=args.visual_prompt,
-        grounding_weight=args.grounding_weight,
+        objective=chosen[0] if chosen else FlowObjective(),
     )
     try:
         train_base(

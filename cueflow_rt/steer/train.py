@@ -46,11 +46,12 @@ from cueflow_rt.policy.checkpoint import (
 from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
+from cueflow_rt.policy.flow_loss import choose_instructions
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.loop import LoopConfig, run_loop
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.tokenizer import WordTokenizer
-from cueflow_rt.policy.train import add_loop_arguments, choose_instructions, loop_config_from
+from cueflow_rt.policy.train import add_loop_arguments, loop_config_from
 from cueflow_rt.steer.adapter import CueAdapter, load_adapter, save_adapter
 from cueflow_rt.steer.config import AdapterConfig, ModulationForm
 from cueflow_rt.steer.losses import same_target_mask
