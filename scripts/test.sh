@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Every check of the project: set-up, Rust tests, lints, stubs, pytest. Fails on any failure.
+# Every check of the project: set-up, Rust tests, lints, import contracts, stubs, pytest. Fails on
+# any failure.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
@@ -18,6 +19,8 @@ ruff check .
 ruff format --check .
 step "mypy"
 mypy
+step "import-linter"
+lint-imports
 step "stubtest"
 python -m mypy.stubtest cueflow_rt._rust --allowlist tests/stubtest_allowlist.txt
 step "robot install (requirements/robot.lock alone, no torch)"

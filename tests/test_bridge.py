@@ -477,22 +477,6 @@ def test_disable_is_refused_away_from_rest_and_allowed_at_rest(rig: Rig) -> None
     assert not any(bridge.link.state().enabled)
 
 
-def test_robot_side_imports_no_workstation_modules() -> None:
-    """Layering: the emulator, the bridge and its benchmark load without torch, the policy,
-    steering, grounding or the simulator (the benchmark's torch load is a subprocess)."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, cueflow_rt.arm.emulator, cueflow_rt.arm.bridge, cueflow_rt.bench.tick\n"
-        "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.',"
-        " 'cueflow_rt.sim', 'cueflow_rt.policy', 'cueflow_rt.steer', 'cueflow_rt.grounding'))]\n"
-        "print(bad); sys.exit(1 if bad else 0)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr
-
-
 def test_configure_refuses_a_bus_that_is_off(rig: Rig) -> None:
     rig.faulty.bus_off()
     with pytest.raises(BusOffError):

@@ -232,19 +232,3 @@ def test_real_cameras_give_the_policys_letterboxed_views() -> None:
         want = PolicyImageTransform(image.shape[1], image.shape[0], 64, 64, 4).apply(image)
         np.testing.assert_array_equal(letterbox(image, 64), want)
     np.testing.assert_array_equal(capture.views[0], letterbox(left, 64))
-
-
-def test_the_robot_side_of_the_bridge_process_imports_no_workstation_modules() -> None:
-    """Layering: `cueflow bridge` on a robot loads without torch, the policy, steering,
-    grounding or the simulator (the sim's cameras are imported only when asked for)."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, cueflow_rt.deploy.bridge_cli, cueflow_rt.deploy.session\n"
-        "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.',"
-        " 'cueflow_rt.sim', 'cueflow_rt.policy', 'cueflow_rt.steer', 'cueflow_rt.grounding'))]\n"
-        "print(bad); sys.exit(1 if bad else 0)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr

@@ -427,19 +427,3 @@ def test_wrist_camera_point_follows_link6(kin_new: PiperKinematics) -> None:
     camera = next(p for p in kin_new.profile.safety.checked_points if p.name == "wrist_camera")
     expected = flange[:3, 3] + flange[:3, :3] @ np.asarray(camera.xyz)
     np.testing.assert_allclose(points[names.index("wrist_camera")], expected, atol=1e-12)
-
-
-def test_arm_side_imports_no_workstation_modules() -> None:
-    """Layering: the robot side loads without torch, the policy side or the simulator."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, cueflow_rt.config, cueflow_rt.arm.kinematics, cueflow_rt.arm.limits\n"
-        "import cueflow_rt.arm.smoothing, cueflow_rt.arm.emulator_dynamics\n"
-        "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.',"
-        " 'cueflow_rt.sim', 'cueflow_rt.policy', 'cueflow_rt.steer', 'cueflow_rt.grounding'))]\n"
-        "print(bad); sys.exit(1 if bad else 0)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr

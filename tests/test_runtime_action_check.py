@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 
 import pytest
 
@@ -63,12 +61,3 @@ def test_sim_checkpoint_needs_an_override_on_a_real_arm_only() -> None:
         check_action_spec(sim, REAL)  # type: ignore[arg-type]
     check_action_spec(sim, REAL, allow_sim_checkpoint=True)  # type: ignore[arg-type]
     check_action_spec(sim, EMULATED)  # type: ignore[arg-type]
-
-
-def test_robot_side_modules_do_not_import_torch() -> None:
-    code = (
-        "import sys; import cueflow_rt.runtime.action_check, cueflow_rt.runtime.client; "
-        "print('torch' in sys.modules)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"

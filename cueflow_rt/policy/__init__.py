@@ -1,6 +1,7 @@
 """System 1: the ``FlowPolicy`` protocol and the built-in flow-matching VLA.
 
-Imports torch; the robot side never imports this package (DESIGN.md §4, layering).
+Imports torch; the robot side never imports this package (the import contracts in
+pyproject.toml, checked by scripts/test.sh).
 """
 
 from cueflow_rt.policy.checkpoint import load_base, save_base

@@ -1,7 +1,8 @@
 """The cue adapter that steers a frozen ``FlowPolicy`` (paper §3.3): cue encoder, projection
 heads, FiLM head, losses, steered sampling and the phase schedule of the steering strength.
 
-Imports torch; the robot side never imports this package (DESIGN.md §4, layering).
+Imports torch; the robot side never imports this package (the import contracts in
+pyproject.toml, checked by scripts/test.sh).
 """
 
 from cueflow_rt.steer.adapter import CueAdapter, CueContext, load_adapter, save_adapter
