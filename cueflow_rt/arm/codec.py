@@ -44,7 +44,7 @@ __all__ = [
 def to_messages(frames: Iterable[tuple[int, bytes]]) -> list[Any]:
     """``[(can_id, data), ...]`` (e.g. from :func:`encode_joint_command`) as standard-ID
     ``can.Message`` objects, ready for ``bus.send``."""
-    import can
+    import can  # python-can (the robot extra): the codec itself needs only the core install
 
     return [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in frames]
 

@@ -37,6 +37,7 @@ def build_predictor(
     base: Path | None = None, adapter: Path | None = None, *, tiny: bool = False, seed: int = 0
 ) -> ChunkPredictor:
     """The served predictor: checkpoints, or untrained models centred on a safe pose."""
+    # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
     from cueflow_rt.policy.config import BaseConfig, tiny_base_config
@@ -56,6 +57,7 @@ def build_predictor(
 
 
 def main(argv: list[str] | None = None) -> int:
+    # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
     from cueflow_rt.grounding import OfflineBackend

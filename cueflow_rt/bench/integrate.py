@@ -32,6 +32,7 @@ def numpy_loop(noise: np.ndarray, v: np.ndarray, g: np.ndarray, b: np.ndarray) -
 
 
 def candidates(shape: tuple[int, int, int]) -> dict[str, dict[str, Callable[[], object]]]:
+    # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
     rng = np.random.default_rng(0)
@@ -78,6 +79,7 @@ def measure(fns: dict[str, Callable[[], object]], number: int, repeat: int) -> d
 
 
 def run(number: int = 2000, repeat: int = 15) -> list[dict[str, object]]:
+    # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
     torch.set_num_threads(1)

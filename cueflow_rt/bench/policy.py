@@ -34,6 +34,7 @@ def _percentiles(samples_ms: list[float]) -> dict[str, float]:
 def run(
     rounds: int = 300, warmup: int = 20, num_steps: int = 10, seed: int = 0
 ) -> dict[str, object]:
+    # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
     from cueflow_rt.policy import BaseConfig, CueflowVLA, WordTokenizer, collate_samples

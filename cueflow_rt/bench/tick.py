@@ -30,10 +30,13 @@ from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
+import can
 import numpy as np
 
+from cueflow_rt._rust import encode_frame
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
 from cueflow_rt.arm.can_bus import DEFAULT_MULTICAST_GROUP, open_bus
+from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.errors import BridgeError, SafetyStopError
 from cueflow_rt.arm.realtime import lock_memory, use_fifo_scheduling
 from cueflow_rt.arm.safety import Fault
@@ -167,11 +170,6 @@ def _compute_only(ticks: int = 4000) -> TimingSummary:
     listens on (after configure and activate against an in-process emulator), its joint
     feedback fed straight into the aggregator, ticks back to back. What the tick costs when
     receiving and sending are free; the phases above add python-can's share."""
-    import can
-
-    from cueflow_rt._rust import encode_frame
-    from cueflow_rt.arm.emulator import PiperEmulator
-
     profile = load_arm_profile("piper_emulated")
     channel = f"bench_tick_{os.getpid()}"
     emulator = PiperEmulator(can.Bus(interface="virtual", channel=channel), profile)

@@ -19,7 +19,7 @@ NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
 
 
 def _pyplot() -> Any:
-    import matplotlib
+    import matplotlib  # here, not at the top: only the plots need it (and it is slow to load)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -130,6 +130,7 @@ def _run(args: argparse.Namespace) -> int:
         emulator = None
         board = StateBoard()
         if use_sim:
+            # The simulator loads only for simulated cameras: a robot never takes this path.
             from cueflow_rt.deploy.embedded import SimTask
 
             sim = SimTask.build(args.instruction, args.sim_setting, args.sim_seed, profile,

@@ -27,6 +27,8 @@ from pathlib import Path
 from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
 from cueflow_rt.eval.phase import STRENGTH_NAMES
 from cueflow_rt.eval.protocol import EvalTest, build_plan
+from cueflow_rt.eval.report import write_report
+from cueflow_rt.eval.runner import RunSettings, run_plan
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
 ABLATION_EPISODES = 48
@@ -146,9 +148,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    from cueflow_rt.eval.report import write_report
-    from cueflow_rt.eval.runner import RunSettings, run_plan
-
     p = parser()
     args = p.parse_args(argv)
     methods = methods_from_args(args)

@@ -27,11 +27,16 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.baselines.geometric import GeometricMethod
+from cueflow_rt.baselines.visual_prompt import VisualPromptMethod, read_style
 from cueflow_rt.eval.phase import STRENGTH_NAMES, ConstantRule, StrengthRule, strength_rule
 from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
+from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import GroundingBackend
+from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
 from cueflow_rt.sim.oracle import OracleBackend, bag_matches
 from cueflow_rt.sim.render import Renderer
@@ -216,26 +221,17 @@ class MethodSpec:
 
 
 def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
-    """The method of a spec (a ``ChunkMethod``), loading its checkpoints. Imports torch only for
-    the policy kinds."""
-    from cueflow_rt.arm.kinematics import PiperKinematics
-    from cueflow_rt.grounding import OfflineBackend
-
+    """The method of a spec (a ``ChunkMethod``), loading its checkpoints."""
     kind = MethodKind(spec.kind)
     if kind is MethodKind.EXPERT:
         return ExpertMethod(ScriptedExpert(PiperKinematics.from_profile("piper")))
     if kind is MethodKind.GEOMETRIC:
-        from cueflow_rt.baselines.geometric import GeometricMethod
-        from cueflow_rt.policy.config import BaseConfig
-
         # Its cue is built on the base's patch grid (only the mask matters to it).
         return GeometricMethod(
             OfflineBackend(), PiperKinematics.from_profile("piper"), policy_config=BaseConfig()
         )
     assert spec.base is not None
     if kind is MethodKind.VISUAL_PROMPT:
-        from cueflow_rt.baselines.visual_prompt import VisualPromptMethod, read_style
-
         style = read_style(spec.base)
         return VisualPromptMethod(
             ChunkPredictor.from_checkpoints(spec.base), OfflineBackend(), style

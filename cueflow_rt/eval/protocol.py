@@ -27,7 +27,6 @@ from __future__ import annotations
 import enum
 import functools
 from dataclasses import asdict, dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,9 +39,7 @@ from cueflow_rt.grounding.templates import (
 )
 from cueflow_rt.sim.objects import Bag
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
-
-if TYPE_CHECKING:
-    from cueflow_rt.sim.setup import CameraSetup
+from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 
 class EvalTest(enum.Enum):
@@ -122,15 +119,11 @@ class EpisodeSpec:
 
 
 def _scene(setting: Setting, seed: int, viewpoint: Viewpoint = Viewpoint.TRAINING) -> Scene:
-    from cueflow_rt.sim.setup import build_scene
-
     return build_scene(setting, seed, viewpoint, _cameras())
 
 
 @functools.cache
 def _cameras() -> CameraSetup:
-    from cueflow_rt.sim.setup import CameraSetup
-
     return CameraSetup.from_profiles()
 
 

@@ -12,6 +12,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cueflow_rt.eval.stats import Rate, wilson
 
 Record = dict[str, Any]
@@ -117,11 +119,10 @@ def table_json(table: Table) -> dict[str, Any]:
 def bar_plot(table: Table, path: Path, title: str) -> None:
     """One panel per viewpoint, settings (and the average) on the x axis, a bar per method with
     its Wilson interval."""
-    import matplotlib
+    import matplotlib  # here, not at the top: only the plot needs it (and it is slow to load)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     viewpoints = list(table)
     fig, axes = plt.subplots(

@@ -25,7 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.config import load_arm_profile
 from cueflow_rt.eval.methods import MethodSpec, build_method
 from cueflow_rt.eval.protocol import EpisodeSpec
 from cueflow_rt.eval.rollout import ChunkMethod, EpisodeResult, Perturbation, run_episode
@@ -33,6 +37,7 @@ from cueflow_rt.sim.geometry import Pose
 from cueflow_rt.sim.objects import WorldState
 from cueflow_rt.sim.record import RecordConfig, Recorder
 from cueflow_rt.sim.scene import Scene, SceneConfig, Setting, Viewpoint
+from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
 
 RESULTS_FILE = "episodes.jsonl"
@@ -57,10 +62,6 @@ class _Context:
     """Per-process set-up: kinematics, renderer, cameras, and the methods built so far."""
 
     def __init__(self) -> None:
-        from cueflow_rt.arm.kinematics import PiperKinematics
-        from cueflow_rt.config import load_arm_profile
-        from cueflow_rt.sim.setup import CameraSetup
-
         self.recorder = Recorder(PiperKinematics.from_profile("piper"), load_arm_profile("piper"))
         self.cameras = CameraSetup.from_profiles()
         self.methods: dict[MethodSpec, ChunkMethod] = {}
@@ -102,8 +103,6 @@ def _context() -> _Context:
 
 
 def build_episode_scene(episode: EpisodeSpec) -> Scene:
-    from cueflow_rt.sim.setup import build_scene
-
     scene = build_scene(
         Setting(episode.setting), episode.seed, Viewpoint(episode.viewpoint), _context().cameras
     )
@@ -227,8 +226,6 @@ def _end_cut_line(path: Path) -> None:
 
 def _worker_init(threads: int) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    import torch
-
     torch.set_num_threads(threads)
 
 
@@ -249,8 +246,6 @@ def run_plan(
 ) -> list[Record]:
     """Run every pair not yet in ``out_dir/episodes.jsonl``; return the plan's records in plan
     order (methods outer, episodes inner)."""
-    from tqdm import tqdm
-
     cfg = settings or RunSettings()
     labels = [m.label for m in methods]
     if len(set(labels)) != len(labels):

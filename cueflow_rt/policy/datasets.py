@@ -15,6 +15,7 @@ from torch.utils.data import Dataset
 
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import FlowSample
+from cueflow_rt.policy.synthetic import SyntheticFlowDataset, TwoTargetDataset
 
 
 def parse_dataset_args(pairs: Sequence[str]) -> dict[str, str]:
@@ -33,8 +34,6 @@ def resolve_dataset(
     kwargs = kwargs or {}
     name, _, arg = spec.partition(":")
     if name in ("synthetic", "synthetic-two"):
-        from cueflow_rt.policy.synthetic import SyntheticFlowDataset, TwoTargetDataset
-
         episodes = int(arg) if arg else 16
         cls = SyntheticFlowDataset if name == "synthetic" else TwoTargetDataset
         return cls(config, episodes=episodes, seed=int(kwargs.get("seed", 0)))

@@ -188,7 +188,7 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
         return self.root / path, 0.0
 
     def _frame(self, key: str, row: int) -> npt.NDArray[np.uint8]:
-        import cv2
+        import cv2  # only video-backed datasets need OpenCV; policy/ does not otherwise
 
         if key in self._images:
             cell = self._images[key][row]

@@ -21,7 +21,7 @@ import os
 import sys
 from pathlib import Path
 
-from cueflow_rt.runtime.server import ServerConfig, ServerConfigError, is_loopback
+from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerConfigError, is_loopback
 
 log = logging.getLogger("cueflow.serve")
 
@@ -88,10 +88,11 @@ def _api_key(args: argparse.Namespace) -> str | None:
 
 
 def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
+    # torch and the steered policy load after the configuration checks: `--help` and a refused
+    # configuration answer at once.
     import torch
 
     from cueflow_rt.grounding import OfflineBackend
-    from cueflow_rt.runtime.server import PolicyServer
     from cueflow_rt.runtime.service import CueSteeredPolicy
     from cueflow_rt.steer.predictor import ChunkPredictor
 

@@ -330,6 +330,7 @@ def _lerobot_inputs(
     ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset with the policy's chunk size as
     the horizon (``--dataset-arg cues=PATH`` / ``image_size=N`` pass through); any other spec
     resolves as usual (``module:factory``)."""
+    # Only a LeRobot base needs them (the dataset reader needs pyarrow, the lerobot extra).
     from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset, camera_features, read_info
     from cueflow_rt.policy.lerobot_flow import (
         load_lerobot_policy,
