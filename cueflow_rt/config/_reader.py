@@ -10,6 +10,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+from cueflow_rt._rust import CueflowError
+
 __all__ = [
     "N_JOINTS",
     "SCHEMA_VERSION",
@@ -31,7 +33,7 @@ FloatTuple = tuple[float, ...]
 Vec3 = tuple[float, float, float]
 
 
-class ProfileError(ValueError):
+class ProfileError(CueflowError, ValueError):
     """A hardware profile is missing, unreadable or has a wrong field.
 
     ``path`` is the file, ``field`` the dotted field name (``limits.joint_min``), or ``None`` for

@@ -41,9 +41,13 @@ import numpy.typing as npt
 from cueflow_rt._rust import CueflowError
 from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.config import ArmProfile, load_arm_profile
+from cueflow_rt.deploy.artifacts import frame_strip, latency_histogram, trajectory_plot, write_png
 from cueflow_rt.deploy.cameras import Capture
-from cueflow_rt.deploy.errors import DeployError
-from cueflow_rt.runtime.action_check import ActionSpecMismatchError
+from cueflow_rt.deploy.client_link import ClientLink
+from cueflow_rt.deploy.link import Backoff
+from cueflow_rt.deploy.loop import LoopConfig
+from cueflow_rt.deploy.session import ServerChecker, TaskSession, connect_checked
+from cueflow_rt.sim.video import write_video
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
 DEFAULT_SEED = 12
@@ -55,7 +59,7 @@ DEFAULT_ADAPTER = Path("checkpoints/adapter")
 DEMO_FEEDBACK_TIMEOUT_S = 0.25
 
 
-class MissingCheckpointError(FileNotFoundError):
+class MissingCheckpointError(CueflowError, FileNotFoundError):
     """A checkpoint directory the demo needs does not exist."""
 
 
@@ -110,13 +114,11 @@ def demo_profile(channel: str, feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT
 def run_demo(options: DemoOptions) -> DemoResult:
     """The whole demo; raises :class:`MissingCheckpointError` before starting anything."""
     check_checkpoints(options)
+    # The workstation half (torch, the policy server, the simulator) loads after the checkpoint
+    # check: a missing checkpoint is reported before seconds of imports.
     import torch
 
-    from cueflow_rt.deploy.client_link import ClientLink
     from cueflow_rt.deploy.embedded import SimTask, setting_for
-    from cueflow_rt.deploy.link import Backoff
-    from cueflow_rt.deploy.loop import LoopConfig
-    from cueflow_rt.deploy.session import ServerChecker, TaskSession, connect_checked
     from cueflow_rt.grounding import OfflineBackend
     from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
     from cueflow_rt.runtime.service import CueSteeredPolicy
@@ -174,7 +176,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
                 arm.close()
                 bus.shutdown()
                 sim.stop_emulator()
-        except (DeployError, ActionSpecMismatchError, CueflowError) as caught:
+        except CueflowError as caught:  # any library error: kept in the run folder's result
             error = caught
         finally:
             link.close()
@@ -195,12 +197,6 @@ def _write_outputs(
     error: BaseException | None,
     predictor: Any,
 ) -> DemoResult:
-    from cueflow_rt.deploy.artifacts import (
-        frame_strip,
-        latency_histogram,
-        trajectory_plot,
-        write_png,
-    )
 
     loop = None if session is None else session.loop
     files: dict[str, str] = {}
@@ -229,8 +225,6 @@ def _write_outputs(
         write_png(run_dir / "strip.png", frame_strip(frames))
         files["strip"] = "strip.png"
         if options.video:
-            from cueflow_rt.sim.video import write_video
-
             try:
                 write_video(run_dir / "video.mp4", (f[1] for f in frames), fps=3.0)
                 files["video"] = "video.mp4"
@@ -294,6 +288,7 @@ def _overlay(
 ) -> npt.NDArray[np.uint8]:
     """System 2's result drawn on the first frame (grounded again here, offline, for the mask:
     the server's reply carries only the cue; the two agree, as the backend is deterministic)."""
+    # The workstation half, as in run_demo (steer loads torch).
     from cueflow_rt.grounding import OfflineBackend
     from cueflow_rt.grounding.overlay import draw_overlay
     from cueflow_rt.grounding.system2 import CueReady, ground_instruction

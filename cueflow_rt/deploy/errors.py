@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 
 __all__ = [
@@ -18,7 +19,7 @@ __all__ = [
 ]
 
 
-class DeployError(RuntimeError):
+class DeployError(CueflowError, RuntimeError):
     """Base of the bridge process's errors."""
 
 

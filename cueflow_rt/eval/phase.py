@@ -19,8 +19,11 @@ from typing import Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt._rust import CueflowError
+from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.sim.camera import NEAR_PLANE_M, Camera
+from cueflow_rt.sim.setup import CameraSetup
 from cueflow_rt.steer.schedule import PhaseSchedule
 
 FloatArray = npt.NDArray[np.float64]
@@ -42,7 +45,7 @@ FAR_PATCHES = 4.0
 PATCH_SCHEDULE = PhaseSchedule(near=NEAR_PATCHES, far=FAR_PATCHES)
 
 
-class NoCuePeakError(ValueError):
+class NoCuePeakError(CueflowError, ValueError):
     """The cue marks nothing (the zero cue, "no target"): there is no target to be near."""
 
 
@@ -75,9 +78,6 @@ class GripperProjector:
 
     @staticmethod
     def from_profiles(arm: str = "piper", third_person: str = "zed2") -> GripperProjector:
-        from cueflow_rt.arm.kinematics import PiperKinematics
-        from cueflow_rt.sim.setup import CameraSetup
-
         cameras = CameraSetup.from_profiles(third_person=third_person)
         camera = Camera(cameras.third_person, cameras.third_person_mount)
         return GripperProjector(PiperKinematics.from_profile(arm), camera)

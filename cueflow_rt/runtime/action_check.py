@@ -7,6 +7,7 @@ Robot side: no torch, only the profile and the server's declared :class:`ActionS
 
 from __future__ import annotations
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.runtime.spec import PIPER_JOINT_NAMES, ActionSpec
 
@@ -14,7 +15,7 @@ from cueflow_rt.runtime.spec import PIPER_JOINT_NAMES, ActionSpec
 EMULATED_INTERFACES = frozenset({"virtual", "udp_multicast"})
 
 
-class ActionSpecMismatchError(ValueError):
+class ActionSpecMismatchError(CueflowError, ValueError):
     """The server's actions do not mean what this arm's profile means; nothing was moved."""
 
 

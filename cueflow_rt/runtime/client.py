@@ -18,15 +18,16 @@ from typing import Any
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.sync.client import ClientConnection, connect
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.runtime import wire
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
 
 
-class ServerError(RuntimeError):
+class ServerError(CueflowError, RuntimeError):
     """The server refused an observation or its policy failed; the text is the server's."""
 
 
-class LinkError(ConnectionError):
+class LinkError(CueflowError, ConnectionError):
     """No server could be reached within the retry budget, or the link dropped mid-request."""
 
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.sim.objects import Bag, WorldState
 
@@ -66,7 +67,7 @@ class Phase(enum.Enum):
     DONE = "done"
 
 
-class PlanError(RuntimeError):
+class PlanError(CueflowError, RuntimeError):
     """No reachable grasp or drop pose for this bag (the scene is skipped, and counted)."""
 
 

@@ -20,12 +20,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.steer.predictor import ChunkPredictor, ImageLayout
 from cueflow_rt.steer.rtc import CommittedPrefix, RtcInputs, pad_leftover
 from cueflow_rt.steer.sampling import SteerOptions
 
 
-class RtcRequestError(ValueError):
+class RtcRequestError(CueflowError, ValueError):
     """A real-time-chunking request that cannot be honoured (shapes, d/s out of range)."""
 
 

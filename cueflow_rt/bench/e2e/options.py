@@ -6,11 +6,13 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from cueflow_rt._rust import CueflowError
+
 PERIOD_S = 1.0 / 15.0
 MODES = ("rtc", "async", "sync")
 
 
-class BenchConfigError(ValueError):
+class BenchConfigError(CueflowError, ValueError):
     """Options the benchmark cannot run with."""
 
 
