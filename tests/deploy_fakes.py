@@ -12,10 +12,10 @@ from typing import Any
 import can
 import numpy as np
 import numpy.typing as npt
+from bus_doubles import BusRecorder
 
 from cueflow_rt._rust import ChunkQueue, PushResult
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
-from cueflow_rt.arm.can_bus import BusRecorder
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.emulator_dynamics import DynamicsParams
 from cueflow_rt.config import ArmProfile

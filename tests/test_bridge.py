@@ -21,10 +21,10 @@ import can
 import numpy as np
 import numpy.typing as npt
 import pytest
+from bus_doubles import BusRecorder, FaultInjectingBus
 
 from cueflow_rt import _rust as r
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
-from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.errors import (
     BusOffError,

@@ -31,6 +31,7 @@ from collections.abc import Callable, Iterator
 import can
 import numpy as np
 import pytest
+from bus_doubles import BusRecorder, FaultInjectingBus
 from deploy_fakes import LIMP_BRAKE_NM, Lockstep, SwitchClock
 from test_bridge import (
     chunk_toward,
@@ -45,7 +46,6 @@ from test_bridge import (
 
 from cueflow_rt import _rust as r
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
-from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.emulator_dynamics import DynamicsParams
 from cueflow_rt.arm.errors import BusOffError, CanSendError, NotAtRestError, SafetyStopError

@@ -14,9 +14,9 @@ import can
 import numpy as np
 import pytest
 import torch
+from bus_doubles import BusRecorder
 
 from cueflow_rt import _rust as r
-from cueflow_rt.arm.can_bus import BusRecorder
 from cueflow_rt.config import load_arm_profile
 from cueflow_rt.deploy.demo import DEFAULT_SEED, DemoOptions, demo_main, run_demo
 from cueflow_rt.deploy.embedded import SimTask
