@@ -4,6 +4,7 @@ no ground truth), the VP-VLA-style visual prompt (overlay at the cue peak, groun
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,8 @@ from cueflow_rt.baselines.visual_prompt import (
     PrefixTap,
     PromptStyle,
     VisualPromptMethod,
+    VisualPromptObjective,
+    VisualPromptOption,
     draw_visual_prompt,
     grounding_loss,
     overlay_images,
@@ -37,6 +40,7 @@ from cueflow_rt.policy.data import collate_samples
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.synthetic import SyntheticFlowDataset
 from cueflow_rt.policy.tokenizer import WordTokenizer
+from cueflow_rt.policy.train import BaseObjective, FlowObjective, train_base_main
 from cueflow_rt.sim.camera import Camera
 from cueflow_rt.sim.geometry import Pose
 from cueflow_rt.sim.record import Recorder
@@ -223,7 +227,7 @@ def test_train_base_visual_prompt_tiny_run_and_its_method(
 
 
 def test_visual_prompt_training_resumes_exactly_and_differs_from_plain(tmp_path: Path) -> None:
-    from cueflow_rt.baselines.visual_prompt import VisualPromptObjective, load_head
+    from cueflow_rt.baselines.visual_prompt import load_head
     from cueflow_rt.policy.loop import LoopConfig
     from cueflow_rt.policy.train import BaseTrainConfig, train_base
 
@@ -246,3 +250,29 @@ def test_visual_prompt_training_resumes_exactly_and_differs_from_plain(tmp_path:
     plain = train_base(ds, cfg, BaseTrainConfig(loop=loop), tmp_path / "plain").state_dict()
     assert not all(torch.equal(a[k], plain[k]) for k in a)
     assert not (tmp_path / "plain" / "visual_prompt.json").exists()
+
+
+class PlainFlowFlag:
+    """A second objective option for the trainer's parser: ``--plain-flow`` selects the flow loss."""
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--plain-flow", action="store_true")
+
+    def objective(self, args: argparse.Namespace) -> BaseObjective | None:
+        return FlowObjective() if args.plain_flow else None
+
+
+def test_the_visual_prompt_flags_select_its_objective_and_only_one_may_be_chosen(
+    tmp_path: Path,
+) -> None:
+    option = VisualPromptOption()
+    parser = argparse.ArgumentParser()
+    option.add_arguments(parser)
+    assert option.objective(parser.parse_args([])) is None  # no flag: the trainer's flow loss
+    chosen = option.objective(parser.parse_args(["--visual-prompt", "--grounding-weight", "0.3"]))
+    assert chosen == VisualPromptObjective(grounding_weight=0.3)
+    argv = ["--tiny", "--dataset", "synthetic:1", "--out", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as exit_info:
+        train_base_main([*argv, "--visual-prompt", "--plain-flow"], [option, PlainFlowFlag()])
+    assert exit_info.value.code == 2  # a usage error, before anything trains or is written
+    assert not (tmp_path / "run").exists()
