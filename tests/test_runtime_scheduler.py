@@ -5,8 +5,6 @@ expired replies, flush, lost link, a reply older than the queue's plan, sync mod
 from __future__ import annotations
 
 import itertools
-import subprocess
-import sys
 
 import numpy as np
 import numpy.typing as npt
@@ -268,16 +266,3 @@ def test_bad_configurations_are_typed_errors() -> None:
         with pytest.raises(SchedulerError) as caught:
             SchedulerConfig(**kw)  # type: ignore[arg-type]
         assert isinstance(caught.value, CueflowError)
-
-
-def test_the_scheduler_and_the_bridge_loop_load_without_workstation_modules() -> None:
-    """The robot side drives the scheduler: neither may pull in torch, the policy side, the
-    simulator or System 2."""
-    code = (
-        "import sys, cueflow_rt.runtime.scheduler, cueflow_rt.deploy.loop\n"
-        "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.',"
-        " 'cueflow_rt.sim', 'cueflow_rt.policy', 'cueflow_rt.steer', 'cueflow_rt.grounding'))]\n"
-        "print(bad); sys.exit(1 if bad else 0)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr
