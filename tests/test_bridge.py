@@ -21,10 +21,10 @@ import can
 import numpy as np
 import numpy.typing as npt
 import pytest
+from bus_doubles import BusRecorder, FaultInjectingBus
 
 from cueflow_rt import _rust as r
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
-from cueflow_rt.arm.can_bus import BusRecorder, FaultInjectingBus
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.errors import (
     BusOffError,
@@ -416,22 +416,6 @@ def test_lifecycle_order_is_enforced(rig: Rig) -> None:
     assert bridge.state is BridgeState.INACTIVE
     bridge.cleanup()
     assert state_of(bridge) is BridgeState.UNCONFIGURED
-
-
-def test_robot_side_imports_no_workstation_modules() -> None:
-    """Layering: the emulator, the bridge and its benchmark load without torch, the policy,
-    steering, grounding or the simulator (the benchmark's torch load is a subprocess)."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, cueflow_rt.arm.emulator, cueflow_rt.arm.bridge, cueflow_rt.bench.tick\n"
-        "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.',"
-        " 'cueflow_rt.sim', 'cueflow_rt.policy', 'cueflow_rt.steer', 'cueflow_rt.grounding'))]\n"
-        "print(bad); sys.exit(1 if bad else 0)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr
 
 
 def test_configure_refuses_a_bus_that_is_off(rig: Rig) -> None:

@@ -27,10 +27,10 @@ from __future__ import annotations
 import enum
 import functools
 from dataclasses import asdict, dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cueflow_rt.domain import TARGET_DESCRIPTORS
 from cueflow_rt.grounding.templates import (
     NUMBER_WORDS,
     PAPER_DESCRIPTOR_TEMPLATES,
@@ -38,10 +38,8 @@ from cueflow_rt.grounding.templates import (
     PARAPHRASE_TAG_TEMPLATES,
 )
 from cueflow_rt.sim.objects import Bag
-from cueflow_rt.sim.scene import TARGET_DESCRIPTORS, Scene, Setting, Viewpoint
-
-if TYPE_CHECKING:
-    from cueflow_rt.sim.setup import CameraSetup
+from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
+from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 
 class EvalTest(enum.Enum):
@@ -121,15 +119,11 @@ class EpisodeSpec:
 
 
 def _scene(setting: Setting, seed: int, viewpoint: Viewpoint = Viewpoint.TRAINING) -> Scene:
-    from cueflow_rt.sim.setup import build_scene
-
     return build_scene(setting, seed, viewpoint, _cameras())
 
 
 @functools.cache
 def _cameras() -> CameraSetup:
-    from cueflow_rt.sim.setup import CameraSetup
-
     return CameraSetup.from_profiles()
 
 
