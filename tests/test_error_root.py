@@ -23,10 +23,6 @@ from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 from cueflow_rt.runtime.client import LinkError, ServerError
 from cueflow_rt.runtime.spec import ObservationError
 
-# A module being reworked beside this change; its error moves under the root there. Strict: the
-# fix shows up as a failure here, so the mark goes with it.
-REWORKED_ELSEWHERE = {"cueflow_rt.eval.latency.LatencyConfigError"}
-
 
 def package_exceptions() -> dict[str, type[BaseException]]:
     """Every public exception class defined in a module of the package, by its full name."""
@@ -54,15 +50,7 @@ def test_the_walk_finds_the_package_errors() -> None:
     assert len(EXCEPTIONS) > 40
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="module reworked elsewhere"))
-        if n in REWORKED_ELSEWHERE
-        else n
-        for n in sorted(EXCEPTIONS)
-    ],
-)
+@pytest.mark.parametrize("name", sorted(EXCEPTIONS))
 def test_every_package_error_derives_from_the_root(name: str) -> None:
     assert issubclass(EXCEPTIONS[name], CueflowError), f"{name} does not derive from CueflowError"
 

@@ -39,7 +39,7 @@ from typing import Protocol, cast
 import numpy as np
 import numpy.typing as npt
 
-from cueflow_rt._rust import ChunkQueue
+from cueflow_rt._rust import ChunkQueue, CueflowError
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
     Arrival,
@@ -57,7 +57,7 @@ from cueflow_rt.sim.world import SimWorld
 MODES = ("rtc", "naive")
 
 
-class LatencyConfigError(ValueError):
+class LatencyConfigError(CueflowError, ValueError):
     """A delay, horizon or mode the latency-aware rollout cannot honour."""
 
 
