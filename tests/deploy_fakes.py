@@ -30,6 +30,10 @@ HORIZON = 8
 SIZE = 16
 REST = np.array([0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.05], np.float32)
 MARKER_ID = 0x7FF  # not a PiPER frame: the arm and the bridge ignore it
+# How long a rig's real-time lifecycle calls (configure, enable, recover) may wait on the arm's
+# replies: a bound, not a timing claim (each returns once the arm answers), generous so that a
+# busy machine delays a test instead of failing it.
+PATIENCE_S = 30.0
 LIMP_BRAKE_NM = 1e3  # Lockstep's limp joints: stiction far above any gravity torque of the arm
 
 
@@ -255,7 +259,13 @@ class Lockstep:
             params=braked,
         )
         self.bridge_bus = can.Bus(interface="virtual", channel=channel)
-        self.bridge = ArmBridge(profile, self.bridge_bus, clock=self.clock)
+        self.bridge = ArmBridge(
+            profile,
+            self.bridge_bus,
+            clock=self.clock,
+            configure_timeout_s=PATIENCE_S,
+            enable_timeout_s=PATIENCE_S,
+        )
         self.recorder = BusRecorder(can.Bus(interface="virtual", channel=channel))
         self.host = can.Bus(interface="virtual", channel=channel)  # sends the frames() marker
         self._marker = 0

@@ -133,7 +133,9 @@ def make_rig(bus_kind: str, profile: ArmProfile, **emulator_kw: object) -> Rig:
     emulator = PiperEmulator(open_end(), profile, **emulator_kw)  # type: ignore[arg-type]
     recorder = BusRecorder(open_end())
     faulty = FaultInjectingBus(open_end())
-    bridge = ArmBridge(profile, faulty, configure_timeout_s=2.0)
+    bridge = ArmBridge(
+        profile, faulty, configure_timeout_s=SYNC_TIMEOUT_S, enable_timeout_s=SYNC_TIMEOUT_S
+    )
     emulator.start()
     return Rig(profile, emulator, bridge, recorder, faulty, open_end())
 
@@ -204,6 +206,14 @@ def state_of(bridge: ArmBridge) -> BridgeState:
 
 def motion_of(bridge: ArmBridge) -> Motion:
     return bridge.motion
+
+
+def wait_for(done: Callable[[], bool]) -> None:
+    """Wait for ``done`` (something the emulator's thread does), within SYNC_TIMEOUT_S."""
+    deadline = time.monotonic() + SYNC_TIMEOUT_S
+    while not done():
+        assert time.monotonic() < deadline, "the condition did not come true"
+        time.sleep(0.002)
 
 
 def tick_until(bridge: ArmBridge, done: Callable[[], bool]) -> None:
@@ -395,7 +405,8 @@ def test_an_activation_that_fails_after_enabling_e_stops_the_arm(rig: Rig) -> No
     ids = [i for _, i, _ in frames]
     first_enable = ids.index(0x471)
     assert count(frames[first_enable:], 0x150, estop="quick_stop") >= 1
-    assert rig.emulator.dynamics.status is ArmStatus.EMERGENCY_STOP  # damped, not powered off
+    # Damped, not powered off (once the emulator's thread has taken the frame).
+    wait_for(lambda: rig.emulator.dynamics.status is ArmStatus.EMERGENCY_STOP)
     with pytest.raises(LifecycleError):
         bridge.activate()  # only recover() (at rest) leads out
 
@@ -439,7 +450,7 @@ def test_an_arm_stopped_elsewhere_must_be_recovered_at_rest_before_activation(ri
     with pytest.raises(LifecycleError, match="arm_error"):
         bridge.activate()
     assert count(rig.frames(), 0x471) == 0  # nothing enabled
-    bridge.recover()  # the folded arm is at rest: the reset may drop it
+    bridge.recover(timeout_s=SYNC_TIMEOUT_S)  # the folded arm is at rest: the reset may drop it
     assert count(rig.frames(), 0x150, estop="resume") == 1
     bridge.activate()
     assert state_of(bridge) is BridgeState.ACTIVE

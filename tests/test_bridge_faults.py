@@ -32,7 +32,7 @@ import can
 import numpy as np
 import pytest
 from bus_doubles import BusRecorder, FaultInjectingBus
-from deploy_fakes import LIMP_BRAKE_NM, Lockstep, SwitchClock
+from deploy_fakes import LIMP_BRAKE_NM, PATIENCE_S, Lockstep, SwitchClock
 from test_bridge import (
     chunk_toward,
     count,
@@ -112,7 +112,13 @@ class FaultLockstep(Lockstep):
         )
         self.faulty = FaultInjectingBus(can.Bus(interface="virtual", channel=channel))
         self.bridge_bus = self.faulty
-        self.bridge = ArmBridge(profile, self.faulty, clock=self.clock)
+        self.bridge = ArmBridge(
+            profile,
+            self.faulty,
+            clock=self.clock,
+            configure_timeout_s=PATIENCE_S,
+            enable_timeout_s=PATIENCE_S,
+        )
         self.bridge._paced = self.paced  # type: ignore[method-assign]
         self.recorder = BusRecorder(can.Bus(interface="virtual", channel=channel))
         self.host = can.Bus(interface="virtual", channel=channel)
@@ -557,7 +563,7 @@ def test_bus_off_estops_and_recovers_through_rest(rig: FaultLockstep) -> None:
     rig.emulator.move_by_hand(rig.profile.safety.rest_pose)
     rig.steps(10)
     rig.thaw()  # the reset and the enable wait on the arm's replies: in real time
-    bridge.recover()
+    bridge.recover(timeout_s=PATIENCE_S)
     assert state_of(bridge) is BridgeState.INACTIVE
     assert count(rig.frames(), 0x150, estop="resume") == 1
     bridge.activate()  # and it runs again, holding the rest pose

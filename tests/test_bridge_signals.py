@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from deploy_fakes import PATIENCE_S
 from test_bridge import count, fast_profile, joint_commands
 from test_bridge_faults import (
     GOAL,
@@ -290,7 +291,14 @@ def test_off_the_main_thread_no_handlers_are_installed(started: FaultLockstep) -
 
 def test_handle_signals_false_installs_nothing(started: FaultLockstep) -> None:
     rig = started
-    rig.bridge = ArmBridge(rig.profile, rig.bridge_bus, clock=rig.clock, handle_signals=False)
+    rig.bridge = ArmBridge(
+        rig.profile,
+        rig.bridge_bus,
+        clock=rig.clock,
+        handle_signals=False,
+        configure_timeout_s=PATIENCE_S,
+        enable_timeout_s=PATIENCE_S,
+    )
     rig.start()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

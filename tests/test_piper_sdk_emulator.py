@@ -156,18 +156,19 @@ def test_piper_sdk_drives_the_emulator_across_processes(tmp_path: Path) -> None:
         )
     )
     # Everything below runs inside one private network namespace holding only lo: the emulator
-    # process and the SDK process meet on the multicast group there, and nowhere else.
+    # process and the SDK process meet on the multicast group there, and nowhere else. The
+    # emulator's own limit (600 s) only ends a forgotten one: the script stops it with SIGTERM.
     script = textwrap.dedent(
         f"""
         set -e
         ip link set lo up
         ip route add 224.0.0.0/4 dev lo
         {sys.executable} -m cueflow_rt.arm.emulator --interface udp_multicast \\
-            --channel {GROUP} --seconds 30 > {tmp_path}/emulator.log 2>&1 &
+            --channel {GROUP} --seconds 600 > {tmp_path}/emulator.log 2>&1 &
         emulator=$!
         # Wait for the emulator to say it is up (its imports take seconds on a loaded machine);
         # starting the SDK client earlier makes it talk to nobody.
-        for i in $(seq 600); do grep -q emulated {tmp_path}/emulator.log && break; sleep 0.05; done
+        for i in $(seq 2400); do grep -q emulated {tmp_path}/emulator.log && break; sleep 0.05; done
         grep -q emulated {tmp_path}/emulator.log || {{ echo "emulator did not start" >&2; exit 1; }}
         {sys.executable} {client}
         kill -TERM $emulator
@@ -179,7 +180,7 @@ def test_piper_sdk_drives_the_emulator_across_processes(tmp_path: Path) -> None:
         ["unshare", "-rn", "sh", "-c", script],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # a bound for a hung child, not a timing claim
         cwd=REPO,
         env=env,
     )
