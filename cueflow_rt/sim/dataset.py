@@ -94,6 +94,10 @@ class DatasetWriter:
             "target_mask_shape": np.asarray(demo.target_mask.shape, dtype=np.int64),
             "cue": demo.cue,
         }
+        if demo.action_chunk is not None:
+            if demo.action_chunk.shape[:1] != (n,) or demo.action_chunk.shape[2:] != (7,):
+                raise ValueError(f"action_chunk of shape {demo.action_chunk.shape} for {n} frames")
+            arrays["action_chunk"] = demo.action_chunk
         # numpy's stub lets a ** mapping fill allow_pickle (bool); every key here is an array.
         np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
         self.episodes.append(
@@ -259,11 +263,14 @@ class DemoDataset(Dataset[FlowSample]):
         self._transforms: dict[tuple[int, int], PolicyImageTransform] = {}
         self._starts = np.cumsum([0] + [int(e["length"]) for e in self.episodes])
         states, actions, cues = [], [], []
+        chunks: list[npt.NDArray[np.float32]] = []
         for e in range(len(self.episodes)):
             path = self.root / DATA_PATH.format(chunk_index=e // CHUNKS_SIZE, episode_index=e)
             with np.load(path) as data:  # members decompress one by one: no images here
                 states.append(data["observation.state"])
                 actions.append(data["action"])
+                if "action_chunk" in data.files:
+                    chunks.append(data["action_chunk"])
                 cue = data["cue"]
                 if cue_format != "gaussian":
                     mask = unpack_mask(data["target_mask_packed"], data["target_mask_shape"])
@@ -272,7 +279,19 @@ class DemoDataset(Dataset[FlowSample]):
         self._state = np.concatenate(states)
         self._action = np.concatenate(actions)
         self._cue = np.stack(cues)
+        # Labelled chunks (DAgger corpora) stand in for the next rows of ``action``; a corpus has
+        # them for every episode or for none.
+        if chunks and len(chunks) != len(self.episodes):
+            raise ValueError(f"{self.root}: action_chunk in {len(chunks)} of its episodes")
+        self._chunk = self._chunks_to_horizon(np.concatenate(chunks)) if chunks else None
         self._images = _image_cache(self.root, self.info, len(self.episodes))
+
+    def _chunks_to_horizon(self, chunks: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Stored chunks cut (or padded with their last target) to this dataset's horizon."""
+        if chunks.shape[1] >= self.horizon:
+            return np.ascontiguousarray(chunks[:, : self.horizon])
+        pad = np.repeat(chunks[:, -1:], self.horizon - chunks.shape[1], axis=1)
+        return np.concatenate([chunks, pad], axis=1)
 
     def _cue_from_mask(
         self, mask: npt.NDArray[np.bool_], grid: tuple[int, ...]
@@ -315,7 +334,7 @@ class DemoDataset(Dataset[FlowSample]):
             images=np.array(self._images[i]),
             state=self._state[i].copy(),
             instruction=instruction,
-            actions=self._action[rows],
+            actions=self._action[rows] if self._chunk is None else self._chunk[i].copy(),
             cue=self._cue[episode].copy(),
             episode=episode,
             deploy_instruction=str(meta["deploy_instruction"]),

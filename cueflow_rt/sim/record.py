@@ -59,6 +59,9 @@ class Demonstration:
     outcome: Outcome
     meta: dict[str, object] = field(default_factory=dict)
     paraphrases: tuple[str, ...] = ()
+    # (T, H, 7) a label chunk per frame (DAgger: the re-planning labeller's next H targets from
+    # the visited state); None: the chunk is the next H rows of ``action``, as the expert ran it.
+    action_chunk: npt.NDArray[np.float32] | None = None
 
     @property
     def length(self) -> int:
