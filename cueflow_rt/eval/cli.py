@@ -4,7 +4,7 @@ ablation tests. See docs/eval.md.
 
     cueflow eval --base CKPT [--base-l CKPT] [--adapter CKPT] [--vp CKPT] [--geometric] \\
         [--oracle-cue] [--expert] [--protocol paper|random --episodes N] \\
-        [--viewpoints training mobile_base] [--test table|cue-swap|reactivity] \\
+        [--viewpoints training mobile_base] [--test table|cue-swap|reactivity|image-swap] \\
         [--strength constant phase] [--ablation LABEL=ADAPTER[:phase] ...] \\
         --workers 2 --out runs/eval/table2
 
@@ -38,6 +38,9 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
     policy = MethodKind.POLICY.value
     if base is not None and not args.ablation:
         specs.append(MethodSpec("Base", policy, base))
+    for item in args.base_row:
+        label, path = parse_base_row(item)
+        specs.append(MethodSpec(f"Base [{label}]", policy, path))
     if args.base_l is not None:
         specs.append(MethodSpec("Base-L", policy, str(args.base_l)))
     if args.geometric:
@@ -70,6 +73,14 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
     return specs
 
 
+def parse_base_row(item: str) -> tuple[str, str]:
+    """``LABEL=CKPT`` -> (label, base checkpoint path)."""
+    label, sep, path = item.partition("=")
+    if not sep or not label or not path:
+        raise SystemExit(f"cueflow eval: --base-row expects LABEL=CKPT, got {item!r}")
+    return label, path
+
+
 def parse_ablation(item: str) -> tuple[str, str, str]:
     """``LABEL=ADAPTER[:STRENGTH]`` -> (label, adapter path, strength rule name). Only a known
     rule name after the last colon is one, so a path with a colon in it still works."""
@@ -89,6 +100,13 @@ def parser() -> argparse.ArgumentParser:
     m = p.add_argument_group("methods (rows)")
     m.add_argument("--base", type=Path, help="base checkpoint: the Base row (and Ours' base)")
     m.add_argument("--base-l", type=Path, help="a base fine-tuned on paraphrased prompts: Base-L")
+    m.add_argument(
+        "--base-row",
+        action="append",
+        default=[],
+        metavar="LABEL=CKPT",
+        help="another base checkpoint as a row 'Base [LABEL]' on the same episodes (repeat)",
+    )
     m.add_argument("--adapter", type=Path, help="adapter checkpoint: the Ours row")
     m.add_argument("--vp", type=Path, help="a base trained with --visual-prompt: the VP-VLA row")
     m.add_argument("--geometric", action="store_true", help="the MOKA-like geometric row")
@@ -126,9 +144,10 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--test",
         default="table",
-        choices=["table", "cue-swap", "reactivity"],
+        choices=["table", "cue-swap", "reactivity", "image-swap"],
         help="table: Table 2; cue-swap: the instruction names bag A, the cue marks bag B;\n"
-        "reactivity: the target moves after grounding",
+        "reactivity: the target moves after grounding; image-swap: --base's chunk from one\n"
+        "scene's joint state and another's camera views (--episodes pairs, setting I)",
     )
     e.add_argument("--first-seed", type=int, default=10_000, help="apart from training seeds")
     r = p.add_argument_group("running")
@@ -141,12 +160,27 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _image_swap(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from cueflow_rt.eval.image_swap import image_swap_main
+
+    if args.base is None:
+        p.error("--test image-swap needs --base")
+    text = image_swap_main(
+        args.base, args.episodes or 24, args.first_seed, args.out, progress=not args.no_progress
+    )
+    print(text)
+    print(f"\nwrote {args.out}/image_swap.md, image_swap.json")
+    return 0
+
+
 def eval_main(argv: list[str] | None = None) -> int:
     from cueflow_rt.eval.report import write_report
     from cueflow_rt.eval.runner import RunSettings, run_plan
 
     p = parser()
     args = p.parse_args(argv)
+    if args.test == "image-swap":
+        return _image_swap(p, args)
     methods = methods_from_args(args)
     if not methods:
         p.error("nothing to evaluate: pass --base (and --adapter ...), --geometric or --expert")

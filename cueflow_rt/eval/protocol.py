@@ -16,7 +16,10 @@ method. Here:
   (``grounding.templates.PARAPHRASE_TAG_TEMPLATES``), so that setting III also has six.
 
 The random mode draws N episodes per setting: a layout seed and a prompt from the same pool,
-filled with the scene's own target, from ``numpy.random.default_rng([seed, setting, i])``.
+filled with the scene's own target, from ``numpy.random.default_rng([seed, setting, i])``; a
+drawn layout seed inside a training corpus's seed span is drawn again from the same generator.
+Every plan is held out: :func:`build_plan` refuses one with a scene seed of a training corpus
+(:class:`TrainingSeedError`), so a closed-loop check can never run on its training scenes.
 
 An :class:`EpisodeSpec` is plain data (picklable, JSON-able): worker processes rebuild the scene
 from it, and its ``key`` names the episode in the resumable results file.
@@ -31,17 +34,23 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.grounding.templates import (
     NUMBER_WORDS,
     PAPER_DESCRIPTOR_TEMPLATES,
     PAPER_TAG_TEMPLATES,
     PARAPHRASE_TAG_TEMPLATES,
 )
+from cueflow_rt.sim.corpora import is_training_seed
 from cueflow_rt.sim.objects import Bag
 from cueflow_rt.sim.scene import TARGET_DESCRIPTORS, Scene, Setting, Viewpoint
 
 if TYPE_CHECKING:
     from cueflow_rt.sim.setup import CameraSetup
+
+
+class TrainingSeedError(CueflowError, ValueError):
+    """An evaluation plan named a scene seed that a training corpus draws from."""
 
 
 class EvalTest(enum.Enum):
@@ -181,6 +190,8 @@ def random_protocol(
     for i in range(episodes):
         rng = np.random.default_rng([seed, list(Setting).index(setting), i])
         scene_seed = int(rng.integers(0, 2**31 - 1))
+        while is_training_seed(scene_seed):
+            scene_seed = int(rng.integers(0, 2**31 - 1))
         template = pool[int(rng.integers(0, len(pool)))]
         scene = _scene(setting, scene_seed)
         specs.append(
@@ -253,6 +264,11 @@ def build_plan(
                 base = random_protocol(setting, viewpoint, episodes, first_seed)
             else:
                 raise ValueError(f"unknown protocol {protocol!r} (paper or random)")
+            used = sorted({s.seed for s in base if is_training_seed(s.seed)})
+            if used:
+                raise TrainingSeedError(
+                    f"scene seeds {used[:5]} belong to a training corpus; pick another first seed"
+                )
             if test is EvalTest.CUE_SWAP:
                 plan += [s for s in map(cue_swap_variant, base) if s is not None]
             elif test is EvalTest.REACTIVITY:

@@ -170,6 +170,36 @@ def outcome_counts(records: list[Record]) -> dict[str, dict[str, dict[str, int]]
     return out
 
 
+def _median_cm(values: list[float | None]) -> str:
+    finite = sorted(v for v in values if v is not None)
+    if not finite:
+        return "-"
+    mid = len(finite) // 2
+    median = finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
+    return f"{100 * median:.1f}"
+
+
+def reach_table(records: list[Record]) -> str:
+    """Median closest approach of the TCP to the instructed bag's grasp point and to the
+    nearest other bag's, per method and cell (cm): success alone cannot tell a near miss from
+    a reach to the wrong bag or to the space between two bags."""
+    cells: dict[tuple[str, str], list[Record]] = {}
+    for r in records:
+        cell = f"{r['episode']['viewpoint']}/{r['episode']['setting']}"
+        cells.setdefault((r["method"], cell), []).append(r)
+    lines = [
+        "median closest approach (cm): instructed bag / nearest other bag",
+        "",
+        "| method | cell | episodes | instructed bag | other bag |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for (method, cell), rs in cells.items():
+        named = _median_cm([r.get("closest_approach_m") for r in rs])
+        other = _median_cm([r.get("closest_other_m") for r in rs])
+        lines.append(f"| {method} | {cell} | {len(rs)} | {named} | {other} |")
+    return "\n".join(lines)
+
+
 def write_report(records: list[Record], out_dir: Path, test: str) -> str:
     """table.md, results.json and success.png for a test's records; returns the markdown."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -191,7 +221,7 @@ def write_report(records: list[Record], out_dir: Path, test: str) -> str:
     else:
         table = success_table(records)
         label = "reactivity (target moved after grounding): " if test == "reactivity" else ""
-        text = markdown(table, f"{label}success rate (%)")
+        text = markdown(table, f"{label}success rate (%)") + "\n\n" + reach_table(records)
         report = {"test": test, "success": table_json(table)}
         plotted, title = table, f"{label}success rate, Wilson 95 %"
     report["outcomes"] = outcome_counts(records)

@@ -58,6 +58,9 @@ class EpisodeResult:
     first_grasp: str | None = None  # the first bag the gripper closed on
     delivered: tuple[str, ...] = ()  # bags in the crate at the end
     moved: bool = False  # reactivity test: the target was moved during the episode
+    # Target selection (diagnostics): the closest the TCP came to any other bag's grasp point.
+    # A policy that heads between two bags has both distances alike.
+    closest_other_m: float = float("inf")
 
     @property
     def success(self) -> bool:
@@ -93,14 +96,22 @@ def run_episode(
     world = SimWorld(
         scene, recorder.kinematics, recorder.profile, target=target, rules=recorder.config.rules
     )
-    chunks, closest = 0, float("inf")
+    chunks, closest, closest_other = 0, float("inf"), float("inf")
     first_grasp: str | None = None
     moved = False
 
     def result(outcome: Outcome) -> EpisodeResult:
         delivered = tuple(world.world.delivered)
         return EpisodeResult(
-            outcome, world.step_index, chunks, None, closest, first_grasp, delivered, moved
+            outcome,
+            world.step_index,
+            chunks,
+            None,
+            closest,
+            first_grasp,
+            delivered,
+            moved,
+            closest_other,
         )
 
     # Scripted methods that never look at the views (``uses_images = False``) get a blank array
@@ -118,6 +129,7 @@ def run_episode(
             if first_grasp is None and world.world.attached_bag is not None:
                 first_grasp = world.world.attached_bag
             closest = min(closest, _distance_to_target(scene, target, recorder, world))
+            closest_other = min(closest_other, _distance_to_others(scene, target, recorder, world))
             if perturb is not None and not done:
                 moved = perturb(world, world.step_index) or moved
             if done or world.step_index >= max_steps:
@@ -131,6 +143,12 @@ def run_episode(
 def _blank_views(recorder: Recorder) -> npt.NDArray[np.uint8]:
     size = recorder.config.policy_config().image_size
     return np.zeros((2, 3, size, size), dtype=np.uint8)
+
+
+def _distance_to_others(scene: Scene, target: str, recorder: Recorder, world: SimWorld) -> float:
+    tcp = recorder.kinematics.tcp_pose(world.world.arm.q)[:3, 3]
+    others = [b.grasp_point for b in scene.world.bags if b.name != target]
+    return min((float(np.linalg.norm(g - tcp)) for g in others), default=float("inf"))
 
 
 def _distance_to_target(scene: Scene, target: str, recorder: Recorder, world: SimWorld) -> float:

@@ -189,6 +189,7 @@ def make_record(method: MethodSpec, episode: EpisodeSpec, result: EpisodeResult)
         "closest_approach_m": None
         if math.isinf(result.closest_approach_m)
         else result.closest_approach_m,
+        "closest_other_m": None if math.isinf(result.closest_other_m) else result.closest_other_m,
         "first_grasp": result.first_grasp,
         "delivered": list(result.delivered),
         "moved": result.moved,

@@ -41,6 +41,17 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 CORPORA = ("pretrain", "finetune", "counterfactual")
 DEFAULT_EPISODES = {"pretrain": 2000, "finetune": 80, "counterfactual": 80}
 SEED_BASE = {"pretrain": 1_000_000, "finetune": 2_000_000, "counterfactual": 2_000_000}
+# Every corpus draws its scene seeds from its base upward, far fewer than this many: an
+# evaluation seed outside these spans is a scene no corpus (DAgger rollouts included, which reuse
+# the fine-tuning seeds) was trained on.
+TRAINING_SEED_SPAN = 1_000_000
+
+
+def is_training_seed(seed: int) -> bool:
+    """Whether ``seed`` lies in a span a training corpus draws its scenes from."""
+    return any(base <= seed < base + TRAINING_SEED_SPAN for base in set(SEED_BASE.values()))
+
+
 PRETRAIN_SCENES = SceneConfig(extra_bag_probability=0.6, size_jitter=0.35)
 FINETUNE_SCENES = SceneConfig(extra_bag_probability=0.0)
 

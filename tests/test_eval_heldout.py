@@ -1,0 +1,83 @@
+"""The closed-loop regression check: held-out scenes only, target selection in every record and
+table, candidate bases as rows on the same episodes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from cueflow_rt import cli
+from cueflow_rt.eval.protocol import TrainingSeedError, build_plan, random_protocol
+from cueflow_rt.eval.report import reach_table
+from cueflow_rt.policy.checkpoint import save_base
+from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.sim.corpora import SEED_BASE, is_training_seed
+from cueflow_rt.sim.scene import Setting, Viewpoint
+
+torch.set_num_threads(1)
+
+
+def test_a_plan_on_training_scenes_is_refused() -> None:
+    with pytest.raises(TrainingSeedError):
+        build_plan(
+            [Setting.I],
+            [Viewpoint.TRAINING],
+            protocol="paper",
+            episodes=0,
+            first_seed=SEED_BASE["finetune"],
+        )
+
+
+def test_random_plans_never_draw_a_training_seed() -> None:
+    plan = random_protocol(Setting.I, Viewpoint.TRAINING, 30, 10_000)
+    assert not any(is_training_seed(s.seed) for s in plan)
+    assert is_training_seed(SEED_BASE["pretrain"]) and is_training_seed(SEED_BASE["finetune"] + 79)
+    assert not is_training_seed(10_000)
+
+
+def _record(method: str, named: float | None, other: float | None) -> dict[str, object]:
+    episode = {"viewpoint": "training", "setting": "I"}
+    return {
+        "method": method,
+        "episode": episode,
+        "closest_approach_m": named,
+        "closest_other_m": other,
+    }
+
+
+def test_reach_table_gives_both_medians() -> None:
+    records = [
+        _record("Base", 0.10, 0.12),
+        _record("Base", 0.20, 0.10),
+        _record("Base", None, None),
+    ]
+    text = reach_table(records)
+    assert "| Base | training/I | 3 | 15.0 | 11.0 |" in text
+
+
+def test_eval_compares_base_rows_on_the_same_held_out_episodes(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    save_base(tmp_path / "a", CueflowVLA(BaseConfig()))
+    torch.manual_seed(1)
+    save_base(tmp_path / "b", CueflowVLA(BaseConfig()))
+    argv = ["eval", "--base", str(tmp_path / "a"), "--base-row", f"new={tmp_path / 'b'}"]
+    argv += ["--settings", "I", "--viewpoints", "training", "--episodes", "2"]
+    argv += ["--max-steps", "16", "--out", str(tmp_path / "eval"), "--no-progress"]
+    assert cli.main(argv) == 0
+    report = json.loads((tmp_path / "eval" / "results.json").read_text())
+    by_method: dict[str, list[int]] = {}
+    for e in report["episodes"]:
+        by_method.setdefault(e["method"], []).append(e["episode"]["seed"])
+        assert e["closest_other_m"] is not None and e["closest_other_m"] > 0
+    assert by_method["Base"] == by_method["Base [new]"]
+    table = (tmp_path / "eval" / "table.md").read_text()
+    assert "| Base [new] |" in table and "nearest other bag" in table
+
+
+def test_a_malformed_base_row_is_refused() -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--base-row", "nolabel", "--out", "/nonexistent"])
