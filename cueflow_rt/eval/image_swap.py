@@ -76,7 +76,8 @@ class SwapResult:
 
 def held_out_seeds(first_seed: int, count: int) -> list[int]:
     """``count`` consecutive seeds from ``first_seed``, none of a training corpus."""
-    out, seed = [], first_seed
+    out: list[int] = []
+    seed = first_seed
     while len(out) < count:
         if is_training_seed(seed):
             seed += 1_000  # a training span is long: step over it in strides
