@@ -15,6 +15,8 @@ STAGE=${STAGE:-all}
 DS=cueflow_rt.sim.dataset
 
 want() { [[ $STAGE == all || $STAGE == "$1" ]]; }
+# Experiments that are not part of `all` (the shipped checkpoints do not depend on them).
+only() { [[ $STAGE == "$1" ]]; }
 
 if want data; then
     # Corrective (DART-style) demonstrations: the arm is pushed off the plan by a slowly varying
@@ -49,4 +51,18 @@ if want adapter; then
         --steps "${ADAPTER_STEPS:-5000}" --modulation "${MODULATION:-per_position}" \
         --generic-prompt-prob 0.5 --swap-prob 0.2 --visual-mask-prob 0.1 \
         --save-every 250 --threads "$THREADS" --seed 0
+fi
+
+if only dagger; then
+    # One DAgger round on the 80 fine-tuning scenes (docs/results/dagger.md): the fine-tuned base
+    # drives, the re-planning labeller labels every visited state with its next chunk (30 % of
+    # the chunks executed are the labeller's); then the base is fine-tuned on the demonstrations
+    # plus those rollouts. Resumable like the other stages (rollouts are kept under parts/).
+    [[ -f $DATA/dagger/meta/info.json ]] ||
+        python -m cueflow_rt.sim.dagger --base "$TRAIN/base" --scenes-from "$DATA/finetune" \
+            -o "$DATA/dagger" --rollouts 1 --beta 0.3
+    cueflow train base --init "$TRAIN/base" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger" --out "$TRAIN/base_dagger1" --steps 2000 \
+        --lr 1e-4 --warmup-steps 100 --generic-prompt-prob 0.3 --save-every 200 \
+        --threads "$THREADS" --seed 0
 fi

@@ -174,3 +174,15 @@ def test_dagger_config_rejects_bad_values() -> None:
         DaggerConfig(beta=1.5)
     with pytest.raises(ValueError):
         DaggerConfig(execution_horizon=20)
+
+
+def test_a_shorter_horizon_reads_the_head_of_each_labelled_chunk(tmp_path: Path) -> None:
+    root = tmp_path / "d"
+    write_dagger_corpus(
+        root, [SEED], _StillPolicy(), config=DaggerConfig(max_steps=12), progress=False
+    )
+    full, short = DemoDataset(root, horizon=16), DemoDataset(root, horizon=8)
+    assert short[5]["actions"].shape == (8, 7)
+    assert np.array_equal(short[5]["actions"], full[5]["actions"][:8])
+    longer = DemoDataset(root, horizon=20)[5]["actions"]
+    assert np.array_equal(longer[16:], np.repeat(full[5]["actions"][-1:], 4, axis=0))
