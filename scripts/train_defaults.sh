@@ -54,10 +54,11 @@ if want adapter; then
 fi
 
 if only dagger; then
-    # One DAgger round on the 80 fine-tuning scenes (docs/results/dagger.md): the fine-tuned base
-    # drives, the re-planning labeller labels every visited state with its next chunk (30 % of
-    # the chunks executed are the labeller's); then the base is fine-tuned on the demonstrations
-    # plus those rollouts. Resumable like the other stages (rollouts are kept under parts/).
+    # Two DAgger rounds on the 80 fine-tuning scenes (docs/results/dagger.md): a base drives, the
+    # re-planning labeller labels every visited state with its next chunk (30 % of the chunks
+    # executed are the labeller's), and the base is fine-tuned on the demonstrations plus every
+    # round's rollouts; round 2 is driven by round 1's base. Resumable like the other stages
+    # (rollouts are kept under parts/). Not part of `all`: the shipped checkpoints do not use it.
     [[ -f $DATA/dagger/meta/info.json ]] ||
         python -m cueflow_rt.sim.dagger --base "$TRAIN/base" --scenes-from "$DATA/finetune" \
             -o "$DATA/dagger" --rollouts 1 --beta 0.3
@@ -65,4 +66,11 @@ if only dagger; then
         --dataset-arg roots="$DATA/finetune,$DATA/dagger" --out "$TRAIN/base_dagger1" --steps 2000 \
         --lr 1e-4 --warmup-steps 100 --generic-prompt-prob 0.3 --save-every 200 \
         --threads "$THREADS" --seed 0
+    [[ -f $DATA/dagger2/meta/info.json ]] ||
+        python -m cueflow_rt.sim.dagger --base "$TRAIN/base_dagger1" --scenes-from "$DATA/finetune" \
+            -o "$DATA/dagger2" --rollouts 1 --beta 0.3
+    cueflow train base --init "$TRAIN/base_dagger1" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger,$DATA/dagger2" \
+        --out "$TRAIN/base_dagger2" --steps 1200 --lr 1e-4 --warmup-steps 50 \
+        --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0
 fi
