@@ -18,6 +18,10 @@ from cueflow_rt.runtime.client import LinkError, PolicyClient, ServerError
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerConfigError, ServerThread
 from cueflow_rt.runtime.spec import ActionSpec, FieldSpec, ObservationSpec
 
+# How long a client that must connect may wait for the handshake (TLS included): a bound, not a
+# timing claim, generous so that a busy machine delays a test instead of failing it.
+PATIENCE_S = 30.0
+
 HORIZON, DIM = 16, 7
 
 
@@ -350,7 +354,7 @@ def connect_when_a_slot_frees(uri: str) -> PolicyClient:
     the client saw the close: retry the 503 a bounded number of times."""
     for _ in range(100):
         try:
-            return PolicyClient(uri, retries=0)
+            return PolicyClient(uri, retries=0, connect_timeout_s=PATIENCE_S)
         except LinkError as error:
             if "503" not in str(error):
                 raise
@@ -505,7 +509,9 @@ def test_tls_serves_wss_and_the_robot_client_speaks_it(
     with ServerThread(PolicyServer(StateEchoPolicy(), config)) as running:
         assert running.uri.startswith("wss://127.0.0.1:")
         trust = ssl.create_default_context(cafile=cert)
-        client = PolicyClient(running.uri, api_key="s3cret", ssl_context=trust)
+        client = PolicyClient(
+            running.uri, api_key="s3cret", ssl_context=trust, connect_timeout_s=PATIENCE_S
+        )
         reply = client.infer(observation(1.0, prompt=""))
         np.testing.assert_array_equal(reply["actions"][0], np.full(DIM, 1.0, np.float32))
         client.close()
@@ -513,7 +519,7 @@ def test_tls_serves_wss_and_the_robot_client_speaks_it(
             PolicyClient(running.uri, api_key="s3cret", retries=0)
         # The bridge passes no context: OpenSSL's SSL_CERT_FILE names a site's own CA.
         monkeypatch.setenv("SSL_CERT_FILE", cert)
-        PolicyClient(running.uri, api_key="s3cret", retries=0).close()
+        PolicyClient(running.uri, api_key="s3cret", retries=0, connect_timeout_s=PATIENCE_S).close()
         with pytest.raises(LinkError):  # plain websocket to a TLS port
             PolicyClient(running.uri.replace("wss://", "ws://"), api_key="s3cret", retries=0)
 
