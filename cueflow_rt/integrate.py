@@ -1,7 +1,8 @@
 """Steered sampling of an action chunk: the runtime's entry to the Rust integrator.
 
-Conventions (DESIGN.md §3): noise at ``tau = 1``, actions at ``tau = 0``, ``tau_k = 1 - k/N``,
-``dtau = -1/N``. Each step is ``A += dtau * (v * (1 + s*gamma) + s*beta)`` with
+Conventions (docs/design.md, "Time convention"): noise at ``tau = 1``, actions at
+``tau = 0``, ``tau_k = 1 - k/N``, ``dtau = -1/N``. Each step is
+``A += dtau * (v * (1 + s*gamma) + s*beta)`` with
 ``s = strength[b] * step_weights[k] * mask[b, h]``.
 
 Aliasing rule: the Rust step releases the GIL and writes the chunk in place, so nothing may touch

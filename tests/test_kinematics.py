@@ -20,7 +20,7 @@ CONVENTIONS: tuple[Convention, ...] = ("new", "old")
 FK_TOLERANCE_M = 0.2e-3  # the bound; the measured agreement is far tighter (printed)
 ROT_TOLERANCE_RAD = math.radians(0.01)
 
-# Modified (Craig) DH of the firmware, mm and deg (ref piper_can.md §3), written out here
+# Modified (Craig) DH of the firmware, mm and deg (docs/piper_can.md), written out here
 # independently of the URDF.
 DH_ALPHA = (0.0, -math.pi / 2, 0.0, math.pi / 2, -math.pi / 2, math.pi / 2)
 DH_A = (0.0, 0.0, 285.03, -21.98, 0.0, 0.0)
@@ -145,7 +145,7 @@ def test_urdf_fk_matches_piper_sdk(kin: PiperKinematics) -> None:
     assert worst_rot < ROT_TOLERANCE_RAD
 
 
-# The vendor's CAD export (Piper_ros_moveit), joint origins as published (ref piper_can.md §3):
+# The vendor's CAD export (Piper_ros_moveit), joint origins as published (docs/piper_can.md):
 # xyz (m) and rpy (rad) per joint; the new-zero variant changes joint2 and joint3 only.
 CAD_JOINTS = {
     "joint1": ("0 0 0.123", "0 0 0"),

@@ -41,7 +41,7 @@ class FirmwareVersion:
         return f"S-V{self.major}.{self.minor}-{self.patch}"
 
 
-# The two facts the version decides (ref piper_can.md §1.4, §3).
+# The two facts the version decides (docs/piper_can.md, "Kinematics and the joint zero").
 NEW_ZERO_SINCE = FirmwareVersion(1, 6, 3)
 MIT_V3_SINCE = FirmwareVersion(1, 8, 8)
 

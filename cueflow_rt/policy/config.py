@@ -1,10 +1,11 @@
 """Configuration of the built-in flow-matching VLA, and JSON for frozen dataclasses.
 
-Timing (DESIGN.md §6, ref/flow_policies.md §3): actions come at the profile's action rate of
-15 Hz (66.7 ms a step). With the paper's 80 ms round trip plus up to 40 ms of sampling, a chunk
-arrives d = ceil(120 / 66.7) = 2 action steps after its observation. Real-time chunking needs
-d <= s <= H - d; ``horizon = 16`` and ``execution_horizon = 8`` give 2 <= 8 <= 14, and leave
-room for delays up to H - s = 8 steps (533 ms) before the inequality breaks.
+Timing (docs/design.md, "Timing budgets" and "Steering and real-time chunking"): actions come
+at the profile's action rate of 15 Hz (66.7 ms a step). With the paper's 80 ms round trip plus
+up to 40 ms of sampling, a chunk arrives d = ceil(120 / 66.7) = 2 action steps after its
+observation. Real-time chunking needs d <= s <= H - d; ``horizon = 16`` and
+``execution_horizon = 8`` give 2 <= 8 <= 14, and leave room for delays up to H - s = 8 steps
+(533 ms) before the inequality breaks.
 """
 
 from __future__ import annotations

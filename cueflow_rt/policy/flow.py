@@ -1,4 +1,4 @@
-"""Flow matching in the runtime's convention (ref/flow_policies.md §0, openpi's training rule).
+"""Flow matching in the runtime's convention (docs/design.md, "Time convention"; openpi's rule).
 
 ``x_tau = tau * eps + (1 - tau) * a``: pure noise at tau = 1, the action chunk at tau = 0. The
 velocity ``dx/dtau = eps - a`` is the regression target, so an Euler step with dtau = -1/N moves

@@ -1,4 +1,4 @@
-"""A LeRobot-format dataset (v3.0 or v2.1 layout, ref/lerobot_dataset.md) as a
+"""A LeRobot-format dataset (v3.0 or v2.1 layout, docs/design.md, "LeRobot datasets") as a
 ``Dataset[FlowSample]``, for training the cue adapter on a LeRobot policy.
 
 Read with pyarrow (the ``lerobot`` extra) and OpenCV (video frames):

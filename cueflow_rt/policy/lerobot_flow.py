@@ -1,11 +1,11 @@
 """LeRobot's flow policies (SmolVLA, pi0; pi0.5 with caller-built inputs) as a ``FlowPolicy``.
 
-LeRobot's flow models share one shape (ref/flow_policies.md §0, §2): ``sample_actions`` embeds
-the prefix, runs the VLM once with the KV cache on, then calls ``denoise_step(..., x_t,
-timestep)`` N times, each of which runs only the action expert on the suffix against the cache
-and returns ``action_out_proj(suffix_out)``. Their time convention is the runtime's (noise at
-t = 1, Euler with dt = -1/N, velocity ~ noise - actions), so no conversion of time or sign is
-needed; ``tau`` goes to the model as it is.
+LeRobot's flow models share one shape (docs/design.md, "The FlowPolicy protocol"):
+``sample_actions`` embeds the prefix, runs the VLM once with the KV cache on, then calls
+``denoise_step(..., x_t, timestep)`` N times, each of which runs only the action expert on the
+suffix against the cache and returns ``action_out_proj(suffix_out)``. Their time convention is
+the runtime's (noise at t = 1, Euler with dt = -1/N, velocity ~ noise - actions), so no
+conversion of time or sign is needed; ``tau`` goes to the model as it is.
 
 How the wrapper gets there without re-implementing any model's prefix code:
 

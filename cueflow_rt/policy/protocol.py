@@ -1,8 +1,8 @@
 """The ``FlowPolicy`` protocol: what the runtime needs from a flow-matching VLA.
 
-The runtime owns the sampling loop (ref/flow_policies.md §5). A policy encodes the prefix once
-per chunk (images, language, state; immutable, computed without grad) and then answers one flow
-step at a time:
+The runtime owns the sampling loop (docs/design.md, "The FlowPolicy protocol"). A policy
+encodes the prefix once per chunk (images, language, state; immutable, computed without grad)
+and then answers one flow step at a time:
 
 ``step(prefix, x, tau) -> (velocity, feature)``
 

@@ -5,10 +5,11 @@ them (``cueflow serve`` and the benchmark's server alike).
   Its presence asks for real-time chunking; without it the chunk is sampled plainly.
 * ``rtc/real_steps`` (int, optional, 1..n): how many rows of the leftover are the plan; the rest
   is the client's padding and is dropped. The server pads to the horizon itself with the last
-  real action (``ref/flow_policies.md`` §5.1 rule d: a zero pad decodes to the dataset mean).
+  real action (docs/design.md, "Steering and real-time chunking", rule 3: a zero pad decodes
+  to the dataset mean).
 * ``rtc/delay_steps`` (int): the inference delay ``d``, counted by the client from the action
-  steps its queue consumed while earlier requests were out, not from wall-clock latency (rule e).
-  The first ``d`` actions are frozen to the leftover and get no cue modulation (rule b).
+  steps its queue consumed while earlier requests were out, not from wall-clock latency (rule 4).
+  The first ``d`` actions are frozen to the leftover and get no cue modulation (rule 2).
 * ``rtc/execution_horizon`` (int, optional): ``s``; default ``max(1, d)``, as a client that asks
   every action step executes about ``d`` steps of a chunk before the next replaces it. Clipped
   into ``[max(1, d), H - d]`` by :func:`~cueflow_rt.steer.rtc_predict.rtc_bounds`.

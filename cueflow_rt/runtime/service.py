@@ -9,8 +9,9 @@ and state. ``task/done`` switches the cue to the zero cue (the paper's terminati
 Real-time chunking, when the observation carries the ``rtc/*`` fields
 (:mod:`cueflow_rt.runtime.rtc_fields`): the chunk is inpainted onto the robot's leftover plan
 with the given delay (:func:`~cueflow_rt.steer.rtc_predict.predict_rtc`), composed with the cue
-as ``ref/flow_policies.md`` §5.1 says: steer, then guide; no modulation on the frozen steps;
-the leftover padded with its last real action. The reply says ``rtc: true`` then.
+as docs/design.md ("Steering and real-time chunking") says: steer, then guide; no modulation
+on the frozen steps; the leftover padded with its last real action. The reply says
+``rtc: true`` then.
 
 Replies carry ``actions`` (H, 7) in raw units, the ``cue`` in use (for the bridge to show) and a
 ``grounding`` status. An instruction that grounds to nothing, or to several bags, gets no

@@ -8,10 +8,10 @@ predicted clean chunk ``x0 = x - tau * v`` is pulled toward the leftover ``Y`` t
 vector-Jacobian product of the network, weighted by a soft mask ``W`` (1 on the frozen steps,
 an exponential ramp over the overlap, 0 on the steps the new chunk alone decides).
 
-Composition with steering (``ref/flow_policies.md`` §5.1): steer first, then guide —
-``v~ = v * (1 + s*gamma) + s*beta`` with ``s = 0`` on the frozen steps (the cue must not pull
-actions the robot has already executed), ``x0 = x - tau * v~``, and the guided velocity
-``v~ - w * VJP``. Leftovers are padded with the last real action, never zeros (a zero in
+Composition with steering (docs/design.md, "Steering and real-time chunking"): steer first,
+then guide — ``v~ = v * (1 + s*gamma) + s*beta`` with ``s = 0`` on the frozen steps (the cue
+must not pull actions the robot has already executed), ``x0 = x - tau * v~``, and the guided
+velocity ``v~ - w * VJP``. Leftovers are padded with the last real action, never zeros (a zero in
 normalized space decodes to the dataset mean).
 
 Runtime convention: noise at tau = 1, so the paper's time is ``t = 1 - tau`` and its velocity

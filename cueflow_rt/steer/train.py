@@ -3,8 +3,8 @@
 
 The base is loaded, frozen (``requires_grad_(False)``, eval mode) and only ever called under
 no_grad; the optimizer holds the adapter's parameters alone. Switches that make the adapter
-follow the cue rather than the language (DESIGN.md, "Training the adapter so it follows the
-cue"), each measured in the ablation table:
+follow the cue rather than the language (docs/design.md, "Training the adapter"), each
+measured in the ablation table:
 
 - ``generic_prompt_prob``: condition the base on the sample's deployment prompt (the
   standardized command without the target descriptor) for this fraction of samples. Without

@@ -39,8 +39,8 @@ Ruckig, codec, bus send) are timed inside the live ticks of this run; the policy
 (System 2 grounding, prefix encoding, sampling unsteered / steered / steered with RTC, the Rust
 integrator alone) on the same models in this process after the loop, one torch thread.
 
-Targets (DESIGN.md §6; reported, not asserted): obs -> chunk p99 < 66 ms and no deadline miss
-at 0 ms; no underrun at 40 and 80 ms with RTC; tick jitter p99 < 1 ms.
+Targets (docs/design.md, "Timing budgets"; reported, not asserted): obs -> chunk p99 < 66 ms
+and no deadline miss at 0 ms; no underrun at 40 and 80 ms with RTC; tick jitter p99 < 1 ms.
 
 With ``--base``/``--adapter`` it serves those checkpoints; otherwise randomly initialized models
 of the default size (timing does not depend on the weights) whose actions stay near the rest pose.

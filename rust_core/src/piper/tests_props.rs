@@ -41,7 +41,7 @@ fn any_data() -> impl Strategy<Value = Vec<u8>> {
     })
 }
 
-/// Valid frames (the `ref/piper_can.md` §2 vectors): mutated, they reach the "decodes, then
+/// Valid frames (the piper-sdk vectors, docs/piper_can.md): mutated, they reach the "decodes, then
 /// re-encodes" branch for the enum-heavy frames that random bytes almost never hit.
 const SEEDS: &[(u32, [u8; 8])] = &[
     (0x150, [0x01, 0, 0, 0, 0, 0, 0, 0]),

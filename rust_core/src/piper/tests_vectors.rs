@@ -1,4 +1,5 @@
-//! Every byte vector of `ref/piper_can.md` §2 (piper-sdk 0.6.2 output), encoded and decoded.
+//! Every recorded piper-sdk 0.6.2 byte vector (docs/piper_can.md, "Where the test vectors come
+//! from"), encoded and decoded.
 
 use super::*;
 
