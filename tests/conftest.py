@@ -4,13 +4,16 @@ Pinocchio data between calls), and no state crosses files."""
 
 from __future__ import annotations
 
+import numpy as np
+import numpy.typing as npt
 import pytest
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import ArmProfile, load_arm_profile
 from cueflow_rt.sim.record import Recorder
 from cueflow_rt.sim.render import Renderer
-from cueflow_rt.sim.setup import CameraSetup
+from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
+from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 
 @pytest.fixture(scope="module")
@@ -44,3 +47,13 @@ def renderer(kinematics: PiperKinematics) -> Renderer:
 def recorder(kinematics: PiperKinematics, profile: ArmProfile) -> Recorder:
     """The simulator's observation recorder at the default image and cue sizes."""
     return Recorder(kinematics, profile)
+
+
+@pytest.fixture(scope="module")
+def setting_iii_frame(
+    cameras: CameraSetup, renderer: Renderer
+) -> tuple[Scene, npt.NDArray[np.uint8]]:
+    """A setting-III scene (seed 4, training viewpoint) and its third-person frame: a request the
+    served policy grounds (an order-number tag)."""
+    scene = build_scene(Setting.III, 4, Viewpoint.TRAINING, cameras)
+    return scene, renderer.render(scene.world, scene.third_person.camera(0)).rgb

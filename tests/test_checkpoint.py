@@ -34,6 +34,10 @@ from cueflow_rt.steer.train import AdapterTrainConfig, train_adapter, train_adap
 torch.set_num_threads(1)
 
 
+# The smallest training run the trainers' command lines accept: 2 steps on 3 synthetic episodes.
+TINY_RUN = ["--dataset", "synthetic:3", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
+
+
 def test_config_json_round_trip_and_strictness() -> None:
     cfg = tiny_base_config(horizon=6, execution_horizon=3)
     data = json.loads(json.dumps(config_to_dict(cfg)))
@@ -105,20 +109,10 @@ def test_adapter_training_resumes_exactly(tmp_path: Path) -> None:
 
 def test_entry_functions_smoke(tmp_path: Path) -> None:
     base_dir, adapter_dir = tmp_path / "base", tmp_path / "adapter"
-    common = [
-        "--dataset",
-        "synthetic:3",
-        "--steps",
-        "2",
-        "--batch-size",
-        "4",
-        "--warmup-steps",
-        "1",
-    ]
-    assert train_base_main([*common, "--out", str(base_dir), "--tiny"]) == 0
+    assert train_base_main([*TINY_RUN, "--out", str(base_dir), "--tiny"]) == 0
     assert (base_dir / "model.safetensors").exists() and (base_dir / "config.json").exists()
     argv = [
-        *common,
+        *TINY_RUN,
         "--out",
         str(adapter_dir),
         "--base",
@@ -131,7 +125,7 @@ def test_entry_functions_smoke(tmp_path: Path) -> None:
     assert adapter.config.modulation == "per_position"
     assert json.loads((adapter_dir / "base_ref.json").read_text())["base"] == str(base_dir)
     # Fine-tuning from the pretrained base keeps its config.
-    assert train_base_main([*common, "--out", str(tmp_path / "ft"), "--init", str(base_dir)]) == 0
+    assert train_base_main([*TINY_RUN, "--out", str(tmp_path / "ft"), "--init", str(base_dir)]) == 0
     assert load_base(tmp_path / "ft").config == load_base(base_dir).config
 
 
@@ -271,21 +265,11 @@ def test_the_checkpoints_written_before_manifests_still_load() -> None:
 def test_resuming_an_adapter_on_another_base_needs_an_explicit_yes(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    common = [
-        "--dataset",
-        "synthetic:3",
-        "--steps",
-        "2",
-        "--batch-size",
-        "4",
-        "--warmup-steps",
-        "1",
-    ]
     first, second = tmp_path / "base1", tmp_path / "base2"
-    assert train_base_main([*common, "--out", str(first), "--tiny", "--seed", "0"]) == 0
-    assert train_base_main([*common, "--out", str(second), "--tiny", "--seed", "1"]) == 0
+    assert train_base_main([*TINY_RUN, "--out", str(first), "--tiny", "--seed", "0"]) == 0
+    assert train_base_main([*TINY_RUN, "--out", str(second), "--tiny", "--seed", "1"]) == 0
     adapter = tmp_path / "adapter"
-    argv = [*common, "--out", str(adapter)]
+    argv = [*TINY_RUN, "--out", str(adapter)]
     assert train_adapter_main([*argv, "--base", str(first)]) == 0
     recorded = json.loads((adapter / "base_ref.json").read_text())
     capsys.readouterr()

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 import torch
 
@@ -34,8 +34,7 @@ from cueflow_rt.runtime.client import PolicyClient
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
 from cueflow_rt.runtime.service import CueSteeredPolicy
 from cueflow_rt.sim.record import RecordConfig, Recorder
-from cueflow_rt.sim.render import Renderer
-from cueflow_rt.sim.scene import Setting, Viewpoint
+from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.steer.adapter import CueAdapter, save_adapter
 from cueflow_rt.steer.config import AdapterConfig
@@ -167,15 +166,6 @@ def test_real_time_chunking_on_a_lerobot_base(checkpoints: tuple[Path, Path]) ->
     assert np.abs(guided[:2] - leftover[:2]).mean() < 0.5 * before
 
 
-@pytest.fixture(scope="module")
-def scene_frame() -> tuple[Any, np.ndarray]:
-    scene = build_scene(Setting.III, 4, Viewpoint.TRAINING, CameraSetup.from_profiles())
-    frame = Renderer(PiperKinematics.from_profile("piper")).render(
-        scene.world, scene.third_person.camera(0)
-    )
-    return scene, frame.rgb
-
-
 @pytest.fixture()
 def server(checkpoints: tuple[Path, Path]) -> Iterator[tuple[ServerThread, ChunkPredictor]]:
     policy, adapter = checkpoints
@@ -186,9 +176,10 @@ def server(checkpoints: tuple[Path, Path]) -> Iterator[tuple[ServerThread, Chunk
 
 
 def test_serving_a_steered_lerobot_policy(
-    server: tuple[ServerThread, ChunkPredictor], scene_frame: tuple[Any, np.ndarray]
+    server: tuple[ServerThread, ChunkPredictor],
+    setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]],
 ) -> None:
-    scene, frame = scene_frame
+    scene, frame = setting_iii_frame
     running, predictor = server
     client = PolicyClient(running.uri)
     spec = client.action_spec

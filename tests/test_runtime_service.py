@@ -11,10 +11,10 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 import torch
 
-from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.grounding import OfflineBackend
 from cueflow_rt.grounding.system2 import CueReady, ground_instruction
 from cueflow_rt.policy.config import BaseConfig
@@ -23,21 +23,10 @@ from cueflow_rt.runtime import wire
 from cueflow_rt.runtime.client import PolicyClient, ServerError
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
 from cueflow_rt.runtime.service import CueSteeredPolicy
-from cueflow_rt.sim.render import Renderer
-from cueflow_rt.sim.scene import Setting, Viewpoint
-from cueflow_rt.sim.setup import CameraSetup, build_scene
+from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.predictor import ChunkPredictor
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
-
-
-@pytest.fixture(scope="module")
-def scene_frame() -> tuple[Any, np.ndarray]:
-    scene = build_scene(Setting.III, 4, Viewpoint.TRAINING, CameraSetup.from_profiles())
-    frame = Renderer(PiperKinematics.from_profile("piper")).render(
-        scene.world, scene.third_person.camera(0)
-    )
-    return scene, frame.rgb
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +57,9 @@ def request(frame: np.ndarray, instruction: str, task: str, first: bool) -> dict
 
 
 def test_grounds_once_then_serves_steered_chunks(
-    server: ServerThread, scene_frame: tuple[Any, np.ndarray]
+    server: ServerThread, setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]]
 ) -> None:
-    scene, frame = scene_frame
+    scene, frame = setting_iii_frame
     instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
     client = PolicyClient(server.uri)
     assert client.action_spec.horizon == BaseConfig().horizon
@@ -92,9 +81,9 @@ def test_grounds_once_then_serves_steered_chunks(
 
 
 def test_ungroundable_instruction_gets_no_actions_and_a_reason(
-    server: ServerThread, scene_frame: tuple[Any, np.ndarray]
+    server: ServerThread, setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]]
 ) -> None:
-    _, frame = scene_frame
+    _, frame = setting_iii_frame
     client = PolicyClient(server.uri)
     for instruction, status in (
         ("the bag with order number 8", "not_found"),
@@ -113,8 +102,10 @@ def test_a_task_without_grounding_is_refused(server: ServerThread) -> None:
         client.infer(request(frame, "give me the red bag", "never-grounded", first=False))
 
 
-def test_tasks_are_bounded(server: ServerThread, scene_frame: tuple[Any, np.ndarray]) -> None:
-    scene, frame = scene_frame
+def test_tasks_are_bounded(
+    server: ServerThread, setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]]
+) -> None:
+    scene, frame = setting_iii_frame
     instruction = f"order {scene.target_bag.spec.tag_value} please"
     client = PolicyClient(server.uri)
     for task in ("a", "b", "c"):  # max_tasks=2: "a" is forgotten
@@ -184,9 +175,9 @@ def wait_for(condition: Any, what: str) -> None:
 
 
 def test_task_state_belongs_to_its_connection(
-    server: ServerThread, scene_frame: tuple[Any, np.ndarray]
+    server: ServerThread, setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]]
 ) -> None:
-    scene, frame = scene_frame
+    scene, frame = setting_iii_frame
     instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
     policy = server.server.policy
     assert isinstance(policy, CueSteeredPolicy)
@@ -267,9 +258,9 @@ def fuzz_cases(good: dict[str, Any]) -> Iterator[tuple[str, bytes]]:
 
 
 def test_every_bad_input_gets_a_typed_one_line_error(
-    server: ServerThread, scene_frame: tuple[Any, np.ndarray]
+    server: ServerThread, setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]]
 ) -> None:
-    scene, frame = scene_frame
+    scene, frame = setting_iii_frame
     instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
     first = request(frame, instruction, "f", first=True)
     good = request(frame, instruction, "f", first=False)
@@ -294,9 +285,12 @@ def test_every_bad_input_gets_a_typed_one_line_error(
     ],
 )
 def test_the_inputs_that_escaped_as_tracebacks_get_typed_errors(
-    server: ServerThread, scene_frame: tuple[Any, np.ndarray], name: str, code: str
+    server: ServerThread,
+    setting_iii_frame: tuple[Scene, npt.NDArray[np.uint8]],
+    name: str,
+    code: str,
 ) -> None:
-    scene, frame = scene_frame
+    scene, frame = setting_iii_frame
     instruction = f"Give me the bag with order number {scene.target_bag.spec.tag_value}"
     first = request(frame, instruction, "e", first=True)
     bad = request(frame, instruction, "e", first=False)
