@@ -210,9 +210,9 @@ class PiperEmulator:
             if self._delayed:
                 wait = min(wait, max(0.0, self._delayed[0][0] - now))
             msg = self.bus.recv(timeout=wait)
-            while msg is not None:
+            if msg is not None:
                 self.handle(msg)
-                msg = self.bus.recv(timeout=0.0)
+                self._handle_pending()
 
     def step(self) -> None:
         """One feedback period driven from outside, with the thread not started: apply the host
@@ -221,12 +221,14 @@ class PiperEmulator:
         call, so a test counts periods, never seconds."""
         if self.running:
             raise RuntimeError("step() drives a stopped emulator; this one runs its own thread")
-        msg = self.bus.recv(timeout=0.0)
-        while msg is not None:
-            self.handle(msg)
-            msg = self.bus.recv(timeout=0.0)
+        self._handle_pending()
         self._send_due_delayed(self._clock())
         self._tick(1.0 / FEEDBACK_HZ)
+
+    def _handle_pending(self) -> None:
+        """Apply every host frame already received, without waiting for more."""
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self.handle(msg)
 
     # --- feedback ---------------------------------------------------------------------------
 
