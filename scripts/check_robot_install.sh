@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The robot computer's install, checked: a clean venv (.venv-robot) with only the locked robot set
 # (requirements/robot.lock: no torch) and the wheel built from this checkout, then the bridge,
-# the emulator and the client import and their commands start. Run by scripts/test.sh.
+# the emulator and the client import and their commands start. With torch not installed at all,
+# any import of it on the robot side fails these imports. Run by scripts/test.sh.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -17,7 +18,6 @@ rm -rf "$VENV" target/robot-wheel
 cd "$VENV"  # import the installed wheel, not the checkout
 bin/python - <<'PY'
 import importlib.util
-import sys
 
 for forbidden in ("torch", "transformers", "matplotlib"):
     assert importlib.util.find_spec(forbidden) is None, f"{forbidden} is installed on the robot side"
@@ -28,8 +28,6 @@ import cueflow_rt.runtime.client
 from cueflow_rt.config import load_arm_profile
 
 load_arm_profile("piper")  # the profiles ship in the wheel
-loaded = {m.split(".")[0] for m in sys.modules}
-assert "torch" not in loaded, "the robot side imported torch"
 print("robot install: bridge, emulator and client import without torch")
 PY
 bin/cueflow emulate-arm --help >/dev/null
