@@ -125,7 +125,9 @@ def load_train_state(directory: str | Path) -> dict[str, Any] | None:
     if not path.exists():
         return None
     verify_files(path.parent, TRAIN_STATE)
-    state: dict[str, Any] = torch.load(path, weights_only=True)
+    # On the CPU first: every rank of a multi-GPU run reads it, onto its own device (the
+    # optimizer moves each state to its parameter's), not all onto the GPU it was saved from.
+    state: dict[str, Any] = torch.load(path, weights_only=True, map_location="cpu")
     return state
 
 

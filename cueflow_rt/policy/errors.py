@@ -24,3 +24,8 @@ class NormalizationError(PolicyInputError):
 
 class FlowTimeError(PolicyInputError):
     """A flow time of a shape the wrapped model cannot take."""
+
+
+class DistributedTrainingError(PolicyInputError):
+    """A run under torchrun whose settings or checkpoint cannot train the processes as one: a
+    global batch that does not split evenly across them, or ranks resuming at different steps."""

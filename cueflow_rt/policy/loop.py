@@ -2,8 +2,9 @@
 periodic checkpoints, resume after an interruption.
 
 Everything random in a step (batch order, flow time, noise, dropout) derives from the run's seed
-and the step index alone, so a run resumed from its last checkpoint continues exactly as an
-uninterrupted one would (a test checks the weights bit for bit).
+and the step index alone (and, under torchrun, the rank: ``policy/distributed.py``), so a run
+resumed from its last checkpoint continues exactly as an uninterrupted one would (a test checks
+the weights bit for bit): the step counter is the whole of the RNG state to carry over.
 """
 
 from __future__ import annotations
@@ -22,6 +23,15 @@ from tqdm import tqdm
 
 from cueflow_rt.policy.checkpoint import checkpoint_unit, load_train_state, save_train_state
 from cueflow_rt.policy.data import Batch, FlowSample, collate_samples
+from cueflow_rt.policy.distributed import (
+    Ranks,
+    check_same_on_all_ranks,
+    check_shardable,
+    current_ranks,
+    data_parallel_loss,
+    shard,
+    wait_for_all,
+)
 
 StepLoss = Callable[[Batch, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
 
@@ -51,9 +61,14 @@ def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
     return perm[i * batch_size : (i + 1) * batch_size]
 
 
-def step_generator(seed: int, step: int, device: torch.device | str = "cpu") -> torch.Generator:
+def step_generator(
+    seed: int, step: int, device: torch.device | str = "cpu", rank: int = 0
+) -> torch.Generator:
+    """The generator of a step's noise. Each rank of a distributed run draws its own; rank 0's
+    is the one a single process uses."""
+    key = [seed, step, 7] if rank == 0 else [seed, step, 7, rank]
     g = torch.Generator(device=device)
-    g.manual_seed(int(np.random.default_rng([seed, step, 7]).integers(2**62)))
+    g.manual_seed(int(np.random.default_rng(key).integers(2**62)))
     return g
 
 
@@ -66,27 +81,30 @@ def learning_rate(cfg: LoopConfig, step: int) -> float:
 
 
 class StepBatchSampler(Sampler[list[int]]):
-    """The batches of steps ``start`` .. ``cfg.steps - 1``, as :func:`batch_indices` draws them."""
+    """The batches of steps ``start`` .. ``cfg.steps - 1``, as :func:`batch_indices` draws them;
+    under torchrun, this rank's shard of each (``cfg.batch_size`` is the global batch)."""
 
-    def __init__(self, n: int, cfg: LoopConfig, start: int) -> None:
+    def __init__(self, n: int, cfg: LoopConfig, start: int, ranks: Ranks | None = None) -> None:
         self.n, self.cfg, self.start = n, cfg, start
+        self.ranks = ranks or Ranks()
 
     def __iter__(self) -> Iterator[list[int]]:
         for step in range(self.start, self.cfg.steps):
-            yield batch_indices(self.n, self.cfg.batch_size, self.cfg.seed, step).tolist()
+            indices = batch_indices(self.n, self.cfg.batch_size, self.cfg.seed, step)
+            yield shard(indices, self.ranks).tolist()
 
     def __len__(self) -> int:
         return max(0, self.cfg.steps - self.start)
 
 
 def iterate_batches(
-    dataset: Dataset[FlowSample], cfg: LoopConfig, start: int
+    dataset: Dataset[FlowSample], cfg: LoopConfig, start: int, ranks: Ranks | None = None
 ) -> Iterator[tuple[int, Batch]]:
     """(step, batch) from ``start``; with workers, samples load in parallel, in the same order."""
     n = len(dataset)  # type: ignore[arg-type]
     loader: DataLoader[FlowSample] = DataLoader(
         dataset,
-        batch_sampler=StepBatchSampler(n, cfg, start),
+        batch_sampler=StepBatchSampler(n, cfg, start, ranks),
         collate_fn=collate_samples,
         num_workers=cfg.num_workers,
     )
@@ -108,34 +126,51 @@ def run_loop(
 ) -> int:
     """Train to ``cfg.steps`` (or stop after ``stop_after`` steps of this call, which tests use
     to simulate an interruption); returns the step reached. The caller has loaded the weights of
-    ``out_dir`` when resuming; this loads the optimizer and step from its train state."""
+    ``out_dir`` when resuming; this loads the optimizer and step from its train state.
+
+    Under torchrun (a process group joined: ``policy/distributed.py``) every rank runs this on
+    its shard of each batch, the gradients averaged by DDP; rank 0 alone writes and reports."""
+    ranks = current_ranks()
+    check_shardable(cfg.batch_size, len(dataset), ranks)  # type: ignore[arg-type]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
     state = load_train_state(out_dir) if resume else None
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
         start = int(state["step"])
+    check_same_on_all_ranks("step to resume from", start, ranks)
 
-    if resume and state is None:
+    if resume and state is None and ranks.is_main:
         log.warning(
             "%s holds weights but no train state: training restarts at step 0 from them", out_dir
         )
 
     def checkpoint(step: int) -> None:
+        if not ranks.is_main:
+            return  # the ranks' weights and optimizers are the same: one copy is written
         with checkpoint_unit(out_dir, step=step):  # weights, config and train state together
             save(out_dir)
             save_train_state(out_dir, {"optimizer": optimizer.state_dict(), "step": step})
 
+    step_loss = data_parallel_loss(params, loss_fn, ranks)
     done = start  # steps whose optimizer update has been applied
-    bar = tqdm(total=cfg.steps, initial=start, desc=desc, dynamic_ncols=True, mininterval=1.0)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        desc=desc,
+        dynamic_ncols=True,
+        mininterval=1.0,
+        disable=not ranks.is_main,
+    )
     last_log = 0.0
     try:
-        for step, batch in iterate_batches(dataset, cfg, start):
+        for step, batch in iterate_batches(dataset, cfg, start, ranks):
             if stop_after is not None and step - start >= stop_after:
                 break
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(cfg, step)
-            loss, metrics = loss_fn(batch.to(device), step_generator(cfg.seed, step, device))
+            generator = step_generator(cfg.seed, step, device, ranks.rank)
+            loss, metrics = step_loss(batch.to(device), generator)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
             if cfg.grad_clip > 0:
@@ -154,4 +189,5 @@ def run_loop(
         raise
     bar.close()
     checkpoint(done)
+    wait_for_all(ranks)  # no rank returns before the checkpoint is on disk
     return done

@@ -28,6 +28,7 @@ from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, loa
 from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
+from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
 from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
@@ -117,8 +118,8 @@ def train_base(
     ``rtc_prefix_delays`` (weights of d = 0, 1, ...) trains, or fine-tunes ``init``, with
     committed prefixes (training-time real-time chunking); the checkpoint records them."""
     out = Path(out_dir)
-    if out.is_dir():
-        complete_interrupted_write(out)  # a kill mid-checkpoint: finish it (or drop it) first
+    if out.is_dir():  # a kill mid-checkpoint: finish it (or drop it) first, on rank 0 alone
+        on_main_rank(lambda: complete_interrupted_write(out), current_ranks())
     resuming = resume and (out / CONFIG).exists()
     if resuming:
         model = load_base(out, device)
@@ -161,7 +162,12 @@ def add_loop_arguments(parser: argparse.ArgumentParser, defaults: LoopConfig) ->
     parser.add_argument("--dataset-arg", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", required=True, type=Path, help="checkpoint directory")
     parser.add_argument("--steps", type=int, default=defaults.steps)
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=defaults.batch_size,
+        help="the global batch: under torchrun each process takes an equal share of it",
+    )
     parser.add_argument("--lr", type=float, default=defaults.lr)
     parser.add_argument("--warmup-steps", type=int, default=defaults.warmup_steps)
     parser.add_argument("--seed", type=int, default=defaults.seed)
@@ -170,7 +176,9 @@ def add_loop_arguments(parser: argparse.ArgumentParser, defaults: LoopConfig) ->
         "--no-resume", action="store_true", help="start over even if --out has a run"
     )
     parser.add_argument("--workers", type=int, default=defaults.num_workers, help="data loaders")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--device", default="cpu", help="cpu or cuda (under torchrun: each process's own GPU)"
+    )
     parser.add_argument(
         "--threads", type=int, default=0, help="torch CPU threads (0: torch's default)"
     )
@@ -222,6 +230,12 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         parser.error("the flags select more than one training objective")
     if args.threads:
         torch.set_num_threads(args.threads)
+    with process_group(args.device) as device:
+        return _train_base_command(args, chosen[0] if chosen else FlowObjective(), device)
+
+
+def _train_base_command(args: argparse.Namespace, objective: BaseObjective, device: str) -> int:
+    main_rank = current_ranks().is_main
     overrides = json.loads(args.model_config.read_text()) if args.model_config else {}
     model_config = (
         tiny_base_config(**overrides) if args.tiny else config_from_dict(BaseConfig, overrides)
@@ -233,7 +247,7 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         loop=loop_config_from(args, LoopConfig()),
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
-        objective=chosen[0] if chosen else FlowObjective(),
+        objective=objective,
     )
     try:
         train_base(
@@ -244,11 +258,13 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
             init=args.init,
             renormalize=args.renormalize,
             resume=not args.no_resume,
-            device=args.device,
+            device=device,
             rtc_prefix_delays=args.rtc_prefix_delays,
         )
     except KeyboardInterrupt:
-        print(f"interrupted; resume with the same command (checkpoint in {args.out})")
+        if main_rank:
+            print(f"interrupted; resume with the same command (checkpoint in {args.out})")
         return 130
-    print(f"base checkpoint: {args.out}")
+    if main_rank:
+        print(f"base checkpoint: {args.out}")
     return 0

@@ -45,6 +45,7 @@ from cueflow_rt.policy.checkpoint import (
 )
 from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
+from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
 from cueflow_rt.policy.flow_loss import choose_instructions
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
@@ -162,8 +163,8 @@ def train_adapter(
     out = Path(out_dir)
     if isinstance(base, torch.nn.Module):
         freeze(base)
-    if out.is_dir():
-        complete_interrupted_write(out)  # a kill mid-checkpoint: finish it (or drop it) first
+    if out.is_dir():  # a kill mid-checkpoint: finish it (or drop it) first, on rank 0 alone
+        on_main_rank(lambda: complete_interrupted_write(out), current_ranks())
     resuming = resume and (out / CONFIG).exists()
     if resuming:
         adapter = load_adapter(out, device)
@@ -257,6 +258,14 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    with process_group(args.device) as device:
+        return _train_adapter_command(args, defaults, device)
+
+
+def _train_adapter_command(
+    args: argparse.Namespace, defaults: AdapterTrainConfig, device: str
+) -> int:
+    ranks = current_ranks()
     modulation: ModulationForm = args.modulation
     train_config = AdapterTrainConfig(
         loop=loop_config_from(args, defaults.loop),
@@ -275,14 +284,16 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     tokenizer: TextTokenizer
     if args.base.startswith(LEROBOT_PREFIX):
         base_dir = Path(args.base[len(LEROBOT_PREFIX) :])
-        dataset, base, tokenizer, num_visual_tokens, weights = _lerobot_inputs(args, base_dir)
+        dataset, base, tokenizer, num_visual_tokens, weights = _lerobot_inputs(
+            args, base_dir, device
+        )
         cue_grid = tuple(int(n) for n in dataset[0]["cue"].shape)
         adapter_config = AdapterConfig.for_policy(
             base.spec, (cue_grid[0], cue_grid[1]), modulation, dataset_cue_format(dataset)
         )
     else:
         base_dir = Path(args.base)
-        builtin = load_base(base_dir, args.device)
+        builtin = load_base(base_dir, device)
         bc = builtin.config
         dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
         adapter_config = AdapterConfig.for_policy(
@@ -295,13 +306,15 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         )
         weights = base_dir / WEIGHTS
     args.out.mkdir(parents=True, exist_ok=True)
-    complete_interrupted_write(args.out)
+    on_main_rank(lambda: complete_interrupted_write(args.out), ranks)
     resuming = not args.no_resume and (args.out / CONFIG).exists()
+    sha256 = file_sha256(weights)
     try:
-        record_base(args.out, str(args.base), file_sha256(weights), resuming=resuming,
-                    allow_change=args.allow_base_change)  # fmt: skip
+        on_main_rank(lambda: record_base(args.out, str(args.base), sha256, resuming=resuming,
+                                         allow_change=args.allow_base_change), ranks)  # fmt: skip
     except BaseMismatchError as error:
-        print(f"cueflow train adapter: {error}", file=sys.stderr)
+        if ranks.is_main:
+            print(f"cueflow train adapter: {error}", file=sys.stderr)
         return 2
     try:
         train_adapter(
@@ -313,17 +326,19 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
             args.out,
             num_visual_tokens=num_visual_tokens,
             resume=not args.no_resume,
-            device=args.device,
+            device=device,
         )
     except KeyboardInterrupt:
-        print(f"interrupted; resume with the same command (checkpoint in {args.out})")
+        if ranks.is_main:
+            print(f"interrupted; resume with the same command (checkpoint in {args.out})")
         return 130
-    print(f"adapter checkpoint: {args.out}")
+    if ranks.is_main:
+        print(f"adapter checkpoint: {args.out}")
     return 0
 
 
 def _lerobot_inputs(
-    args: argparse.Namespace, base_dir: Path
+    args: argparse.Namespace, base_dir: Path, device: str
 ) -> tuple[Dataset[FlowSample], TrainablePolicy, TextTokenizer, int, Path]:
     """(dataset, wrapped policy, its tokenizer, cameras, weights file) for ``--base lerobot:DIR``.
 
@@ -356,5 +371,5 @@ def _lerobot_inputs(
         camera_keys=list(cameras),
         image_size=int(size) if size else None,
     )
-    loaded = load_lerobot_policy(base_dir, args.device, stats_from_json(dataset.stats()))
+    loaded = load_lerobot_policy(base_dir, device, stats_from_json(dataset.stats()))
     return dataset, loaded.policy, loaded.tokenizer, loaded.num_cameras, loaded.weights
