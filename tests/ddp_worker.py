@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from cueflow_rt.policy.checkpoint import save_base
 from cueflow_rt.policy.config import tiny_base_config
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.distributed import current_ranks, process_group
@@ -23,7 +24,8 @@ from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.synthetic import SyntheticFlowDataset
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.train import BaseTrainConfig, ObjectiveParts, train_base, train_base_main
-from cueflow_rt.steer.train import train_adapter_main
+from cueflow_rt.steer import AdapterConfig
+from cueflow_rt.steer.train import AdapterTrainConfig, train_adapter, train_adapter_main
 
 CONFIG = tiny_base_config()
 GLOBAL_BATCH = 4
@@ -49,8 +51,6 @@ class NoiselessFlowObjective:
         out: Path,
         resuming: bool,
     ) -> ObjectiveParts:
-        from cueflow_rt.policy.checkpoint import save_base
-
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
             prefix = model.prefix(batch.observation(tokenizer))
             actions = model.normalize_actions(batch.actions)
@@ -59,11 +59,34 @@ class NoiselessFlowObjective:
             loss = F.mse_loss(velocity, -actions)  # the velocity target at zero noise
             return loss, {"flow": float(loss.detach())}
 
-        return ObjectiveParts(loss_fn, [], lambda directory: save_base(directory, model))
+        def save(directory: Path) -> None:
+            save_base(directory, model)
+            # Which ranks wrote a checkpoint: the test expects rank 0 alone.
+            (directory.parent / f"saved-by-rank{current_ranks().rank}").touch()
+
+        return ObjectiveParts(loss_fn, [], save)
 
 
-EQUAL_CONFIG = BaseTrainConfig(loop=LOOP, objective=NoiselessFlowObjective())  # type: ignore[arg-type]
+EQUAL_CONFIG = BaseTrainConfig(loop=LOOP, objective=NoiselessFlowObjective())
 RESUME_CONFIG = BaseTrainConfig(loop=LOOP, generic_prompt_prob=0.5)  # the real flow loss
+
+
+def adapter_run(data: SyntheticFlowDataset, out: Path) -> torch.nn.Module:
+    """The adapter trainer with its contrastive terms (negatives from each rank's own shard)."""
+    torch.manual_seed(0)
+    base = CueflowVLA(CONFIG)
+    tokenizer = WordTokenizer(CONFIG.vocab, CONFIG.max_tokens)
+    config = AdapterTrainConfig(loop=LOOP, swap_prob=0.5)
+    adapter_config = AdapterConfig.for_policy(base.spec, CONFIG.cue_grid)
+    return train_adapter(
+        data,
+        base,
+        tokenizer,
+        adapter_config,
+        config,
+        out,
+        num_visual_tokens=CONFIG.num_visual_tokens,
+    )
 
 
 def keep(model: torch.nn.Module, out: Path, name: str) -> None:
@@ -78,6 +101,7 @@ def main(out: Path) -> int:
         keep(train_base(data, CONFIG, RESUME_CONFIG, out / "straight"), out, "straight")
         train_base(data, CONFIG, RESUME_CONFIG, out / "resumed", stop_after=RESUME_STOP)
         keep(train_base(data, CONFIG, RESUME_CONFIG, out / "resumed"), out, "resumed")
+        keep(adapter_run(data, out / "adapter"), out, "adapter")
         base = str(out / "cli_base")
         assert train_base_main([*CLI_RUN, "--tiny", "--out", base]) == 0
         adapter = ["--out", str(out / "cli_adapter"), "--base", base]

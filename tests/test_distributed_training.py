@@ -87,7 +87,7 @@ def max_difference(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> fl
 def distance(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
     """The Euclidean norm of ``a - b`` over the floating-point tensors of both."""
     keys = [k for k in a if a[k].is_floating_point()]
-    return float(torch.sqrt(sum(((a[k] - b[k]).double() ** 2).sum() for k in keys)))
+    return float(sum(float(((a[k] - b[k]).double() ** 2).sum()) for k in keys) ** 0.5)
 
 
 def test_two_processes_train_as_one_with_the_same_global_batch(
@@ -99,6 +99,7 @@ def test_two_processes_train_as_one_with_the_same_global_batch(
     ).state_dict()
     rank0, rank1 = kept(out, "equal", 0), kept(out, "equal", 1)
     assert max_difference(rank0, rank1) == 0.0  # one update, applied on every rank
+    assert sorted(p.name for p in out.glob("saved-by-rank*")) == ["saved-by-rank0"]
     written = load_base(out / "equal").state_dict()
     assert max_difference(written, rank0) == 0.0  # rank 0's weights are the checkpoint
     torch.manual_seed(ddp_worker.LOOP.seed)
@@ -115,6 +116,13 @@ def test_two_processes_resume_exactly(two_process_runs: tuple[Path, str]) -> Non
         assert max_difference(kept(out, "resumed", rank), kept(out, "straight", rank)) == 0.0
     assert max_difference(kept(out, "resumed", 0), kept(out, "resumed", 1)) == 0.0
     assert manifest_step(out / "resumed") == ddp_worker.LOOP.steps
+
+
+def test_the_adapter_trainer_keeps_the_ranks_in_step(two_process_runs: tuple[Path, str]) -> None:
+    out, _ = two_process_runs
+    rank0, rank1 = kept(out, "adapter", 0), kept(out, "adapter", 1)
+    assert max_difference(rank0, rank1) == 0.0
+    assert max_difference(load_adapter(out / "adapter").state_dict(), rank0) == 0.0
 
 
 def test_cli_trainers_run_under_torchrun(two_process_runs: tuple[Path, str]) -> None:

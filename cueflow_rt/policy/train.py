@@ -118,8 +118,8 @@ def train_base(
     ``rtc_prefix_delays`` (weights of d = 0, 1, ...) trains, or fine-tunes ``init``, with
     committed prefixes (training-time real-time chunking); the checkpoint records them."""
     out = Path(out_dir)
-    if out.is_dir():  # a kill mid-checkpoint: finish it (or drop it) first, on rank 0 alone
-        on_main_rank(lambda: complete_interrupted_write(out), current_ranks())
+    # A kill mid-checkpoint: finish the write (or drop it) first, on rank 0 alone.
+    on_main_rank(lambda: out.is_dir() and complete_interrupted_write(out), current_ranks())
     resuming = resume and (out / CONFIG).exists()
     if resuming:
         model = load_base(out, device)

@@ -163,8 +163,8 @@ def train_adapter(
     out = Path(out_dir)
     if isinstance(base, torch.nn.Module):
         freeze(base)
-    if out.is_dir():  # a kill mid-checkpoint: finish it (or drop it) first, on rank 0 alone
-        on_main_rank(lambda: complete_interrupted_write(out), current_ranks())
+    # A kill mid-checkpoint: finish the write (or drop it) first, on rank 0 alone.
+    on_main_rank(lambda: out.is_dir() and complete_interrupted_write(out), current_ranks())
     resuming = resume and (out / CONFIG).exists()
     if resuming:
         adapter = load_adapter(out, device)
