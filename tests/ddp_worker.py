@@ -106,6 +106,8 @@ def main(out: Path) -> int:
         assert train_base_main([*CLI_RUN, "--tiny", "--out", base]) == 0
         adapter = ["--out", str(out / "cli_adapter"), "--base", base]
         assert train_adapter_main([*CLI_RUN, *adapter]) == 0
+        odd_batch = [*CLI_RUN, "--batch-size", "3", "--tiny", "--out", str(out / "refused")]
+        assert train_base_main(odd_batch) == 2  # 3 samples do not split across 2 ranks
     return 0
 
 

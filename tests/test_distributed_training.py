@@ -55,7 +55,8 @@ def free_port() -> int:
 
 @pytest.fixture(scope="module")
 def two_process_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
-    """The runs of ``ddp_worker.py`` on two gloo ranks; (their directory, torchrun's stdout)."""
+    """The runs of ``ddp_worker.py`` on two gloo ranks; (their directory, torchrun's stdout
+    and stderr)."""
     out = tmp_path_factory.mktemp("ddp")
     env = {
         **os.environ,
@@ -71,7 +72,7 @@ def two_process_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, st
     ]  # fmt: skip
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return out, done.stdout
+    return out, done.stdout + done.stderr
 
 
 def kept(out: Path, name: str, rank: int) -> dict[str, torch.Tensor]:
@@ -126,14 +127,16 @@ def test_the_adapter_trainer_keeps_the_ranks_in_step(two_process_runs: tuple[Pat
 
 
 def test_cli_trainers_run_under_torchrun(two_process_runs: tuple[Path, str]) -> None:
-    out, stdout = two_process_runs
+    out, output = two_process_runs
     assert manifest_step(out / "cli_base") == 2 and manifest_step(out / "cli_adapter") == 2
     load_base(out / "cli_base")
     load_adapter(out / "cli_adapter")
     ref = json.loads((out / "cli_adapter" / "base_ref.json").read_text())
     assert ref["base"] == str(out / "cli_base")
-    # Rank 0 alone reports.
-    assert stdout.count("base checkpoint:") == 1 and stdout.count("adapter checkpoint:") == 1
+    # Rank 0 alone reports, a refused batch size too (as one line, exit status 2).
+    assert output.count("base checkpoint:") == 1 and output.count("adapter checkpoint:") == 1
+    assert output.count("cueflow train base: a global batch of 3 samples") == 1
+    assert not (out / "refused").exists()
 
 
 def test_the_ranks_shards_make_up_the_one_process_batch() -> None:

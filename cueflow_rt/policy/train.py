@@ -10,12 +10,16 @@ What a run minimizes is a ``BaseObjective`` (``BaseTrainConfig.objective``): the
 (``FlowObjective``, the default) or one plugged in from outside the policy, as the VP-VLA-style
 baseline's (``baselines/visual_prompt.py``; ``cueflow train base --visual-prompt`` selects it
 through an ``ObjectiveOption``).
+
+Under ``torchrun --nproc_per_node=N`` the same command trains on N processes as one, with
+``--batch-size`` the global batch (``policy/distributed.py``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,6 +33,7 @@ from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_con
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
+from cueflow_rt.policy.errors import DistributedTrainingError
 from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
@@ -231,7 +236,12 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
     if args.threads:
         torch.set_num_threads(args.threads)
     with process_group(args.device) as device:
-        return _train_base_command(args, chosen[0] if chosen else FlowObjective(), device)
+        try:
+            return _train_base_command(args, chosen[0] if chosen else FlowObjective(), device)
+        except DistributedTrainingError as error:  # every rank raises it; rank 0 says it
+            if current_ranks().is_main:
+                print(f"cueflow train base: {error}", file=sys.stderr)
+            return 2
 
 
 def _train_base_command(args: argparse.Namespace, objective: BaseObjective, device: str) -> int:

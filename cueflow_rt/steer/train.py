@@ -20,6 +20,10 @@ built-in base: ``DIR`` is a pretrained policy directory (SmolVLA, pi0, or the CP
 see ``policy/lerobot_flow.py``), and ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset
 (v3.0 / v2.1) with a cue per episode (``policy/lerobot_dataset.py``). Visual masking then drops
 whole cameras, and the base's action space is the policy's normalized, padded one.
+
+Under ``torchrun --nproc_per_node=N`` it trains on N processes as one (``policy/distributed.py``);
+the contrastive negatives and the nearest-neighbour swaps then come from each rank's own share
+of the batch.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from cueflow_rt.policy.checkpoint import (
 from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
+from cueflow_rt.policy.errors import DistributedTrainingError
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
 from cueflow_rt.policy.flow_loss import choose_instructions
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
@@ -259,7 +264,12 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     with process_group(args.device) as device:
-        return _train_adapter_command(args, defaults, device)
+        try:
+            return _train_adapter_command(args, defaults, device)
+        except DistributedTrainingError as error:  # every rank raises it; rank 0 says it
+            if current_ranks().is_main:
+                print(f"cueflow train adapter: {error}", file=sys.stderr)
+            return 2
 
 
 def _train_adapter_command(
