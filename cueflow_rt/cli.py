@@ -71,12 +71,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "serve the steered policy over openpi's websocket protocol",
     ),
     "bridge": (
-        "cueflow_rt.deploy.bridge_cli",
+        "cueflow_rt.bridge.cli",
         "bridge_main",
         "run one task on an arm against a policy server (checks, cameras, 200 Hz tick)",
     ),
     "demo": (
-        "cueflow_rt.deploy.demo",
+        "cueflow_rt.demo.cli",
         "demo_main",
         "one delivery request on the embedded default: emulator, sim, server and bridge",
     ),

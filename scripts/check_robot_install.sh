@@ -23,7 +23,7 @@ for forbidden in ("torch", "transformers", "matplotlib"):
     assert importlib.util.find_spec(forbidden) is None, f"{forbidden} is installed on the robot side"
 import cueflow_rt.arm.bridge
 import cueflow_rt.arm.emulator
-import cueflow_rt.deploy.bridge_cli
+import cueflow_rt.bridge.cli
 import cueflow_rt.runtime.client
 from cueflow_rt.config import load_arm_profile
 

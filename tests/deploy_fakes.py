@@ -18,11 +18,11 @@ from cueflow_rt._rust import ChunkQueue, PushResult
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.emulator_dynamics import DynamicsParams
+from cueflow_rt.bridge.cameras import Capture
+from cueflow_rt.bridge.observation_loop import LoopConfig, ObservationLoop
+from cueflow_rt.bridge.policy_link import Backoff, StallGuard
+from cueflow_rt.bridge.server_check import ServerContract
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.deploy.cameras import Capture
-from cueflow_rt.deploy.check import ServerContract
-from cueflow_rt.deploy.link import Backoff, StallGuard
-from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop
 from cueflow_rt.runtime.client import LinkError
 
 F32 = npt.NDArray[np.float32]

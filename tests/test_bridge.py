@@ -25,6 +25,7 @@ from bus_doubles import BusRecorder, FaultInjectingBus
 
 from cueflow_rt import _rust as r
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion, TickResult
+from cueflow_rt.arm.bus_io import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.errors import (
     BusOffError,
@@ -34,7 +35,6 @@ from cueflow_rt.arm.errors import (
     LifecycleError,
 )
 from cueflow_rt.arm.fields import number, numbers, text
-from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
 
 FloatArray = npt.NDArray[np.float64]

@@ -11,18 +11,18 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cueflow_rt.config import load_arm_profile, load_camera_profile
-from cueflow_rt.deploy.cameras import OpenCVCamera, RealCameras, letterbox
-from cueflow_rt.deploy.check import RobotExpectation, check_server, is_real_arm
-from cueflow_rt.deploy.client_link import ClientLink
-from cueflow_rt.deploy.errors import (
+from cueflow_rt.bridge.cameras import OpenCVCamera, RealCameras, letterbox
+from cueflow_rt.bridge.errors import (
     CameraError,
     LinkLostError,
     ServerSpecMismatchError,
     SimCheckpointRefusedError,
 )
-from cueflow_rt.deploy.link import Backoff
-from cueflow_rt.deploy.session import ServerChecker, connect_checked
+from cueflow_rt.bridge.policy_link import Backoff
+from cueflow_rt.bridge.server_check import RobotExpectation, check_server, is_real_arm
+from cueflow_rt.bridge.session import ServerChecker, connect_checked
+from cueflow_rt.bridge.websocket_link import ClientLink
+from cueflow_rt.config import load_arm_profile, load_camera_profile
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
 from cueflow_rt.runtime.spec import PIPER_JOINT_NAMES, ActionSpec, FieldSpec, ObservationSpec

@@ -18,8 +18,8 @@ from bus_doubles import BusRecorder
 
 from cueflow_rt import _rust as r
 from cueflow_rt.config import load_arm_profile
-from cueflow_rt.deploy.demo import DEFAULT_SEED, DemoOptions, demo_main, run_demo
-from cueflow_rt.deploy.embedded import SimTask
+from cueflow_rt.demo.cli import DEFAULT_SEED, DemoOptions, demo_main, run_demo
+from cueflow_rt.demo.world import SimTask
 from cueflow_rt.policy.checkpoint import save_base
 from cueflow_rt.policy.config import tiny_base_config
 from cueflow_rt.policy.model import CueflowVLA

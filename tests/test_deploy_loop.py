@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from deploy_fakes import HORIZON, REST, Harness, harness
 
-from cueflow_rt.deploy.errors import (
+from cueflow_rt.bridge.errors import (
     LinkLostError,
     ServerRefusedError,
     TaskRefusedError,
 )
-from cueflow_rt.deploy.link import Backoff
-from cueflow_rt.deploy.loop import LoopConfig, Phase
+from cueflow_rt.bridge.observation_loop import LoopConfig, Phase
+from cueflow_rt.bridge.policy_link import Backoff
 
 
 def phase(h: Harness) -> Phase:

@@ -23,15 +23,7 @@ from test_bridge import decode, joint_commands
 
 from cueflow_rt import _rust as r
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.config import (
-    ArmProfile,
-    BaseProfile,
-    KeepOutBox,
-    ProfileError,
-    load_arm_profile,
-    load_base_profile,
-)
-from cueflow_rt.deploy.staging import (
+from cueflow_rt.bridge.staging.sequencer import (
     ArmFeedback,
     BaseMovingError,
     BridgeArmPort,
@@ -45,6 +37,14 @@ from cueflow_rt.deploy.staging import (
     StagingStateError,
     gripper_feedback,
     plan_stow,
+)
+from cueflow_rt.config import (
+    ArmProfile,
+    BaseProfile,
+    KeepOutBox,
+    ProfileError,
+    load_arm_profile,
+    load_base_profile,
 )
 
 FloatArray = npt.NDArray[np.float64]

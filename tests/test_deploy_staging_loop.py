@@ -23,15 +23,15 @@ from test_bridge import count, fast_profile
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.bridge.cli import bridge_main
+from cueflow_rt.bridge.errors import StagingFailedError
+from cueflow_rt.bridge.observation_loop import LoopConfig, ObservationLoop, Phase
+from cueflow_rt.bridge.runner import TickSide
+from cueflow_rt.bridge.server_check import ServerContract
+from cueflow_rt.bridge.session import ServerChecker, TaskSession
+from cueflow_rt.bridge.staging.driver import StagingDriver
+from cueflow_rt.bridge.staging.sequencer import SimulatedBase, StagingState
 from cueflow_rt.config import ArmProfile, KeepOutBox, load_base_profile
-from cueflow_rt.deploy.bridge_cli import bridge_main
-from cueflow_rt.deploy.check import ServerContract
-from cueflow_rt.deploy.errors import StagingFailedError
-from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, Phase
-from cueflow_rt.deploy.runner import TickSide
-from cueflow_rt.deploy.session import ServerChecker, TaskSession
-from cueflow_rt.deploy.staging import SimulatedBase, StagingState
-from cueflow_rt.deploy.staging_driver import StagingDriver
 
 HORIZON = 16
 GRASP_Q = np.array([0.3, 1.2, -1.0, 0.0, -0.3, 0.2])  # a handle in front of the base, clear

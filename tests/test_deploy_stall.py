@@ -15,7 +15,7 @@ from test_bridge import chunk_toward, count, fast_profile, motion_of
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, Motion
 from cueflow_rt.arm.safety import Fault
-from cueflow_rt.deploy.link import StallGuard
+from cueflow_rt.bridge.policy_link import StallGuard
 
 JOINT_LSB = np.pi / 180_000.0
 GOAL = np.array([0.35, 0.8, -0.7, 0.3, -0.3, 0.4, 0.03])  # clear of every keep-out box

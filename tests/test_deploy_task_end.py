@@ -13,12 +13,12 @@ from test_bridge import count, fast_profile, joint_commands
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.deploy.check import ServerContract
-from cueflow_rt.deploy.errors import ReturnMotionError
-from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, Phase
-from cueflow_rt.deploy.motion import plan_return
-from cueflow_rt.deploy.runner import TickSide
-from cueflow_rt.deploy.session import ServerChecker, TaskSession
+from cueflow_rt.bridge.errors import ReturnMotionError
+from cueflow_rt.bridge.motion import plan_return
+from cueflow_rt.bridge.observation_loop import LoopConfig, ObservationLoop, Phase
+from cueflow_rt.bridge.runner import TickSide
+from cueflow_rt.bridge.server_check import ServerContract
+from cueflow_rt.bridge.session import ServerChecker, TaskSession
 
 HORIZON = 16
 

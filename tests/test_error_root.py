@@ -16,9 +16,9 @@ import pytest
 
 import cueflow_rt
 from cueflow_rt._rust import CueflowError
+from cueflow_rt.bridge.errors import DeployError
 from cueflow_rt.config import ProfileError
-from cueflow_rt.deploy.demo import MissingCheckpointError
-from cueflow_rt.deploy.errors import DeployError
+from cueflow_rt.demo.cli import MissingCheckpointError
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 from cueflow_rt.runtime.client import LinkError, ServerError
 from cueflow_rt.runtime.spec import ObservationError

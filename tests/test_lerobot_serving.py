@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.bridge.server_check import check_server
 from cueflow_rt.config import load_arm_profile
-from cueflow_rt.deploy.check import check_server
 from cueflow_rt.eval.methods import MethodSpec, PolicyMethod, build_method
 from cueflow_rt.eval.rollout import run_episode
 from cueflow_rt.grounding import OfflineBackend
@@ -240,7 +240,7 @@ def test_the_demo_runs_on_a_lerobot_base(tmp_path: Path) -> None:
     action statistics at the demo scene's waiting pose so its random chunks stay near it."""
     import uuid
 
-    from cueflow_rt.deploy.demo import DEFAULT_SEED, DemoOptions, run_demo
+    from cueflow_rt.demo.cli import DEFAULT_SEED, DemoOptions, run_demo
 
     scene = build_scene(Setting.III, DEFAULT_SEED, Viewpoint.TRAINING, CameraSetup.from_profiles())
     q = torch.tensor([*scene.world.arm.q, 0.03], dtype=torch.float32)

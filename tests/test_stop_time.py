@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from cueflow_rt.arm.smoothing import N_DOF, Smoother, SmootherStatus
+from cueflow_rt.bridge.policy_link import DEFAULT_STALL_TIMEOUT_S
 from cueflow_rt.config import ArmProfile, load_arm_profile
-from cueflow_rt.deploy.link import DEFAULT_STALL_TIMEOUT_S
 
 
 def jerk_limited_stop_s(v: float, a: float, j: float) -> float:

@@ -57,6 +57,7 @@ from cueflow_rt._rust import (
     PushResult,
     encode_joint_command_into,
 )
+from cueflow_rt.arm.bus_io import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.arm.can_bus import SendFailure, classify_send_error, open_bus
 from cueflow_rt.arm.configure import (
     FirmwareLimitsReadBack,
@@ -76,7 +77,6 @@ from cueflow_rt.arm.errors import (
 )
 from cueflow_rt.arm.fields import text
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS, ArmLink
 from cueflow_rt.arm.pacing import deadlines, install_stop_signals
 from cueflow_rt.arm.realtime import short_gil_switch
 from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for

@@ -17,13 +17,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cueflow_rt._rust import ArmState, FirmwareVersion, Reading
+from cueflow_rt.arm.bus_io import ArmLink
 from cueflow_rt.arm.errors import (
     FeedbackTimeoutError,
     FirmwareLimitsMismatchError,
     FirmwareMismatchError,
 )
 from cueflow_rt.arm.fields import number, numbers
-from cueflow_rt.arm.link import ArmLink
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.config import FirmwareVersion as ProfileFirmwareVersion
 

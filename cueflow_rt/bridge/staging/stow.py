@@ -6,7 +6,7 @@ by a minimum-jerk profile whose peak velocity, acceleration and jerk stay inside
 gripper keeps the width it was commanded to grip with (never wider than it measures now), so
 the move neither drops the object nor lets go of its squeeze.
 
-The line and the pose check are :mod:`cueflow_rt.deploy.motion`'s (the return to the waiting
+The line and the pose check are :mod:`cueflow_rt.bridge.motion`'s (the return to the waiting
 pose uses the same ones). Everything is checked before anything is commanded: the start, every
 waypoint, and what the bridge would command for them (the waypoints interpolated at the command
 rate as the queue samples them, through a :class:`~cueflow_rt.arm.smoothing.Smoother` with the
@@ -28,9 +28,9 @@ import numpy.typing as npt
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.arm.smoothing import Smoother, SmootherStatus
+from cueflow_rt.bridge.motion import PoseCheck, joint_line
+from cueflow_rt.bridge.staging.grasp import staging_settings
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.deploy.motion import PoseCheck, joint_line
-from cueflow_rt.deploy.staging_grasp import staging_settings
 
 __all__ = ["StowPlan", "StowPlanner", "minimum_jerk_duration", "plan_stow"]
 

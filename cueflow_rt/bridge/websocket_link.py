@@ -1,5 +1,6 @@
-"""``PolicyClient`` as a :class:`~cueflow_rt.deploy.link.PolicyLink`: one connection attempt per
-call, so the observation loop owns the backoff between attempts (and never sleeps in them)."""
+"""``PolicyClient`` (the websocket client) as a :class:`~cueflow_rt.bridge.policy_link.PolicyLink`:
+one connection attempt per call, so the observation loop owns the backoff between attempts (and
+never sleeps in them)."""
 
 from __future__ import annotations
 

@@ -14,16 +14,21 @@ import numpy.typing as npt
 
 from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.bridge.cameras import CameraRig, Capture
+from cueflow_rt.bridge.errors import LinkLostError, ServerSpecMismatchError
+from cueflow_rt.bridge.motion import plan_return
+from cueflow_rt.bridge.observation_loop import (
+    LoopConfig,
+    ObservationLoop,
+    TaskJudge,
+    execution_horizon,
+)
+from cueflow_rt.bridge.policy_link import DEFAULT_STALL_TIMEOUT_S, Backoff, PolicyLink, StallGuard
+from cueflow_rt.bridge.runner import StateBoard, TickLog, measured_state, run_task
+from cueflow_rt.bridge.server_check import RobotExpectation, ServerContract, check_server
+from cueflow_rt.bridge.staging.driver import StagingDriver, build_staging
+from cueflow_rt.bridge.staging.ports import Navigation
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.deploy.cameras import CameraRig, Capture
-from cueflow_rt.deploy.check import RobotExpectation, ServerContract, check_server
-from cueflow_rt.deploy.errors import LinkLostError, ServerSpecMismatchError
-from cueflow_rt.deploy.link import DEFAULT_STALL_TIMEOUT_S, Backoff, PolicyLink, StallGuard
-from cueflow_rt.deploy.loop import LoopConfig, ObservationLoop, TaskJudge, execution_horizon
-from cueflow_rt.deploy.motion import plan_return
-from cueflow_rt.deploy.runner import StateBoard, TickLog, measured_state, run_task
-from cueflow_rt.deploy.staging_driver import StagingDriver, build_staging
-from cueflow_rt.deploy.staging_ports import Navigation
 from cueflow_rt.runtime.client import LinkError
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
 

@@ -1,5 +1,6 @@
 """Scripted joint moves: the one planner behind the return to the waiting pose (end of a task)
-and the stow to the holding pose (mobile-base staging, :mod:`~cueflow_rt.deploy.staging_motion`).
+and the stow to the holding pose (mobile-base staging,
+:mod:`~cueflow_rt.bridge.staging.stow`).
 
 Both are a straight line in joint space, eased so it starts and ends at rest, one waypoint per
 action step, and both check poses the same way (:class:`PoseCheck`): inside the safe joint range
@@ -21,8 +22,8 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.bridge.errors import ReturnMotionError
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.deploy.errors import ReturnMotionError
 
 __all__ = ["PoseCheck", "joint_line", "plan_return", "raised_cosine"]
 

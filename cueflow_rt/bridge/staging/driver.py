@@ -2,8 +2,9 @@
 loop as the inference it pauses and resumes.
 
 :class:`StagingDriver` is the tick's ``on_tick`` hook when the arm profile's ``[staging]`` is
-enabled. Each cycle it feeds the sequencer (:class:`~cueflow_rt.deploy.staging.StagingSequencer`)
-the gripper and joint feedback of that tick, and plays the base's side of the sequence:
+enabled. Each cycle it feeds the sequencer
+(:class:`~cueflow_rt.bridge.staging.sequencer.StagingSequencer`) the gripper and joint feedback
+of that tick, and plays the base's side of the sequence:
 
 * inference waits until the base reports standing still, then staging starts (manipulation never
   runs on a moving base, or on one that does not report);
@@ -15,7 +16,7 @@ the gripper and joint feedback of that tick, and plays the base's side of the se
 * the base moves during manipulation: paused until it stands still, then re-grounded and resumed.
 
 A refused move or an object lost on the way cannot be carried on: the driver records a typed
-:class:`~cueflow_rt.deploy.errors.StagingFailedError` and the loop raises it on its own thread
+:class:`~cueflow_rt.bridge.errors.StagingFailedError` and the loop raises it on its own thread
 (:meth:`StagingDriver.check`), so the task ends with the arm stopped and held, powered. Raising
 on the tick thread instead would count as an exception in user code, whose tier is an e-stop.
 
@@ -31,13 +32,13 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.bridge import ArmBridge, TickResult
+from cueflow_rt.bridge.errors import StagingFailedError
+from cueflow_rt.bridge.observation_loop import ObservationLoop, Phase
+from cueflow_rt.bridge.policy_link import StallGuard
+from cueflow_rt.bridge.staging.grasp import staging_settings
+from cueflow_rt.bridge.staging.ports import BridgeArmPort, Navigation
+from cueflow_rt.bridge.staging.sequencer import StagingEvent, StagingSequencer, StagingState
 from cueflow_rt.config import load_base_profile
-from cueflow_rt.deploy.errors import StagingFailedError
-from cueflow_rt.deploy.link import StallGuard
-from cueflow_rt.deploy.loop import ObservationLoop, Phase
-from cueflow_rt.deploy.staging import StagingEvent, StagingSequencer, StagingState
-from cueflow_rt.deploy.staging_grasp import staging_settings
-from cueflow_rt.deploy.staging_ports import BridgeArmPort, Navigation
 
 __all__ = ["GuardedArmPort", "StagingDriver", "StagingRecord", "build_staging"]
 

@@ -40,13 +40,13 @@ import numpy.typing as npt
 
 from cueflow_rt._rust import CueflowError
 from cueflow_rt.arm.bridge import ArmBridge
+from cueflow_rt.bridge.cameras import Capture
+from cueflow_rt.bridge.observation_loop import LoopConfig
+from cueflow_rt.bridge.policy_link import Backoff
+from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checked
+from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
-from cueflow_rt.deploy.artifacts import frame_strip, latency_histogram, trajectory_plot, write_png
-from cueflow_rt.deploy.cameras import Capture
-from cueflow_rt.deploy.client_link import ClientLink
-from cueflow_rt.deploy.link import Backoff
-from cueflow_rt.deploy.loop import LoopConfig
-from cueflow_rt.deploy.session import ServerChecker, TaskSession, connect_checked
+from cueflow_rt.demo.artifacts import frame_strip, latency_histogram, trajectory_plot, write_png
 from cueflow_rt.sim.video import write_video
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
@@ -118,7 +118,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
     # check: a missing checkpoint is reported before seconds of imports.
     import torch
 
-    from cueflow_rt.deploy.embedded import SimTask, setting_for
+    from cueflow_rt.demo.world import SimTask, setting_for
     from cueflow_rt.grounding import OfflineBackend
     from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
     from cueflow_rt.runtime.service import CueSteeredPolicy

@@ -20,15 +20,15 @@ instruction and the third-person camera's full frame, as the server's protocol w
 scheduler's real-time-chunking fields once there is a plan.
 
 Faults of the link: a reply later than ``request_timeout_s`` or a dropped connection makes the
-loop reconnect with bounded backoff (:class:`~cueflow_rt.deploy.link.Backoff`); meanwhile the
-tick's :class:`~cueflow_rt.deploy.link.StallGuard` has the arm brake and hold. Out of attempts,
-the loop fails with :class:`LinkLostError`. After a reconnection the task's original first frame
+loop reconnect with bounded backoff (:class:`~cueflow_rt.bridge.policy_link.Backoff`);
+meanwhile the tick's :class:`~cueflow_rt.bridge.policy_link.StallGuard` has the arm brake and
+hold. Out of attempts, the loop fails with :class:`LinkLostError`. After a reconnection the task's original first frame
 is sent again, so a restarted server grounds the same cue.
 
 Task end: the judge's decision (the simulator's rules on the embedded default; none on a real
 arm) or the episode time limit. The loop then sends the done signal (``task/done``: the server
 switches to the zero cue; that reply's chunk is never executed), plans the limit-checked return to
-the waiting pose (:func:`~cueflow_rt.deploy.motion.plan_return`), feeds it to the queue one
+the waiting pose (:func:`~cueflow_rt.bridge.motion.plan_return`), feeds it to the queue one
 action step at a time, and is done when the measured joints are back. No observation is sent
 after the done signal, so the policy cannot reach for a bag again; the return keeps the gripper's
 opening, so it cannot close on one.
@@ -39,7 +39,7 @@ it sends no observations and drops a reply that was in flight; ``pause`` (a call
 observations while it returns True. Either way the stall guard holds the arm unless something
 else (the staging motion) keeps the queue fresh. ``watch`` (a callable) runs at every update
 until the task ends and may raise the typed error that ends it (staging that cannot go on,
-:mod:`cueflow_rt.deploy.staging_driver`).
+:mod:`cueflow_rt.bridge.staging.driver`).
 """
 
 from __future__ import annotations
@@ -55,16 +55,16 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import CueflowError
-from cueflow_rt.deploy.cameras import CameraRig, Capture
-from cueflow_rt.deploy.check import ServerContract
-from cueflow_rt.deploy.errors import (
+from cueflow_rt.bridge.cameras import CameraRig, Capture
+from cueflow_rt.bridge.errors import (
     CameraError,
     LinkLostError,
     ReturnMotionError,
     ServerRefusedError,
     TaskRefusedError,
 )
-from cueflow_rt.deploy.link import ArmPort, Backoff, PolicyLink, StallGuard
+from cueflow_rt.bridge.policy_link import ArmPort, Backoff, PolicyLink, StallGuard
+from cueflow_rt.bridge.server_check import ServerContract
 from cueflow_rt.runtime.client import LinkError, ServerError
 from cueflow_rt.runtime.scheduler import (
     Arrival,
@@ -271,7 +271,7 @@ class ObservationLoop:
         self._send_first_frame = True
         self._fresh_first_frame = True
 
-    # The staging sequencer's InferenceControl (cueflow_rt.deploy.staging_ports); any thread.
+    # The staging sequencer's InferenceControl (cueflow_rt.bridge.staging.ports); any thread.
 
     def pause_inference(self) -> None:
         """No observations until resumed; a reply in flight is dropped when it arrives."""

@@ -16,7 +16,7 @@ that sequence as a state machine with one :meth:`StagingSequencer.update` per co
 
 * On the grasp: pause inference, flush the arm's action queue, drop the real-time-chunking
   leftover, in that order, so nothing planned for the grasp scene moves the arm afterwards.
-  Then the scripted move (:mod:`cueflow_rt.deploy.staging_motion`) is checked, a bounded number
+  Then the scripted move (:mod:`cueflow_rt.bridge.staging.stow`) is checked, a bounded number
   of poses per cycle, and only a plan that passed every check is queued; the bridge sends it
   through its own limits, Ruckig and step clamp. While the move ends and the base drives, the
   holding pose is re-queued as the plan runs out, so the bridge keeps tracking it rather than
@@ -42,16 +42,14 @@ import numpy.typing as npt
 
 from cueflow_rt._rust import CueflowError
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.config import ArmProfile, BaseProfile, ProfileError
-from cueflow_rt.deploy.staging_grasp import (
+from cueflow_rt.bridge.staging.grasp import (
     GraspDetector,
     GraspStatus,
     GripperFeedback,
     gripper_feedback,
     staging_settings,
 )
-from cueflow_rt.deploy.staging_motion import StowPlan, StowPlanner, plan_stow
-from cueflow_rt.deploy.staging_ports import (
+from cueflow_rt.bridge.staging.ports import (
     ArmFeedback,
     ArmPort,
     BaseMotionSource,
@@ -59,6 +57,8 @@ from cueflow_rt.deploy.staging_ports import (
     InferenceControl,
     SimulatedBase,
 )
+from cueflow_rt.bridge.staging.stow import StowPlan, StowPlanner, plan_stow
+from cueflow_rt.config import ArmProfile, BaseProfile, ProfileError
 
 __all__ = [
     "ArmFeedback",

@@ -23,18 +23,18 @@ from contextlib import ExitStack
 from typing import Any
 
 from cueflow_rt.arm.bridge import ArmBridge
+from cueflow_rt.arm.bus_io import BRIDGE_FEEDBACK_FILTERS
 from cueflow_rt.arm.can_bus import open_bus
-from cueflow_rt.arm.link import BRIDGE_FEEDBACK_FILTERS
+from cueflow_rt.bridge.cameras import CameraRig, OpenCVCamera, RealCameras
+from cueflow_rt.bridge.errors import DeployError
+from cueflow_rt.bridge.observation_loop import LoopConfig, TaskJudge
+from cueflow_rt.bridge.policy_link import DEFAULT_STALL_TIMEOUT_S, Backoff
+from cueflow_rt.bridge.runner import StateBoard
+from cueflow_rt.bridge.server_check import RobotExpectation, is_real_arm
+from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checked
+from cueflow_rt.bridge.staging.ports import SimulatedBase
+from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import ArmProfile, load_arm_profile, load_camera_profile
-from cueflow_rt.deploy.cameras import CameraRig, OpenCVCamera, RealCameras
-from cueflow_rt.deploy.check import RobotExpectation, is_real_arm
-from cueflow_rt.deploy.client_link import ClientLink
-from cueflow_rt.deploy.errors import DeployError
-from cueflow_rt.deploy.link import DEFAULT_STALL_TIMEOUT_S, Backoff
-from cueflow_rt.deploy.loop import LoopConfig, TaskJudge
-from cueflow_rt.deploy.runner import StateBoard
-from cueflow_rt.deploy.session import ServerChecker, TaskSession, connect_checked
-from cueflow_rt.deploy.staging_ports import SimulatedBase
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
@@ -108,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
     staging = profile.staging is not None and profile.staging.enabled
     if staging and is_real_arm(profile):
         # The staging sequence needs the base's motion flag and a drive to the placement site
-        # (staging_ports.Navigation); no driver for a real base ships yet.
+        # (staging.ports.Navigation); no driver for a real base ships yet.
         print("cueflow bridge: the profile enables [staging], but no interface to a real base "
               "is available; set [staging] enabled = false", file=sys.stderr)  # fmt: skip
         return 2
@@ -131,7 +131,7 @@ def _run(args: argparse.Namespace) -> int:
         board = StateBoard()
         if use_sim:
             # The simulator loads only for simulated cameras: a robot never takes this path.
-            from cueflow_rt.deploy.embedded import SimTask
+            from cueflow_rt.demo.world import SimTask
 
             sim = SimTask.build(args.instruction, args.sim_setting, args.sim_seed, profile,
                                 contract.image_size)  # fmt: skip

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cueflow_rt.bridge.errors import ServerSpecMismatchError, SimCheckpointRefusedError
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.deploy.errors import ServerSpecMismatchError, SimCheckpointRefusedError
 from cueflow_rt.runtime.action_check import EMULATED_INTERFACES, expected_action_spec
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
 

@@ -16,9 +16,9 @@ import numpy as np
 
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.bridge.observation_loop import StateSource
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.deploy.loop import StateSource
-from cueflow_rt.deploy.simcams import SimSide, emulator_sync, feedback_sync
+from cueflow_rt.demo.sim_cameras import SimSide, emulator_sync, feedback_sync
 from cueflow_rt.grounding.instruction import ParsedInstruction, parse_instruction
 from cueflow_rt.sim.realtime import EmulatedArmWorld
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from cueflow_rt.deploy.loop import Exchange
+from cueflow_rt.bridge.observation_loop import Exchange
 
 __all__ = ["frame_strip", "latency_histogram", "trajectory_plot", "write_png"]
 

@@ -7,7 +7,7 @@ demo.
 * :class:`ArmPort`: the bridge's action queue (flush, push a scripted plan, what is left of it).
 * :class:`BaseMotionSource`: the mobile base's motion flag.
 * :class:`Navigation`: that flag plus the drive to the placement site, as the bridge's loop
-  (:mod:`cueflow_rt.deploy.staging_driver`) asks for it and waits for it.
+  (:mod:`cueflow_rt.bridge.staging.driver`) asks for it and waits for it.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy.typing as npt
 from cueflow_rt._rust import ChunkQueue
 from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.arm.errors import LifecycleError
-from cueflow_rt.deploy.staging_grasp import GripperFeedback, gripper_feedback
+from cueflow_rt.bridge.staging.grasp import GripperFeedback, gripper_feedback
 
 __all__ = [
     "ArmFeedback",

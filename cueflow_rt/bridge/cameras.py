@@ -6,7 +6,8 @@ A :class:`CameraSource` delivers the image the runtime uses, RGB, after the prof
 letterboxed to the server's image size the way the policy was trained (openpi's resize with pad:
 :func:`letterbox`, kept equal to ``grounding.transform.PolicyImageTransform`` by a test; the
 robot side does not import System 2), and hands out the third-person camera's full frame for
-grounding. The simulated cameras of the embedded default live in :mod:`cueflow_rt.deploy.simcams`.
+grounding. The simulated cameras of the embedded default live in
+:mod:`cueflow_rt.demo.sim_cameras`.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt.bridge.errors import CameraError
 from cueflow_rt.config import CameraProfile
-from cueflow_rt.deploy.errors import CameraError
 
 __all__ = ["CameraRig", "CameraSource", "Capture", "OpenCVCamera", "RealCameras", "letterbox"]
 

@@ -19,9 +19,9 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.bridge import ArmBridge, BridgeState, TickResult
-from cueflow_rt.deploy.errors import RunInterruptedError
-from cueflow_rt.deploy.link import StallGuard
-from cueflow_rt.deploy.loop import ObservationLoop
+from cueflow_rt.bridge.errors import RunInterruptedError
+from cueflow_rt.bridge.observation_loop import ObservationLoop
+from cueflow_rt.bridge.policy_link import StallGuard
 
 __all__ = ["StateBoard", "TickLog", "TickSide", "measured_state", "run_task"]
 

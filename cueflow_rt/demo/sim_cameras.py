@@ -17,8 +17,8 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.deploy.cameras import Capture
-from cueflow_rt.deploy.loop import StateSource
+from cueflow_rt.bridge.cameras import Capture
+from cueflow_rt.bridge.observation_loop import StateSource
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.sim.realtime import EmulatedArmWorld
 from cueflow_rt.sim.render import Renderer, render_policy_view
@@ -48,8 +48,9 @@ def emulator_sync(world: EmulatedArmWorld) -> Sync:
 
 
 class SimSide:
-    """A :class:`~cueflow_rt.deploy.cameras.CameraRig` and a
-    :class:`~cueflow_rt.deploy.loop.TaskJudge` over one simulated scene (use from one thread)."""
+    """A :class:`~cueflow_rt.bridge.cameras.CameraRig` and a
+    :class:`~cueflow_rt.bridge.observation_loop.TaskJudge` over one simulated scene (use from one
+    thread)."""
 
     def __init__(
         self, scene: Scene, kinematics: PiperKinematics, image_size: int, sync: Sync
