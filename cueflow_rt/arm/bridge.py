@@ -68,28 +68,41 @@ from cueflow_rt.arm.configure import (
 from cueflow_rt.arm.errors import (
     BridgeError,
     BusOffError,
-    CanSendError,
     EnableTimeoutError,
     FeedbackTimeoutError,
     LifecycleError,
     NotAtRestError,
-    SafetyStopError,
+)
+from cueflow_rt.arm.fault_state import (
+    ESTOP_RESENDS,
+    FaultInputs,
+    FaultState,
+    clear_faults,
+    confirm_estop,
+    enter_estop,
+    estop_done,
+    estop_send_result,
+    flag_rejected_frame,
+    latch,
+    note_faults,
+    send_failed,
+    send_succeeded,
+    step_faults,
 )
 from cueflow_rt.arm.fields import text
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.arm.pacing import deadlines, install_stop_signals
 from cueflow_rt.arm.realtime import short_gil_switch
-from cueflow_rt.arm.safety import Fault, arm_status_faults, at_rest, driver_faults, reaction_for
+from cueflow_rt.arm.safety import Fault, at_rest
 from cueflow_rt.arm.signal_guard import SignalGuard
 from cueflow_rt.arm.smoothing import Smoother
 from cueflow_rt.arm.tick_timing import TickTimer
-from cueflow_rt.config import ArmProfile, FaultReaction
+from cueflow_rt.config import ArmProfile
 
 __all__ = ["ArmBridge", "BridgeState", "Motion", "TickResult"]
 
 FloatArray = npt.NDArray[np.float64]
 N_JOINTS = 6
-ESTOP_RESENDS = 20  # e-stop frames sent until the arm's status confirms it
 P = ParamSpec("P")
 R = TypeVar("R")
 
@@ -175,7 +188,6 @@ class ArmBridge:
         self.timer = TickTimer(profile.rates.command_dt)
 
         s = profile.safety
-        self._reactions = s.fault_reactions
         self._clamp = np.asarray(s.step_clamp_joint, dtype=np.float64)
         self._lower = np.asarray(profile.limits.lower, dtype=np.float64)
         self._upper = np.asarray(profile.limits.upper, dtype=np.float64)
@@ -190,25 +202,10 @@ class ArmBridge:
         self._buffer = bytearray(40)
         self._messages = [can.Message(is_extended_id=False, dlc=8) for _ in range(5)]
 
-        # Fault bookkeeping (plain state, one update per tick).
-        self.faults: frozenset[Fault] = frozenset()
-        self.fault_counts: collections.Counter[Fault] = collections.Counter()
-        self.fault_log: collections.deque[tuple[float, Fault]] = collections.deque(maxlen=1000)
-        self.stop_fault: Fault | None = None  # what e-stopped the arm
-        self.last_error: BridgeError | None = None
-        self._sticky: set[Fault] = set()  # conditions that stay until recover()
-        self._estop_deadline: float | None = None
-        self._estop_deadline_fault: Fault | None = None
-        self._estop_attempts = 0
-        self._estop_delivered = 0
-        self._estop_confirmed = False
+        # Fault bookkeeping: plain state, one step_faults per active tick (arm/fault_state.py).
+        self.fault_state = FaultState()
         self._braking = False  # the smoother is braking (stop() called, not yet resumed)
         self._hold_requested = False  # deactivate(): brake and hold whatever the queue says
-        self._send_failures = 0  # consecutive
-        self._last_send_failed = False
-        self._status_faults: frozenset[Fault] = frozenset()
-        self._driver_faults: frozenset[Fault] = frozenset()
-        self._bus_off_frames_seen = 0
 
         self._t_activated = 0.0
         self._step0 = 0
@@ -286,7 +283,7 @@ class ArmBridge:
     def _abort_activation(self) -> None:
         """The damped e-stop of an activation that failed once enabling began, sent until the
         arm confirms it (or ESTOP_RESENDS times)."""
-        self._enter_estop(self.clock(), None)  # raised by activate() itself: no last_error
+        self._enter_estop(None)  # raised by activate() itself: no last_error
         for _ in self._paced():
             self.tick()  # the e-stopped tick: resend until confirmed
             if self._estop_done():
@@ -308,7 +305,8 @@ class ArmBridge:
                 stopped = bool(np.all(np.abs(self.smoother.velocity) < 1e-9))
                 # A stop signal while braking: hold on until its e-stop (as run() does), rather
                 # than leave an enabled arm behind when the signal ends the program.
-                signalled = Fault.SIGNAL in self._sticky and self._estop_deadline is not None
+                book = self.fault_state
+                signalled = Fault.SIGNAL in book.latched and book.estop_deadline is not None
                 if (stopped or self.clock() > deadline) and not signalled:
                     break
         finally:
@@ -333,8 +331,8 @@ class ArmBridge:
     def estop(self) -> None:
         """Operator e-stop (damped: the motors become dampers), from any state. Tick (or
         ``run``) afterwards: the frame is resent until the arm's status confirms it."""
-        self.last_error = None
-        self._enter_estop(self.clock(), None)
+        self.fault_state.last_error = None
+        self._enter_estop(None)
 
     @_bridge_call
     def recover(self, timeout_s: float = 2.0) -> None:
@@ -430,39 +428,31 @@ class ArmBridge:
     def _tick_active(self, now: float) -> TickResult:
         assert self.smoother is not None and self.queue is not None
         s = self.profile.safety
-        conditions = set(self._sticky)
         joints = self.link.joints()
-        if joints is None or joints[1] > s.feedback_stale_timeout_s:
-            conditions.add(Fault.FEEDBACK_STALE)
-        conditions |= self._refresh_arm_faults()
-        if now - self._last_fresh_chunk > s.command_timeout_s:
-            conditions.add(Fault.NO_FRESH_CHUNK)
-        if self.link.bus_off() or self.link.bus_off_frames > self._bus_off_frames_seen:
-            self._bus_off_frames_seen = self.link.bus_off_frames
-            self._sticky.add(Fault.BUS_OFF)
-            conditions.add(Fault.BUS_OFF)
-        if self._last_send_failed:
-            conditions.add(Fault.SEND_ERROR)
-        if self._send_failures >= s.max_consecutive_send_failures:
-            conditions.add(Fault.REPEATED_SEND_FAILURES)
-
         t_steps = self._step0 + (now - self._t_activated) * self.profile.rates.action_hz
         sample = self.queue.sample(t_steps)
         goal, goal_ok = self._checked_target(sample.target, sample.next_step)
-        if not goal_ok:
-            conditions.add(Fault.TARGET_REJECTED)
-
-        new = self._update_faults(conditions, now)
-        escalate = self._escalation(conditions, now)
-        if escalate is not None:
-            self._enter_estop(now, escalate)
+        seen = FaultInputs(
+            now=now,
+            feedback_stale=joints is None or joints[1] > s.feedback_stale_timeout_s,
+            status=self._changed_status(),
+            drivers=self._changed_drivers(),
+            no_fresh_chunk=now - self._last_fresh_chunk > s.command_timeout_s,
+            bus_off=self.link.bus_off(),
+            bus_off_frames=self.link.bus_off_frames,
+            target_rejected=not goal_ok,
+        )
+        verdict = step_faults(self.fault_state, seen, s)
+        new = verdict.new
+        if verdict.estop is not None:
+            self._enter_estop(verdict.estop)
             return self._result(None, new, False, sample.status)
         if joints is None:
             return self._result(None, new, False, sample.status)  # nothing to clamp against
         # (A profile that maps feedback_stale to "hold" gets here with old feedback: the step
         # clamp then uses the newest joints there are.)
 
-        if self._hold_requested or self._holds(conditions):
+        if self._hold_requested or verdict.hold:
             if not self._braking:
                 self.smoother.stop()
                 self._braking = True
@@ -476,7 +466,8 @@ class ArmBridge:
 
         # Keep-out of the command itself: Ruckig's path between two clear targets may cut a box.
         if self.kinematics.keep_out_hits(position[:N_JOINTS]):
-            new |= self._update_faults(conditions | {Fault.TARGET_REJECTED}, now)
+            rejected = verdict.conditions | {Fault.TARGET_REJECTED}
+            new |= note_faults(self.fault_state, rejected, now, s)
             held = self.last_sent if self.last_sent is not None else position
             self.smoother.reset(held)  # stop dead at the boundary: safety over smoothness
             self._braking = False
@@ -525,7 +516,7 @@ class ArmBridge:
         # finiteness again and raises; this check keeps it a status value).
         inside = bool(((q >= self._lower) & (q <= self._upper)).all())  # NaN compares False
         if not (inside and self._gripper_min <= gripper <= self._gripper_max):
-            self.faults = self.faults | {Fault.TARGET_REJECTED}
+            flag_rejected_frame(self.fault_state)
             return self._result(None, new, clamped, qstatus)
         try:
             ids = encode_joint_command_into(
@@ -537,7 +528,7 @@ class ArmBridge:
                 s.speed_percent,
             )
         except CueflowError:
-            self.faults = self.faults | {Fault.TARGET_REJECTED}
+            flag_rejected_frame(self.fault_state)
             return self._result(None, new, clamped, qstatus)
         try:
             for k, can_id in enumerate(ids):
@@ -547,113 +538,58 @@ class ArmBridge:
                 msg.timestamp = 0.0
                 self.link.bus.send(msg)
         except (can.CanError, OSError) as exc:
-            self._on_send_error(exc)
+            bus_off = classify_send_error(exc, self.link.bus) is SendFailure.BUS_OFF
+            send_failed(self.fault_state, exc, bus_off=bus_off)
             return self._result(None, new, clamped, qstatus)
-        self._last_send_failed = False
-        self._send_failures = 0
+        send_succeeded(self.fault_state)
         sent = np.array([*q, gripper])
         self.last_sent = sent
         return self._result(sent, new, clamped, qstatus)
-
-    def _on_send_error(self, exc: BaseException) -> None:
-        self._last_send_failed = True
-        self._send_failures += 1
-        if classify_send_error(exc, self.link.bus) is SendFailure.BUS_OFF:
-            self._sticky.add(Fault.BUS_OFF)
-            self.last_error = BusOffError(f"CAN bus-off while sending: {exc}")
-        else:
-            self.last_error = CanSendError(
-                f"CAN send failed ({self._send_failures} in a row): {exc}; the arm holds its "
-                "last target and the bridge retries every tick"
-            )
 
     def _tick_estopped(self) -> TickResult:
         # Resend the e-stop until the arm's status confirms it (a frame lost to a failing bus
         # must not leave the arm running); after that, send nothing.
         # A send that fails (bus-off) is retried on every tick for as long as it fails.
-        if not self._estop_confirmed:
+        book = self.fault_state
+        if not book.estop_confirmed:
             status = self.link.status_bytes
             if status is not None and status[1] == 0x01:  # 0x2A1 arm_status: emergency_stop
-                self._estop_confirmed = True
-            elif self._estop_delivered < ESTOP_RESENDS:
+                confirm_estop(book)
+            elif book.estop_delivered < ESTOP_RESENDS:
                 self._send_estop()
         return self._result(None, frozenset(), False, "")
 
     def _send_estop(self) -> None:
-        self._estop_attempts += 1
         try:
             self.link.send_fields(0x150, {"estop": "quick_stop"})
         except (can.CanError, OSError):
+            estop_send_result(self.fault_state, delivered=False)
             return
-        self._estop_delivered += 1
+        estop_send_result(self.fault_state, delivered=True)
 
-    def _enter_estop(self, now: float, fault: Fault | None) -> None:
+    def _enter_estop(self, fault: Fault | None) -> None:
         self.state = BridgeState.ESTOPPED
         self.motion = Motion.IDLE
-        self.stop_fault = fault
-        self._estop_attempts = 0
-        self._estop_delivered = 0
-        self._estop_confirmed = False
         self._braking = False
-        if fault is Fault.BUS_OFF:
-            self.last_error = BusOffError(
-                "CAN bus-off: the arm was e-stopped (sent once the bus is back). Restore the bus "
-                "(restart-ms, wiring, termination), move the arm to rest, then recover()"
-            )
-        elif fault is Fault.REPEATED_SEND_FAILURES:
-            self.last_error = CanSendError(
-                f"{self._send_failures} CAN sends failed in a row: the arm was e-stopped. Check "
-                "the adapter and the bus load, move the arm to rest, then recover()"
-            )
-        elif fault is not None:
-            self.last_error = SafetyStopError(
-                f"{fault.value}: the arm was e-stopped (damped). Find the cause, move the arm to "
-                "rest, then recover()",
-                fault,
-            )
+        enter_estop(self.fault_state, fault)
         self._send_estop()
 
     # --- faults -------------------------------------------------------------------------------
 
-    def _update_faults(self, conditions: set[Fault], now: float) -> frozenset[Fault]:
-        current = frozenset(conditions)
-        new = current - self.faults
-        self.faults = current
-        for fault in new:
-            self.fault_counts[fault] += 1
-            self.fault_log.append((now, fault))
-            if reaction_for(self._reactions, fault) is FaultReaction.HOLD_THEN_ESTOP:
-                deadline = now + self.profile.safety.hold_then_estop_s
-                if self._estop_deadline is None or deadline < self._estop_deadline:
-                    self._estop_deadline, self._estop_deadline_fault = deadline, fault
-        return new
-
-    def _escalation(self, conditions: set[Fault], now: float) -> Fault | None:
-        for fault in sorted(conditions, key=lambda f: f.value):
-            if reaction_for(self._reactions, fault) is FaultReaction.ESTOP:
-                return fault
-        if self._estop_deadline is not None and now >= self._estop_deadline:
-            return self._estop_deadline_fault
-        return None
-
-    def _holds(self, conditions: set[Fault]) -> bool:
-        return any(
-            reaction_for(self._reactions, f) in (FaultReaction.HOLD, FaultReaction.HOLD_THEN_ESTOP)
-            for f in conditions
-        )
-
-    def _refresh_arm_faults(self) -> frozenset[Fault]:
+    def _changed_status(self) -> bytes | None:
+        """The arm's 0x2A1 status if it changed since the last tick (decoded only then)."""
         link = self.link
-        if link.status_changed and link.status_bytes is not None:
-            link.status_changed = False
-            self._status_faults = arm_status_faults(link.status_bytes)
-        if link.driver_changed:
-            link.driver_changed = False
-            found: set[Fault] = set()
-            for can_id, data in link.driver_bytes.items():
-                found |= driver_faults(data, can_id)
-            self._driver_faults = frozenset(found)
-        return self._status_faults | self._driver_faults
+        if not (link.status_changed and link.status_bytes is not None):
+            return None
+        link.status_changed = False
+        return link.status_bytes
+
+    def _changed_drivers(self) -> dict[int, bytes] | None:
+        """The drivers' 0x261-0x266 frames if one changed since the last tick."""
+        if not self.link.driver_changed:
+            return None
+        self.link.driver_changed = False
+        return self.link.driver_bytes
 
     def _arm_reported_faults(self, state: ArmState) -> frozenset[Fault]:
         out: set[Fault] = set()
@@ -666,15 +602,30 @@ class ArmBridge:
         return frozenset(out)
 
     def _clear_faults(self) -> None:
-        self.faults = frozenset()
-        self._sticky.clear()
-        self._estop_deadline = None
-        self._estop_deadline_fault = None
-        self._send_failures = 0
-        self._last_send_failed = False
-        self._bus_off_frames_seen = self.link.bus_off_frames
-        self.stop_fault = None
-        self.last_error = None
+        clear_faults(self.fault_state, self.link.bus_off_frames)
+
+    # What the fault bookkeeping holds, read-only: the faults present at the last tick, how
+    # often each started and when, what e-stopped the arm and its typed error.
+
+    @property
+    def faults(self) -> frozenset[Fault]:
+        return self.fault_state.faults
+
+    @property
+    def fault_counts(self) -> collections.Counter[Fault]:
+        return self.fault_state.counts
+
+    @property
+    def fault_log(self) -> collections.deque[tuple[float, Fault]]:
+        return self.fault_state.log
+
+    @property
+    def stop_fault(self) -> Fault | None:
+        return self.fault_state.stop_fault
+
+    @property
+    def last_error(self) -> BridgeError | None:
+        return self.fault_state.last_error
 
     def raise_for_fault(self) -> None:
         """Raise the typed error of an e-stop the tick made (after it made the arm safe)."""
@@ -742,7 +693,7 @@ class ArmBridge:
         self.timer.overruns += skipped
 
     def _on_signal(self, signum: int) -> None:
-        self._sticky.add(Fault.SIGNAL)  # the next tick holds, then e-stops
+        latch(self.fault_state, Fault.SIGNAL)  # the next tick holds, then e-stops
 
     def _install_signals(self) -> None:
         if self._handle_signals:
@@ -771,19 +722,15 @@ class ArmBridge:
     @_bridge_call
     def fail_safe(self, fault: Fault) -> None:
         """Hold, then e-stop, per the fault's tier (user exception, signal): ticks until done."""
-        self._sticky.add(fault)
+        latch(self.fault_state, fault)
         for _ in self._paced():
             self.tick()
             if self.state is not BridgeState.ACTIVE and self._estop_done():
                 return
 
     def _estop_done(self) -> bool:
-        """The e-stop is confirmed, or sent (or tried, on a failing bus) ESTOP_RESENDS times."""
-        return self.state is not BridgeState.ESTOPPED or (
-            self._estop_confirmed
-            or self._estop_delivered >= ESTOP_RESENDS
-            or self._estop_attempts >= ESTOP_RESENDS
-        )
+        """Not e-stopped, or the e-stop confirmed or sent ESTOP_RESENDS times."""
+        return self.state is not BridgeState.ESTOPPED or estop_done(self.fault_state)
 
     @_bridge_call
     def run(
@@ -839,12 +786,12 @@ class ArmBridge:
                     on_tick(result)
                 except Exception as exc:  # user code: make the arm safe, then re-raise
                     user_error = exc
-                    self._sticky.add(Fault.USER_EXCEPTION)
+                    latch(self.fault_state, Fault.USER_EXCEPTION)
             if self.state is not BridgeState.ACTIVE:
                 if self._estop_done():
                     break
                 continue
-            pending = self._estop_deadline is not None
+            pending = self.fault_state.estop_deadline is not None
             if not pending and (
                 (end is not None and self.clock() >= end) or (until is not None and until())
             ):
