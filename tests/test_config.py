@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cueflow_rt._rust import FirmwareVersion, ValueRangeError
 from cueflow_rt.config import (
     FaultReaction,
-    FirmwareVersion,
     ProfileError,
     available_profiles,
     load_arm_profile,
@@ -131,6 +131,13 @@ def test_wrong_length_names_file_table_and_field(tmp_path: Path) -> None:
             "firmware.below_version",
             "v2 MIT layout",
         ),
+        (
+            'below_version = "S-V1.8-8"',
+            'below_version = "S-V1.8-9"',
+            "firmware.below_version",
+            "S-V1.8-8, which does not speak the v2 MIT layout",
+        ),
+        ('mit_layout = "v2"', 'mit_layout = "v3"', "firmware.min_version", "v3 MIT layout"),
         ("speed_percent = 50", "speed_percent = 150", "safety.speed_percent", "outside"),
         (
             "speed_percent = 50",
@@ -293,7 +300,7 @@ def test_new_arm_profile_by_search_root_without_code(
 def test_firmware_version_parse_and_order() -> None:
     assert FirmwareVersion.parse("S-V1.6-3") < FirmwareVersion.parse("S-V1.8-8")
     assert str(FirmwareVersion.parse("S-V1.10-2")) == "S-V1.10-2"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueRangeError):
         FirmwareVersion.parse("V1.6-3")
 
 

@@ -25,7 +25,6 @@ from cueflow_rt.arm.errors import (
 )
 from cueflow_rt.arm.fields import number, numbers
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.config import FirmwareVersion as ProfileFirmwareVersion
 
 __all__ = ["FirmwareLimitsReadBack", "check_firmware", "wait_for_feedback", "write_firmware_limits"]
 
@@ -86,8 +85,7 @@ def check_firmware(link: ArmLink, profile: ArmProfile, timeout: float) -> Firmwa
         )
     version = state.firmware
     spec = profile.firmware
-    ours = ProfileFirmwareVersion(version.major, version.minor, version.patch)
-    if not spec.accepts(ours):
+    if not spec.accepts(version):
         raise FirmwareMismatchError(
             f"the arm reports firmware {version}; profile {profile.name!r} ({profile.source}) "
             f"accepts [{spec.min_version}, {spec.below_version}) with the "

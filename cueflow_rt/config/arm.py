@@ -12,38 +12,17 @@ from typing import Literal, cast
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt._rust import FirmwareVersion, Protocol, ValueRangeError
 from cueflow_rt.config._reader import N_JOINTS, FloatTuple, Table, Vec3, open_profile
 
 _ZeroConvention = Literal["new", "old"]
 
 
-@dataclass(frozen=True, order=True)
-class FirmwareVersion:
-    """A PiPER firmware version ``S-V<major>.<minor>-<patch>`` (as 0x4AF reports it)."""
-
-    major: int
-    minor: int
-    patch: int
-
-    @classmethod
-    def parse(cls, text: str) -> FirmwareVersion:
-        body = text.strip()
-        if not body.startswith("S-V"):
-            raise ValueError(f"firmware version {text!r}: expected the form S-V1.6-3")
-        try:
-            major_minor, patch = body[3:].split("-")
-            major, minor = major_minor.split(".")
-            return cls(int(major), int(minor), int(patch))
-        except ValueError:
-            raise ValueError(f"firmware version {text!r}: expected the form S-V1.6-3") from None
-
-    def __str__(self) -> str:
-        return f"S-V{self.major}.{self.minor}-{self.patch}"
-
-
-# The two facts the version decides (docs/piper_can.md, "Kinematics and the joint zero").
+# The two facts the version decides (docs/piper_can.md, "Kinematics and the joint zero"): the
+# joint zero, here, and the MIT layout, the codec's (``FirmwareVersion.protocol``).
 NEW_ZERO_SINCE = FirmwareVersion(1, 6, 3)
-MIT_V3_SINCE = FirmwareVersion(1, 8, 8)
+_LAYOUTS = {"v2": Protocol.V2, "v3": Protocol.V3}
+_U16_MAX = 0xFFFF  # a version's parts are u16 (the codec's)
 
 
 @dataclass(frozen=True)
@@ -312,10 +291,23 @@ def _parse_rates(t: Table) -> Rates:
 
 
 def _parse_version(t: Table, key: str) -> FirmwareVersion:
+    text = t.string(key)
     try:
-        return FirmwareVersion.parse(t.string(key))
-    except ValueError as exc:
-        raise t.error(key, str(exc)) from None
+        return FirmwareVersion.parse(text)
+    except ValueRangeError:
+        raise t.error(key, f"firmware version {text!r}: expected the form S-V1.6-3") from None
+
+
+def _last_before(version: FirmwareVersion) -> FirmwareVersion | None:
+    """The highest version below ``version`` (the last an exclusive bound accepts), or None."""
+    major, minor, patch = version.major, version.minor, version.patch
+    if patch > 0:
+        return FirmwareVersion(major, minor, patch - 1)
+    if minor > 0:
+        return FirmwareVersion(major, minor - 1, _U16_MAX)
+    if major > 0:
+        return FirmwareVersion(major - 1, _U16_MAX, _U16_MAX)
+    return None
 
 
 def _parse_firmware(t: Table) -> FirmwareSpec:
@@ -334,10 +326,16 @@ def _parse_firmware(t: Table) -> FirmwareSpec:
         raise t.error("min_version", f"the new zero convention needs firmware >= {NEW_ZERO_SINCE}")
     if out.zero_convention == "old" and out.below_version > NEW_ZERO_SINCE:
         raise t.error("below_version", f"the old zero convention ends at {NEW_ZERO_SINCE}")
-    if out.mit_layout == "v3" and out.min_version < MIT_V3_SINCE:
-        raise t.error("min_version", f"the v3 MIT layout needs firmware >= {MIT_V3_SINCE}")
-    if out.mit_layout == "v2" and out.below_version > MIT_V3_SINCE:
-        raise t.error("below_version", f"the v2 MIT layout ends at {MIT_V3_SINCE}")
+    # The MIT layout of a version is the codec's (Protocol.from_firmware): the range's lowest
+    # and highest versions must both speak the profile's layout.
+    layout = _LAYOUTS[out.mit_layout]
+    if out.min_version.protocol != layout:
+        raise t.error("min_version", f"{out.min_version} does not speak the {out.mit_layout} "
+                      "MIT layout")  # fmt: skip
+    last = _last_before(out.below_version)
+    if last is not None and last.protocol != layout:
+        raise t.error("below_version", f"the range accepts {last}, which does not speak the "
+                      f"{out.mit_layout} MIT layout")  # fmt: skip
     t.done()
     return out
 
