@@ -17,15 +17,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cueflow_rt._rust import ArmState, FirmwareVersion, Reading
+from cueflow_rt.arm.bus_io import ArmLink
 from cueflow_rt.arm.errors import (
     FeedbackTimeoutError,
     FirmwareLimitsMismatchError,
     FirmwareMismatchError,
 )
 from cueflow_rt.arm.fields import number, numbers
-from cueflow_rt.arm.link import ArmLink
 from cueflow_rt.config import ArmProfile
-from cueflow_rt.config import FirmwareVersion as ProfileFirmwareVersion
 
 __all__ = ["FirmwareLimitsReadBack", "check_firmware", "wait_for_feedback", "write_firmware_limits"]
 
@@ -86,8 +85,7 @@ def check_firmware(link: ArmLink, profile: ArmProfile, timeout: float) -> Firmwa
         )
     version = state.firmware
     spec = profile.firmware
-    ours = ProfileFirmwareVersion(version.major, version.minor, version.patch)
-    if not spec.accepts(ours):
+    if not spec.accepts(version):
         raise FirmwareMismatchError(
             f"the arm reports firmware {version}; profile {profile.name!r} ({profile.source}) "
             f"accepts [{spec.min_version}, {spec.below_version}) with the "
