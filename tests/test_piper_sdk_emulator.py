@@ -69,6 +69,10 @@ def sdk_session(channel: str, bustype: str) -> dict[str, Any]:
             piper.MotionCtrl_2(0x01, 0x01, 100, 0x00)
             piper.JointCtrl(*JOINT_GOAL)
             piper.GripperCtrl(GRIPPER_GOAL, 1000, 0x01, 0)
+            if gripper == 0:
+                # Across processes the frames travel as UDP datagrams, which a loaded machine
+                # can drop: a lost 0x47D leaves the gripper reading 0 for good, so send it again.
+                piper.GripperTeachingPendantParamConfig(100, 70, 1)
             js = piper.GetArmJointMsgs().joint_state
             joints = [js.joint_1, js.joint_2, js.joint_3, js.joint_4, js.joint_5, js.joint_6]
             gripper = piper.GetArmGripperMsgs().gripper_state.grippers_angle
