@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from cueflow_rt import cli
+from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec
 from cueflow_rt.eval.protocol import TrainingSeedError, build_plan, random_protocol
 from cueflow_rt.eval.report import reach_table
 from cueflow_rt.policy.checkpoint import save_base
@@ -39,14 +40,23 @@ def test_random_plans_never_draw_a_training_seed() -> None:
     assert not is_training_seed(10_000)
 
 
-def _record(method: str, named: float | None, other: float | None) -> dict[str, object]:
-    episode = {"viewpoint": "training", "setting": "I"}
-    return {
-        "method": method,
-        "episode": episode,
-        "closest_approach_m": named,
-        "closest_other_m": other,
-    }
+def _record(method: str, named: float | None, other: float | None) -> EpisodeRecord:
+    episode = EpisodeSpec("I", "training", seed=1, instruction="", target="bag_a", index=0)
+    return EpisodeRecord(
+        key=f"{method}|{episode.key}",
+        method=method,
+        episode=episode,
+        success=False,
+        outcome=None if named is None else "timeout",
+        refusal=None if named is not None else "nothing found",
+        steps=0,
+        chunks=0,
+        closest_approach_m=named,
+        closest_other_m=other,
+        first_grasp=None,
+        delivered=(),
+        moved=False,
+    )
 
 
 def test_reach_table_gives_both_medians() -> None:

@@ -12,12 +12,11 @@ import pytest
 
 from cueflow_rt.eval import runner
 from cueflow_rt.eval.cli import methods_from_args, parser
+from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec, EvalTest
 from cueflow_rt.eval.methods import MethodSpec
 from cueflow_rt.eval.protocol import (
     PAPER_TASKS,
     TAG_PROMPTS,
-    EpisodeSpec,
-    EvalTest,
     build_plan,
     fill_prompt,
     paper_protocol,
@@ -131,8 +130,8 @@ def test_resuming_skips_finished_episodes_and_gives_the_same_table(
     plan = _expert_plan()
     settings = runner.RunSettings(max_steps=200)
     first = runner.run_plan([EXPERT], plan, tmp_path / "a", settings, progress=False)
-    assert [r["episode"]["index"] for r in first] == [0, 1, 2]
-    assert all(r["success"] for r in first), [r["outcome"] for r in first]
+    assert [r.episode.index for r in first] == [0, 1, 2]
+    assert all(r.success for r in first), [r.outcome for r in first]
 
     # Interrupted after the first episode, in the middle of writing the second line.
     path = tmp_path / "b" / runner.RESULTS_FILE
@@ -144,7 +143,7 @@ def test_resuming_skips_finished_episodes_and_gives_the_same_table(
 
     def counting(
         method: MethodSpec, episode: EpisodeSpec, cfg: runner.RunSettings
-    ) -> runner.Record:
+    ) -> EpisodeRecord:
         calls.append(episode.key)
         return real(method, episode, cfg)
 
@@ -177,9 +176,12 @@ def test_workers_give_the_same_results_as_one_process(tmp_path: Path) -> None:
         [base, EXPERT], plan, tmp_path / "two", settings, workers=2, progress=False
     )
     assert one == two
-    assert [r["chunks"] for r in one[:2]] == [3, 3]  # 12 steps at 4 per chunk
+    assert [r.chunks for r in one[:2]] == [3, 3]  # 12 steps at 4 per chunk
     written = [json.loads(x) for x in (tmp_path / "two" / runner.RESULTS_FILE).open()]
-    assert sorted(r["key"] for r in written) == sorted(r["key"] for r in one)
+    assert sorted(r["key"] for r in written) == sorted(r.key for r in one)
+    assert sorted(written, key=lambda r: r["key"]) == [
+        r.to_json() for r in sorted(one, key=lambda r: r.key)
+    ]
 
 
 def test_the_cue_swap_test_judges_the_cued_bag(tmp_path: Path) -> None:
@@ -201,7 +203,7 @@ def test_the_cue_swap_test_judges_the_cued_bag(tmp_path: Path) -> None:
     )
     # The expert is told the cued bag: it delivers B, never grasps A.
     for r in records:
-        assert r["success"] and r["first_grasp"] == r["episode"]["cue_target"]
+        assert r.success and r.first_grasp == r.episode.cue_target
     cue = success_table(records, "cue_followed")["training"]["expert (oracle)"]
     words = success_table(records, "language_followed")["training"]["expert (oracle)"]
     assert (cue["I"].successes, words["I"].successes) == (2, 0)
@@ -220,9 +222,9 @@ def test_the_reactivity_test_moves_the_target_after_grounding(tmp_path: Path) ->
         [EXPERT], plan, tmp_path, runner.RunSettings(max_steps=200), progress=False
     )
     for r, e in zip(records, plan, strict=True):
-        assert r["moved"]
+        assert r.moved
         # The expert's plan is fixed at the start: the bag is no longer where it reaches.
-        assert not r["success"] and r["first_grasp"] is None
+        assert not r.success and r.first_grasp is None
         before = runner.build_episode_scene(e).target_bag.pose.position
         scene = runner.build_episode_scene(e)
         from cueflow_rt.sim.world import SimWorld
@@ -237,27 +239,30 @@ def test_the_reactivity_test_moves_the_target_after_grounding(tmp_path: Path) ->
 
 def _record(
     method: str, vp: str, setting: str, i: int, success: bool, first: str | None
-) -> runner.Record:
-    episode = {
-        "viewpoint": vp,
-        "setting": setting,
-        "index": i,
-        "target": "bag_a",
-        "cue_target": "bag_b",
-    }
-    return {
-        "key": f"{method}|{vp}/{setting}/{i}",
-        "method": method,
-        "episode": episode,
-        "success": success,
-        "outcome": "success" if success else "wrong_bag",
-        "first_grasp": first,
-    }
+) -> EpisodeRecord:
+    episode = EpisodeSpec(
+        setting, vp, seed=i, instruction="", target="bag_a", index=i, cue_target="bag_b"
+    )
+    return EpisodeRecord(
+        key=f"{method}|{episode.key}",
+        method=method,
+        episode=episode,
+        success=success,
+        outcome="success" if success else "wrong_bag",
+        refusal=None,
+        steps=10,
+        chunks=2,
+        closest_approach_m=0.01,
+        closest_other_m=0.1,
+        first_grasp=first,
+        delivered=(),
+        moved=False,
+    )
 
 
 @pytest.mark.slow
 def test_reports_have_the_table_2_shape(tmp_path: Path) -> None:
-    from cueflow_rt.eval.report import write_report
+    from cueflow_rt.eval.report import build_report, write_report
 
     records = []
     for vp in ("mobile_base", "training"):  # the tabletop half comes first anyway
@@ -266,7 +271,7 @@ def test_reports_have_the_table_2_shape(tmp_path: Path) -> None:
                 ours = i < (3 if vp == "training" else 2)
                 records.append(_record("Ours", vp, setting, i, ours, "bag_b" if ours else "bag_a"))
                 records.append(_record("Base", vp, setting, i, i == 0, "bag_a"))
-    text = write_report(records, tmp_path / "t", "table")
+    text = write_report(build_report(records, EvalTest.TABLE), tmp_path / "t")
     header = text.splitlines()[2]
     assert header.startswith("| method | Tabletop (training viewpoint): setting I |")
     assert header.count("Average") == 2 and header.index("Mobile base") > header.index("Tabletop")
@@ -277,9 +282,9 @@ def test_reports_have_the_table_2_shape(tmp_path: Path) -> None:
     assert (average["successes"], average["trials"]) == (9, 12)
     assert report["outcomes"]["Base"]["training/I"] == {"success": 1, "wrong_bag": 3}
     assert (tmp_path / "t" / "success.png").stat().st_size > 0
-    swap = write_report(records, tmp_path / "s", "cue_swap")
+    swap = write_report(build_report(records, EvalTest.CUE_SWAP), tmp_path / "s")
     assert "the cued bag B delivered" in swap and "the named bag A grasped first" in swap
     words = json.loads((tmp_path / "s" / "results.json").read_text())["language_followed"]
     assert words["training"]["Base"]["I"]["successes"] == 4
     assert words["training"]["Ours"]["I"]["successes"] == 1
-    assert "reactivity" in write_report(records, tmp_path / "r", "reactivity")
+    assert "reactivity" in write_report(build_report(records, EvalTest.REACTIVITY), tmp_path / "r")

@@ -24,10 +24,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cueflow_rt.eval.episode import EvalTest
 from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
 from cueflow_rt.eval.phase import STRENGTH_NAMES
-from cueflow_rt.eval.protocol import EvalTest, build_plan
-from cueflow_rt.eval.report import write_report
+from cueflow_rt.eval.protocol import build_plan
+from cueflow_rt.eval.report import build_report, write_report
 from cueflow_rt.eval.runner import RunSettings, run_plan
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
@@ -206,7 +207,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     records = run_plan(
         methods, plan, args.out, settings, workers=args.workers, progress=not args.no_progress
     )
-    text = write_report(records, args.out, test.value)
+    text = write_report(build_report(records, test), args.out)
     print(text)
     print(f"\nwrote {args.out}/table.md, results.json, success.png (episodes.jsonl: per episode)")
     return 0

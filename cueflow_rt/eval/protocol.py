@@ -27,14 +27,14 @@ from it, and its ``key`` names the episode in the resumable results file.
 
 from __future__ import annotations
 
-import enum
 import functools
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from cueflow_rt._rust import CueflowError
 from cueflow_rt.domain import TARGET_DESCRIPTORS
+from cueflow_rt.eval.episode import EpisodeSpec, EvalTest
 from cueflow_rt.grounding.templates import (
     NUMBER_WORDS,
     PAPER_DESCRIPTOR_TEMPLATES,
@@ -49,12 +49,6 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 
 class TrainingSeedError(CueflowError, ValueError):
     """An evaluation plan named a scene seed that a training corpus draws from."""
-
-
-class EvalTest(enum.Enum):
-    TABLE = "table"  # the instructed bag, delivered or not (Table 2)
-    CUE_SWAP = "cue_swap"  # the instruction names bag A, the cue marks bag B
-    REACTIVITY = "reactivity"  # the instructed bag moves after System 2 grounded it
 
 
 # Setting III's six prompts: the paper's three, then three of our unseen paraphrases.
@@ -95,36 +89,6 @@ def bag_for_value(scene: Scene, value: str) -> Bag | None:
         if bag_value(bag) == value:
             return bag
     return None
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    setting: str  # "I", "II", "III"
-    viewpoint: str  # "training", "mobile_base"
-    seed: int  # the scene
-    instruction: str  # the raw user instruction every method gets
-    target: str  # the instructed bag's name (A)
-    index: int  # position in the plan for this setting and viewpoint
-    task: int = -1  # paper protocol: task, layout and prompt indices (-1 in random mode)
-    layout: int = -1
-    prompt: int = -1
-    test: str = EvalTest.TABLE.value
-    cue_target: str | None = None  # cue swap: the bag the cue marks (B)
-    cue_instruction: str | None = None  # cue swap: System 2 grounds this for the cue
-    move_after_steps: int | None = None  # reactivity: when the target moves
-    move_distance_m: float = 0.0
-
-    @property
-    def key(self) -> str:
-        return f"{self.test}/{self.viewpoint}/{self.setting}/{self.index:04d}/seed{self.seed}"
-
-    @property
-    def judged_target(self) -> str:
-        """The bag whose delivery is a success: the cued bag in the cue-swap test."""
-        return self.cue_target if self.cue_target is not None else self.target
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
 
 
 def _scene(setting: Setting, seed: int, viewpoint: Viewpoint = Viewpoint.TRAINING) -> Scene:

@@ -4,24 +4,36 @@ and a bar plot; and the cue-swap table (how often the cued bag B vs the named ba
 
 "Average" pools a method's episodes over the settings shown (with 24 episodes per setting this
 is the mean of the three rates, the paper's average), with its own Wilson interval.
+
+:func:`build_report` makes an :class:`EvalReport` from the records; :func:`write_report` renders
+it (``table.md``, ``results.json`` from :meth:`EvalReport.to_json`, ``success.png``).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Literal
 
 import numpy as np
 
+from cueflow_rt.eval.episode import EpisodeRecord, EvalTest
 from cueflow_rt.eval.stats import Rate, wilson
 
-Record = dict[str, Any]
 VIEWPOINT_TITLES = {"training": "Tabletop (training viewpoint)", "mobile_base": "Mobile base"}
 AVERAGE = "Average"
 
 # table[viewpoint][method][column] -> Rate
 Table = dict[str, dict[str, dict[str, Rate]]]
+# What counts as a hit: the judged bag delivered ("success"); in the cue-swap test the same
+# ("cue_followed": the cued bag B) or the named bag A grasped first ("language_followed").
+Judgement = Literal["success", "cue_followed", "language_followed"]
+# method -> "viewpoint/setting" -> outcome (or "refused") -> count
+OutcomeCounts = dict[str, dict[str, dict[str, int]]]
+# A rate as results.json writes it: successes, trials, rate (null without trials), low, high.
+RateJson = dict[str, int | float | None]
 
 
 def _ordered(values: list[str], order: list[str]) -> list[str]:
@@ -29,20 +41,19 @@ def _ordered(values: list[str], order: list[str]) -> list[str]:
     return seen + sorted(set(values) - set(seen))
 
 
-def success_table(records: list[Record], field: str = "success") -> Table:
-    """Rates of ``record[field]`` (truthy = hit) per viewpoint, method and setting, plus the
-    average column. Methods keep their first-seen order."""
+def success_table(records: Sequence[EpisodeRecord], judged: Judgement = "success") -> Table:
+    """Rates of the ``judged`` hit per viewpoint, method and setting, plus the average column.
+    Methods keep their first-seen order."""
     methods: list[str] = []
     viewpoints: list[str] = []
     cells: dict[tuple[str, str, str], list[bool]] = {}
     for r in records:
-        episode = r["episode"]
-        vp, setting, method = episode["viewpoint"], episode["setting"], r["method"]
+        vp, setting, method = r.episode.viewpoint, r.episode.setting, r.method
         if method not in methods:
             methods.append(method)
         if vp not in viewpoints:
             viewpoints.append(vp)
-        cells.setdefault((vp, method, setting), []).append(bool(_value(r, field)))
+        cells.setdefault((vp, method, setting), []).append(_hit(r, judged))
     table: Table = {}
     for vp in _ordered(viewpoints, list(VIEWPOINT_TITLES)):
         settings = _ordered(sorted({s for (v, _, s) in cells if v == vp}), ["I", "II", "III"])
@@ -59,12 +70,11 @@ def success_table(records: list[Record], field: str = "success") -> Table:
     return table
 
 
-def _value(record: Record, field: str) -> object:
-    if field == "cue_followed":  # the cued bag B delivered (judged target of the cue swap)
-        return record["success"]
-    if field == "language_followed":  # the named bag A picked first
-        return record["first_grasp"] == record["episode"]["target"]
-    return record[field]
+def _hit(record: EpisodeRecord, judged: Judgement) -> bool:
+    if judged == "language_followed":  # the named bag A picked first
+        return record.first_grasp == record.episode.target
+    # "cue_followed": the cued bag B delivered, the judged target of the cue swap
+    return record.success
 
 
 def _cell(rate: Rate) -> str:
@@ -97,19 +107,20 @@ def markdown(table: Table, title: str = "success rate (%)") -> str:
     return "\n".join(lines)
 
 
-def table_json(table: Table) -> dict[str, Any]:
+def rate_json(r: Rate) -> RateJson:
+    return {
+        "successes": r.successes,
+        "trials": r.trials,
+        "rate": None if r.trials == 0 else r.value,
+        "low": r.low,
+        "high": r.high,
+    }
+
+
+def table_json(table: Table) -> dict[str, dict[str, dict[str, RateJson]]]:
     return {
         vp: {
-            method: {
-                column: {
-                    "successes": r.successes,
-                    "trials": r.trials,
-                    "rate": None if r.trials == 0 else r.value,
-                    "low": r.low,
-                    "high": r.high,
-                }
-                for column, r in row.items()
-            }
+            method: {column: rate_json(r) for column, r in row.items()}
             for method, row in per.items()
         }
         for vp, per in table.items()
@@ -160,13 +171,12 @@ def bar_plot(table: Table, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def outcome_counts(records: list[Record]) -> dict[str, dict[str, dict[str, int]]]:
+def outcome_counts(records: Sequence[EpisodeRecord]) -> OutcomeCounts:
     """method -> "viewpoint/setting" -> outcome (or "refused") -> count: what the failures were."""
-    out: dict[str, dict[str, dict[str, int]]] = {}
+    out: OutcomeCounts = {}
     for r in records:
-        cell = f"{r['episode']['viewpoint']}/{r['episode']['setting']}"
-        outcome = r["outcome"] or "refused"
-        per = out.setdefault(r["method"], {}).setdefault(cell, {})
+        outcome = r.outcome or "refused"
+        per = out.setdefault(r.method, {}).setdefault(r.episode.cell, {})
         per[outcome] = per.get(outcome, 0) + 1
     return out
 
@@ -180,14 +190,13 @@ def _median_cm(values: list[float | None]) -> str:
     return f"{100 * median:.1f}"
 
 
-def reach_table(records: list[Record]) -> str:
+def reach_table(records: Sequence[EpisodeRecord]) -> str:
     """Median closest approach of the TCP to the instructed bag's grasp point and to the
     nearest other bag's, per method and cell (cm): success alone cannot tell a near miss from
     a reach to the wrong bag or to the space between two bags."""
-    cells: dict[tuple[str, str], list[Record]] = {}
+    cells: dict[tuple[str, str], list[EpisodeRecord]] = {}
     for r in records:
-        cell = f"{r['episode']['viewpoint']}/{r['episode']['setting']}"
-        cells.setdefault((r["method"], cell), []).append(r)
+        cells.setdefault((r.method, r.episode.cell), []).append(r)
     lines = [
         "median closest approach (cm): instructed bag / nearest other bag",
         "",
@@ -195,39 +204,73 @@ def reach_table(records: list[Record]) -> str:
         "|---|---|---:|---:|---:|",
     ]
     for (method, cell), rs in cells.items():
-        named = _median_cm([r.get("closest_approach_m") for r in rs])
-        other = _median_cm([r.get("closest_other_m") for r in rs])
+        named = _median_cm([r.closest_approach_m for r in rs])
+        other = _median_cm([r.closest_other_m for r in rs])
         lines.append(f"| {method} | {cell} | {len(rs)} | {named} | {other} |")
     return "\n".join(lines)
 
 
-def write_report(records: list[Record], out_dir: Path, test: str) -> str:
-    """table.md, results.json and success.png for a test's records; returns the markdown."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if test == "cue_swap":
-        cue = success_table(records, "cue_followed")
-        words = success_table(records, "language_followed")
-        text = "\n\n".join(
-            [
-                markdown(cue, "cue swap: the cued bag B delivered (%)"),
-                markdown(words, "cue swap: the named bag A grasped first (%)"),
-            ]
+@dataclass(frozen=True)
+class JudgedTable:
+    """One success table of a report: what it judges (its results.json key) and its title."""
+
+    judged: Judgement
+    title: str
+    table: Table
+
+
+@dataclass(frozen=True)
+class EvalReport:
+    """A test's results: its tables (the first is plotted), what the failures were, and every
+    episode record."""
+
+    test: EvalTest
+    tables: tuple[JudgedTable, ...]
+    plot_title: str
+    outcomes: OutcomeCounts
+    episodes: tuple[EpisodeRecord, ...]
+
+    def markdown(self) -> str:
+        """table.md: the tables; after a success table, the closest approaches (the cue swap
+        judges bags, not reaches)."""
+        parts = [markdown(t.table, t.title) for t in self.tables]
+        if self.test is not EvalTest.CUE_SWAP:
+            parts.append(reach_table(self.episodes))
+        return "\n\n".join(parts)
+
+    def to_json(self) -> dict[str, object]:
+        """results.json: the test, a table per judgement, the outcome counts, the records."""
+        out: dict[str, object] = {"test": self.test.value}
+        out |= {t.judged: table_json(t.table) for t in self.tables}
+        out["outcomes"] = self.outcomes
+        out["episodes"] = [r.to_json() for r in self.episodes]
+        return out
+
+
+def build_report(records: Sequence[EpisodeRecord], test: EvalTest) -> EvalReport:
+    tables: tuple[JudgedTable, ...]
+    if test is EvalTest.CUE_SWAP:
+        tables = (
+            _judged(records, "cue_followed", "cue swap: the cued bag B delivered (%)"),
+            _judged(records, "language_followed", "cue swap: the named bag A grasped first (%)"),
         )
-        report: dict[str, Any] = {
-            "test": test,
-            "cue_followed": table_json(cue),
-            "language_followed": table_json(words),
-        }
-        plotted, title = cue, "cue swap: cued bag delivered, Wilson 95 %"
+        plot_title = "cue swap: cued bag delivered, Wilson 95 %"
     else:
-        table = success_table(records)
-        label = "reactivity (target moved after grounding): " if test == "reactivity" else ""
-        text = markdown(table, f"{label}success rate (%)") + "\n\n" + reach_table(records)
-        report = {"test": test, "success": table_json(table)}
-        plotted, title = table, f"{label}success rate, Wilson 95 %"
-    report["outcomes"] = outcome_counts(records)
-    report["episodes"] = records
+        label = "reactivity (target moved after grounding): " if test is EvalTest.REACTIVITY else ""
+        tables = (_judged(records, "success", f"{label}success rate (%)"),)
+        plot_title = f"{label}success rate, Wilson 95 %"
+    return EvalReport(test, tables, plot_title, outcome_counts(records), tuple(records))
+
+
+def _judged(records: Sequence[EpisodeRecord], judged: Judgement, title: str) -> JudgedTable:
+    return JudgedTable(judged, title, success_table(records, judged))
+
+
+def write_report(report: EvalReport, out_dir: Path) -> str:
+    """table.md, results.json and success.png for a test's report; returns the markdown."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    text = report.markdown()
     (out_dir / "table.md").write_text(text + "\n")
-    (out_dir / "results.json").write_text(json.dumps(report, indent=2) + "\n")
-    bar_plot(plotted, out_dir / "success.png", title)
+    (out_dir / "results.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
+    bar_plot(report.tables[0].table, out_dir / "success.png", report.plot_title)
     return text

@@ -22,7 +22,6 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -30,8 +29,8 @@ from tqdm import tqdm
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
+from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec, RecordFormatError
 from cueflow_rt.eval.methods import MethodSpec, build_method
-from cueflow_rt.eval.protocol import EpisodeSpec
 from cueflow_rt.eval.rollout import ChunkMethod, EpisodeResult, Perturbation, run_episode
 from cueflow_rt.sim.geometry import Pose
 from cueflow_rt.sim.objects import WorldState
@@ -41,7 +40,6 @@ from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
 
 RESULTS_FILE = "episodes.jsonl"
-Record = dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -152,7 +150,7 @@ def _free(
     return all(math.dist((x, y), (p[0], p[1])) >= radius + r + gap_m for p, r in others)
 
 
-def run_one(method: MethodSpec, episode: EpisodeSpec, settings: RunSettings) -> Record:
+def run_one(method: MethodSpec, episode: EpisodeSpec, settings: RunSettings) -> EpisodeRecord:
     """Run one (method, episode) pair in this process and return its record."""
     context = _context()
     scene = build_episode_scene(episode)
@@ -174,42 +172,44 @@ def run_one(method: MethodSpec, episode: EpisodeSpec, settings: RunSettings) -> 
     return make_record(method, episode, result)
 
 
-def make_record(method: MethodSpec, episode: EpisodeSpec, result: EpisodeResult) -> Record:
-    return {
-        "key": record_key(method.label, episode.key),
-        "method": method.label,
-        "episode": episode.to_dict(),
-        "success": result.success,
-        "outcome": result.outcome.value if result.outcome else None,
-        "refusal": result.refusal,
-        "steps": result.steps,
-        "chunks": result.chunks,
-        # null where the method never moved (a refusal): JSON has no infinity
-        "closest_approach_m": None
-        if math.isinf(result.closest_approach_m)
-        else result.closest_approach_m,
-        "closest_other_m": None if math.isinf(result.closest_other_m) else result.closest_other_m,
-        "first_grasp": result.first_grasp,
-        "delivered": list(result.delivered),
-        "moved": result.moved,
-    }
+def make_record(method: MethodSpec, episode: EpisodeSpec, result: EpisodeResult) -> EpisodeRecord:
+    return EpisodeRecord(
+        key=record_key(method.label, episode.key),
+        method=method.label,
+        episode=episode,
+        success=result.success,
+        outcome=result.outcome.value if result.outcome else None,
+        refusal=result.refusal,
+        steps=result.steps,
+        chunks=result.chunks,
+        closest_approach_m=_reached(result.closest_approach_m),
+        closest_other_m=_reached(result.closest_other_m),
+        first_grasp=result.first_grasp,
+        delivered=tuple(result.delivered),
+        moved=result.moved,
+    )
+
+
+def _reached(distance_m: float) -> float | None:
+    """None where the method never moved (a refusal): JSON has no infinity."""
+    return None if math.isinf(distance_m) else distance_m
 
 
 # -- the plan ---------------------------------------------------------------------------------
 
 
-def read_records(path: Path) -> dict[str, Record]:
-    """Finished pairs by key; a truncated or unreadable line (an interrupted write) is skipped."""
-    records: dict[str, Record] = {}
+def read_records(path: Path) -> dict[str, EpisodeRecord]:
+    """Finished pairs by key; a truncated or unreadable line (an interrupted write) is skipped,
+    and so is one that is not a record: its pair runs again."""
+    records: dict[str, EpisodeRecord] = {}
     if not path.exists():
         return records
     for line in path.read_text().splitlines():
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
+            record = EpisodeRecord.from_json(json.loads(line))
+        except (json.JSONDecodeError, RecordFormatError):
             continue
-        if isinstance(record, dict) and "key" in record:
-            records[record["key"]] = record
+        records[record.key] = record
     return records
 
 
@@ -231,7 +231,7 @@ def _worker_init(threads: int) -> None:
 
 
 def _pending(
-    methods: list[MethodSpec], plan: list[EpisodeSpec], done: dict[str, Record]
+    methods: list[MethodSpec], plan: list[EpisodeSpec], done: dict[str, EpisodeRecord]
 ) -> list[tuple[MethodSpec, EpisodeSpec]]:
     return [(m, e) for m in methods for e in plan if record_key(m.label, e.key) not in done]
 
@@ -244,7 +244,7 @@ def run_plan(
     *,
     workers: int = 1,
     progress: bool = True,
-) -> list[Record]:
+) -> list[EpisodeRecord]:
     """Run every pair not yet in ``out_dir/episodes.jsonl``; return the plan's records in plan
     order (methods outer, episodes inner)."""
     cfg = settings or RunSettings()
@@ -262,11 +262,11 @@ def run_plan(
         tqdm(total=total, initial=total - len(todo), desc="eval", disable=not progress) as bar,
     ):
 
-        def keep(record: Record) -> None:
-            sink.write(json.dumps(record) + "\n")
+        def keep(record: EpisodeRecord) -> None:
+            sink.write(json.dumps(record.to_json()) + "\n")
             sink.flush()
-            done[record["key"]] = record
-            bar.set_postfix_str(f"{record['method']}: {record['outcome'] or 'refused'}")
+            done[record.key] = record
+            bar.set_postfix_str(f"{record.method}: {record.outcome or 'refused'}")
             bar.update(1)
 
         for record in _execute(todo, cfg, workers):
@@ -276,7 +276,7 @@ def run_plan(
 
 def _execute(
     todo: list[tuple[MethodSpec, EpisodeSpec]], cfg: RunSettings, workers: int
-) -> Iterator[Record]:
+) -> Iterator[EpisodeRecord]:
     if workers <= 1 or len(todo) <= 1:
         _worker_init(cfg.threads)
         for method, episode in todo:
@@ -290,7 +290,7 @@ def _execute(
     ) as pool:
         # A bounded window of submitted pairs keeps memory flat on long plans.
         queue = iter(todo)
-        running: set[Future[Record]] = set()
+        running: set[Future[EpisodeRecord]] = set()
         for method, episode in queue:
             running.add(pool.submit(run_one, method, episode, cfg))
             if len(running) >= 4 * workers:

@@ -1,0 +1,85 @@
+"""Episode records as types: the results files in the repository read back, and write the very
+same lines; what is not a record is refused with a typed error, and the runner reruns its pair."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cueflow_rt import CueflowError
+from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec, RecordFormatError
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+
+
+def _lines(name: str) -> list[str]:
+    return (RESULTS / name).read_text().splitlines()
+
+
+def test_a_results_file_reads_back_to_the_same_bytes() -> None:
+    lines = _lines("dagger/heldout_episodes.jsonl")
+    assert lines
+    for line in lines:
+        record = EpisodeRecord.from_json(json.loads(line))
+        assert isinstance(record.episode, EpisodeSpec)
+        assert json.dumps(record.to_json()) == line
+
+
+@pytest.mark.parametrize(
+    "name", ["random_training_episodes.jsonl", "baselines_random_episodes.jsonl"]
+)
+def test_records_written_before_the_nearest_other_bag_read_without_it(name: str) -> None:
+    for line in _lines(name):
+        data = json.loads(line)
+        assert "closest_other_m" not in data
+        record = EpisodeRecord.from_json(data)
+        assert record.closest_other_m is None
+        assert record.to_json() == data | {"closest_other_m": None}
+
+
+def _one() -> dict[str, object]:
+    data = json.loads(_lines("dagger/heldout_episodes.jsonl")[0])
+    assert isinstance(data, dict)
+    return data
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"steps": "ten"}, "steps"),
+        ({"success": 1}, "success"),
+        ({"chunks": True}, "chunks"),
+        ({"closest_approach_m": "far"}, "closest_approach_m"),
+        ({"delivered": "bag_black"}, "delivered"),
+        ({"episode": {"setting": "I"}}, "episode"),
+        ({"episode": [1, 2]}, "episode"),
+    ],
+)
+def test_a_mistyped_record_is_refused(change: dict[str, object], message: str) -> None:
+    with pytest.raises(RecordFormatError, match=message) as caught:
+        EpisodeRecord.from_json(_one() | change)
+    assert isinstance(caught.value, CueflowError)
+
+
+def test_a_record_without_a_field_is_refused() -> None:
+    data = _one()
+    del data["outcome"]
+    with pytest.raises(RecordFormatError, match="outcome"):
+        EpisodeRecord.from_json(data)
+    with pytest.raises(RecordFormatError):
+        EpisodeRecord.from_json(["not", "a", "record"])
+
+
+def test_the_runner_skips_lines_that_are_not_records(tmp_path: Path) -> None:
+    from cueflow_rt.eval.runner import read_records
+
+    good = _one()
+    other = _one() | {"key": "Base|elsewhere"}
+    del other["steps"]
+    path = tmp_path / "episodes.jsonl"
+    path.write_text("\n".join([json.dumps(good), json.dumps(other), '{"key": "x"}', "[1]"]))
+    records = read_records(path)
+    assert list(records) == [good["key"]]
+    assert records[str(good["key"])].to_json() == good
