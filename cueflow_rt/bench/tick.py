@@ -27,8 +27,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict
-from typing import Any
+from dataclasses import asdict, dataclass
 
 import can
 import numpy as np
@@ -41,7 +40,7 @@ from cueflow_rt.arm.errors import BridgeError, SafetyStopError
 from cueflow_rt.arm.realtime import lock_memory, use_fifo_scheduling
 from cueflow_rt.arm.safety import Fault
 from cueflow_rt.arm.tick_timing import TimingSummary
-from cueflow_rt.config import load_arm_profile
+from cueflow_rt.config import ArmProfile, load_arm_profile
 
 _NETNS_ENV = "CUEFLOW_BENCH_PRIVATE_NETNS"
 _TORCH_LOAD = """
@@ -52,6 +51,65 @@ print("ready", flush=True)
 while True:
     a = torch.tanh(a @ a)
 """
+
+
+@dataclass(frozen=True)
+class PhaseResult:
+    """One timed phase: the tick's figures, and why it ended early ("" if it did not)."""
+
+    timing: TimingSummary
+    stopped: str
+
+    def to_json(self) -> dict[str, object]:
+        return asdict(self.timing) | {"stopped": self.stopped}
+
+
+@dataclass(frozen=True)
+class DetectionTrials:
+    """Silent feedback to e-stop, per trial: from the silence request, and from the last joint
+    frame the bridge received (a trial without one has no second figure)."""
+
+    from_signal_s: tuple[float, ...] = ()
+    from_last_joint_frame_s: tuple[float, ...] = ()
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "from_signal_s": list(self.from_signal_s),
+            "from_last_joint_frame_s": list(self.from_last_joint_frame_s),
+        }
+
+
+@dataclass(frozen=True)
+class TickBenchResult:
+    interface: str
+    seconds_per_phase: float
+    cpus: int | None
+    scheduling: str  # the bridge's scheduling policy, as set (and memory locking)
+    no_bus_io: TimingSummary  # the tick's computation alone, in-process
+    alone: PhaseResult
+    with_torch: PhaseResult | None  # None: not run (--no-torch, no torch, or e-stopped before)
+    torch_missing: bool  # the torch phase was asked for, but torch is not installed
+    detection: DetectionTrials  # empty where a phase e-stopped the arm away from rest
+
+    def to_json(self) -> dict[str, object]:
+        """The ``--json`` figures (the torch phase's key only where it ran)."""
+        out: dict[str, object] = {
+            "interface": self.interface,
+            "seconds_per_phase": self.seconds_per_phase,
+            "cpus": self.cpus,
+            "scheduling": self.scheduling,
+            "no_bus_io": asdict(self.no_bus_io),
+            "alone": self.alone.to_json(),
+        }
+        if self.with_torch is not None:
+            out["with_torch"] = self.with_torch.to_json()
+        out["detection"] = self.detection.to_json()
+        return out
+
+    @property
+    def stopped(self) -> str:
+        """Why the last phase run ended early ("" if none did)."""
+        return (self.with_torch or self.alone).stopped
 
 
 def _reexec_in_private_netns(argv: list[str]) -> int | None:
@@ -152,7 +210,7 @@ def _to_rest(bridge: ArmBridge, seconds: float = 6.0) -> None:
     bridge.run(seconds, on_tick=on_tick, until=reached)
 
 
-def _phase(bridge: ArmBridge, seconds: float) -> tuple[TimingSummary, str]:
+def _phase(bridge: ArmBridge, seconds: float) -> PhaseResult:
     """Run one phase; the figures, and why it ended early ("" if it did not). An e-stop is a
     result too: e.g. feedback going stale because the machine starved a process for 50 ms."""
     bridge.timer.clear()
@@ -161,8 +219,20 @@ def _phase(bridge: ArmBridge, seconds: float) -> tuple[TimingSummary, str]:
         bridge.run(seconds, on_tick=_sinusoid_policy(bridge))
     except BridgeError as exc:
         fault = bridge.stop_fault.value if bridge.stop_fault else type(exc).__name__
-        return bridge.timer.summary(), f"e-stopped after {time.monotonic() - start:.1f} s: {fault}"
-    return bridge.timer.summary(), ""
+        elapsed = time.monotonic() - start
+        return PhaseResult(bridge.timer.summary(), f"e-stopped after {elapsed:.1f} s: {fault}")
+    return PhaseResult(bridge.timer.summary(), "")
+
+
+def _torch_phase(bridge: ArmBridge, seconds: float) -> PhaseResult | None:
+    """The phase again with a CPU-heavy torch process beside it; None where torch is missing."""
+    torch_proc = _start_torch()
+    if torch_proc is None:
+        return None
+    try:
+        return _phase(bridge, seconds)
+    finally:
+        torch_proc.kill()
 
 
 def _compute_only(ticks: int = 4000) -> TimingSummary:
@@ -199,7 +269,7 @@ def _compute_only(ticks: int = 4000) -> TimingSummary:
     return summary
 
 
-def _detection_trials(bridge: ArmBridge, emulator: subprocess.Popen[str], trials: int) -> dict[str, list[float]]:  # fmt: skip
+def _detection_trials(bridge: ArmBridge, emulator: subprocess.Popen[str], trials: int) -> DetectionTrials:  # fmt: skip
     from_signal: list[float] = []
     from_last_frame: list[float] = []
     for _ in range(trials):
@@ -219,7 +289,7 @@ def _detection_trials(bridge: ArmBridge, emulator: subprocess.Popen[str], trials
         time.sleep(0.1)
         bridge.recover()  # at rest: the reset does not drop anything
         bridge.activate()
-    return {"from_signal_s": from_signal, "from_last_joint_frame_s": from_last_frame}
+    return DetectionTrials(tuple(from_signal), tuple(from_last_frame))
 
 
 def _row(name: str, s: TimingSummary) -> str:
@@ -227,6 +297,74 @@ def _row(name: str, s: TimingSummary) -> str:
     return (f"{name:26s} {s.work_p50_s * us:8.0f} {s.work_p99_s * us:8.0f} "
             f"{s.jitter_p50_s * us:8.0f} {s.jitter_p99_s * us:8.0f} {s.jitter_max_s * us:8.0f} "
             f"{s.overruns:6d} {s.ticks:7d}")  # fmt: skip
+
+
+def _phase_row(name: str, phase: PhaseResult) -> str:
+    return _row(name, phase.timing) + (f"  {phase.stopped}" if phase.stopped else "")
+
+
+def format_report(result: TickBenchResult, feedback_stale_timeout_s: float) -> str:
+    """The printed table: work and period jitter per phase, then the detection figures."""
+    lines = [f"200 Hz tick vs the emulator in its own process, {result.interface}, "
+             f"{result.seconds_per_phase:.0f} s per phase, {result.cpus} CPUs, bridge under "
+             f"{result.scheduling}",
+             f"{'':26s} {'work':>17s} {'period jitter':>26s}",
+             f"{'us':26s} {'p50':>8s} {'p99':>8s} {'p50':>8s} {'p99':>8s} {'max':>8s} "
+             f"{'overrun':>6s} {'ticks':>7s}",
+             _phase_row("alone", result.alone)]  # fmt: skip
+    if result.torch_missing:
+        lines.append("with torch: torch is not installed, phase skipped")
+    elif result.with_torch is not None:
+        lines.append(_phase_row("with torch (1 thread)", result.with_torch))
+    if result.stopped:  # the arm is not at rest, and only an operator may bring it there
+        lines.append("detection trials skipped: the arm was e-stopped away from rest")
+    compute = result.no_bus_io
+    lines.append(f"{'no bus I/O (work only)':26s} {compute.work_p50_s * 1e6:8.0f} "
+                 f"{compute.work_p99_s * 1e6:8.0f}   ({compute.ticks} ticks back to back, in-process)")  # fmt: skip
+    sig, last = result.detection.from_signal_s, result.detection.from_last_joint_frame_s
+    if sig and last:
+        lines.append(f"silent feedback -> e-stop, {len(sig)} trials (timeout "
+                     f"{feedback_stale_timeout_s * 1e3:.0f} ms): from the silence request "
+                     f"p50 {np.median(sig) * 1e3:.1f} ms, max {max(sig) * 1e3:.1f} ms; from the last joint "
+                     f"frame received p50 {np.median(last) * 1e3:.1f} ms, max {max(last) * 1e3:.1f} ms")  # fmt: skip
+    return "\n".join(lines)
+
+
+def _measure(
+    args: argparse.Namespace, profile: ArmProfile, emulator: subprocess.Popen[str]
+) -> TickBenchResult:
+    # The emulator (and torch, started later by this thread's children) keep SCHED_OTHER:
+    # a FIFO policy is not inherited by processes spawned before the switch, and torch is
+    # started with an explicit reset.
+    sched = use_fifo_scheduling() if args.sched == "fifo" else "SCHED_OTHER (asked for)"
+    if args.sched == "fifo":
+        sched += f", {lock_memory()}"
+    compute = _compute_only()
+    bridge = ArmBridge(profile, open_bus(args.interface, args.channel))
+    bridge.configure()
+    bridge.activate()
+    bridge.run(1.0, on_tick=_sinusoid_policy(bridge))  # warm-up
+    alone = _phase(bridge, args.seconds)
+    with_torch: PhaseResult | None = None
+    torch_asked = not args.no_torch and not alone.stopped
+    if torch_asked:
+        with_torch = _torch_phase(bridge, args.seconds)
+    last = with_torch or alone
+    detection = DetectionTrials()
+    if not last.stopped:  # an e-stopped arm is not at rest: the trials need it there
+        detection = _detection_trials(bridge, emulator, args.trials)
+    bridge.close()
+    return TickBenchResult(
+        interface=args.interface,
+        seconds_per_phase=args.seconds,
+        cpus=os.cpu_count(),
+        scheduling=sched,
+        no_bus_io=compute,
+        alone=alone,
+        with_torch=with_torch,
+        torch_missing=torch_asked and with_torch is None,
+        detection=detection,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,69 +396,15 @@ def main(argv: list[str] | None = None) -> int:
     profile = load_arm_profile("piper_emulated")
     total = 2 * args.seconds + 10 * args.trials + 60
     emulator = _start_emulator(args.interface, args.channel, total, args.sched == "fifo")
-    torch_proc: subprocess.Popen[str] | None = None
-    results: dict[str, Any] = {"interface": args.interface, "seconds_per_phase": args.seconds,
-                               "cpus": os.cpu_count()}  # fmt: skip
     try:
-        # The emulator (and torch, started later by this thread's children) keep SCHED_OTHER:
-        # a FIFO policy is not inherited by processes spawned before the switch, and torch is
-        # started with an explicit reset below.
-        sched = use_fifo_scheduling() if args.sched == "fifo" else "SCHED_OTHER (asked for)"
-        if args.sched == "fifo":
-            sched += f", {lock_memory()}"
-        results["scheduling"] = sched
-        compute = _compute_only()
-        results["no_bus_io"] = asdict(compute)
-        bridge = ArmBridge(profile, open_bus(args.interface, args.channel))
-        bridge.configure()
-        bridge.activate()
-        bridge.run(1.0, on_tick=_sinusoid_policy(bridge))  # warm-up
-        alone, stopped = _phase(bridge, args.seconds)
-        results["alone"] = asdict(alone) | {"stopped": stopped}
-        rows = [_row("alone", alone) + (f"  {stopped}" if stopped else "")]
-        if not args.no_torch and not stopped:
-            torch_proc = _start_torch()
-            if torch_proc is None:
-                rows.append("with torch: torch is not installed, phase skipped")
-            else:
-                loaded, stopped = _phase(bridge, args.seconds)
-                results["with_torch"] = asdict(loaded) | {"stopped": stopped}
-                rows.append(
-                    _row("with torch (1 thread)", loaded) + (f"  {stopped}" if stopped else "")
-                )
-                torch_proc.kill()
-                torch_proc = None
-        detection: dict[str, list[float]] = {"from_signal_s": [], "from_last_joint_frame_s": []}
-        if stopped:  # the arm is not at rest, and only an operator may bring it there
-            rows.append("detection trials skipped: the arm was e-stopped away from rest")
-        else:
-            detection = _detection_trials(bridge, emulator, args.trials)
-        results["detection"] = detection
-        bridge.close()
+        result = _measure(args, profile, emulator)
     finally:
-        if torch_proc is not None:
-            torch_proc.kill()
         emulator.send_signal(signal.SIGTERM)
         emulator.wait(10)
-
-    print(f"200 Hz tick vs the emulator in its own process, {args.interface}, "
-          f"{args.seconds:.0f} s per phase, {os.cpu_count()} CPUs, bridge under {sched}")  # fmt: skip
-    print(f"{'':26s} {'work':>17s} {'period jitter':>26s}")
-    print(f"{'us':26s} {'p50':>8s} {'p99':>8s} {'p50':>8s} {'p99':>8s} {'max':>8s} "
-          f"{'overrun':>6s} {'ticks':>7s}")  # fmt: skip
-    for row in rows:
-        print(row)
-    print(f"{'no bus I/O (work only)':26s} {compute.work_p50_s * 1e6:8.0f} "
-          f"{compute.work_p99_s * 1e6:8.0f}   ({compute.ticks} ticks back to back, in-process)")  # fmt: skip
-    sig, last = detection["from_signal_s"], detection["from_last_joint_frame_s"]
-    if sig and last:
-        print(f"silent feedback -> e-stop, {len(sig)} trials (timeout "
-              f"{profile.safety.feedback_stale_timeout_s * 1e3:.0f} ms): from the silence request "
-              f"p50 {np.median(sig) * 1e3:.1f} ms, max {max(sig) * 1e3:.1f} ms; from the last joint "
-              f"frame received p50 {np.median(last) * 1e3:.1f} ms, max {max(last) * 1e3:.1f} ms")  # fmt: skip
+    print(format_report(result, profile.safety.feedback_stale_timeout_s))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+            json.dump(result.to_json(), f, indent=2)
     return 0
 
 
