@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import fields
+
 from cueflow_rt.bench import policy as bench
 
 
 def test_policy_benchmark_smoke(capsys: object) -> None:
     result = bench.run(rounds=2, warmup=1, num_steps=2)
-    latency, ratios, params = result["latency"], result["ratios"], result["parameters"]
-    assert isinstance(latency, dict) and isinstance(ratios, dict) and isinstance(params, dict)
-    assert len(latency) == 8 and all(len(s) == 4 for s in latency.values())
-    assert all(r > 0 for r in ratios.values())
-    assert params["adapter_deployed"] < params["adapter"] < params["base"]
+    latency, ratios, params = result.latency, result.ratios, result.parameters
+    assert len(latency) == 8
+    assert all(0 < s.min_ms <= s.p50_ms <= s.p99_ms for s in latency.values())
+    assert all(getattr(ratios, f.name) > 0 for f in fields(ratios))
+    assert params.adapter_deployed < params.adapter < params.base
     assert "steered_over_unsteered_rust_p50" in bench.format_report(result)
+    figures = json.loads(json.dumps(result.to_json()))
+    assert list(figures) == ["config", "parameters", "latency", "ratios"]
+    assert list(figures["latency"]) == list(latency)
+    assert all(
+        list(s) == ["min_ms", "p50_ms", "p99_ms", "mean_ms"] for s in figures["latency"].values()
+    )
+    assert figures["ratios"]["torch_over_rust_steered_p50"] == ratios.torch_over_rust_steered_p50
+    assert figures["parameters"]["base"] == params.base

@@ -17,23 +17,85 @@ import json
 import os
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 
-def _percentiles(samples_ms: list[float]) -> dict[str, float]:
+@dataclass(frozen=True)
+class Percentiles:
+    min_ms: float
+    p50_ms: float
+    p99_ms: float
+    mean_ms: float
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    horizon: int
+    action_dim: int
+    num_steps: int
+    rounds: int
+    threads: int
+    cpus: int | None
+    # Other processes on the machine show up in the p99; the 1-minute load says how many.
+    load_average_1min_before: float
+    load_average_1min_after: float
+
+
+@dataclass(frozen=True)
+class ParameterCounts:
+    base: int
+    expert: int
+    adapter: int
+    adapter_deployed: int  # what runs at deployment
+
+
+@dataclass(frozen=True)
+class Ratios:
+    """Chunk latency of one variant over another (p50 unless named otherwise)."""
+
+    steered_over_unsteered_rust_p50: float
+    steered_over_unsteered_rust_mean: float
+    # The best chunk of each: the least disturbed by other processes on a shared machine.
+    steered_over_unsteered_rust_min: float
+    new_cue_each_chunk_over_unsteered_rust_p50: float
+    per_position_over_unsteered_rust_p50: float
+    steered_over_unsteered_loop_p50: float
+    torch_over_rust_steered_p50: float
+    torch_over_rust_unsteered_p50: float
+
+
+@dataclass(frozen=True)
+class PolicyBenchResult:
+    config: BenchConfig
+    parameters: ParameterCounts
+    latency: dict[str, Percentiles]  # per variant, in the order they run
+    ratios: Ratios
+
+    def to_json(self) -> dict[str, object]:
+        """The ``--json`` figures."""
+        return {
+            "config": asdict(self.config),
+            "parameters": asdict(self.parameters),
+            "latency": {name: asdict(p) for name, p in self.latency.items()},
+            "ratios": asdict(self.ratios),
+        }
+
+
+def _percentiles(samples_ms: list[float]) -> Percentiles:
     a = np.asarray(samples_ms)
-    return {
-        "min_ms": float(a.min()),
-        "p50_ms": float(np.percentile(a, 50)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "mean_ms": float(a.mean()),
-    }
+    return Percentiles(
+        min_ms=float(a.min()),
+        p50_ms=float(np.percentile(a, 50)),
+        p99_ms=float(np.percentile(a, 99)),
+        mean_ms=float(a.mean()),
+    )
 
 
 def run(
     rounds: int = 300, warmup: int = 20, num_steps: int = 10, seed: int = 0
-) -> dict[str, object]:
+) -> PolicyBenchResult:
     # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
@@ -119,82 +181,74 @@ def run(
     stats = {n: _percentiles(t) for n, t in times.items()}
     load_after = os.getloadavg()
 
-    def ratio(a: str, b: str, key: str = "p50_ms") -> float:
-        return stats[a][key] / stats[b][key]
+    def ratio(a: str, b: str, best: bool = False) -> float:
+        if best:
+            return stats[a].min_ms / stats[b].min_ms
+        return stats[a].p50_ms / stats[b].p50_ms
 
     steered_chunk = np.asarray(times["chunk steered (rust)"])
     plain_chunk = np.asarray(times["chunk unsteered (rust)"])
-    return {
-        "config": {
-            "horizon": cfg.horizon,
-            "action_dim": cfg.action_dim,
-            "num_steps": num_steps,
-            "rounds": rounds,
-            "threads": torch.get_num_threads(),
-            "cpus": os.cpu_count(),
-            # Other processes on the machine show up in the p99; the 1-minute load says how many.
-            "load_average_1min_before": load_before[0],
-            "load_average_1min_after": load_after[0],
-        },
-        "parameters": {
-            "base": count_parameters(base),
-            "expert": count_parameters(base.expert_parameters()),
-            "adapter": count_parameters(adapter),
-            "adapter_deployed": adapter.deployment_parameters(),
-        },
-        "latency": stats,
-        "ratios": {
-            "steered_over_unsteered_rust_p50": ratio(
-                "chunk steered (rust)", "chunk unsteered (rust)"
+    return PolicyBenchResult(
+        config=BenchConfig(
+            horizon=cfg.horizon,
+            action_dim=cfg.action_dim,
+            num_steps=num_steps,
+            rounds=rounds,
+            threads=torch.get_num_threads(),
+            cpus=os.cpu_count(),
+            load_average_1min_before=load_before[0],
+            load_average_1min_after=load_after[0],
+        ),
+        parameters=ParameterCounts(
+            base=count_parameters(base),
+            expert=count_parameters(base.expert_parameters()),
+            adapter=count_parameters(adapter),
+            adapter_deployed=adapter.deployment_parameters(),
+        ),
+        latency=stats,
+        ratios=Ratios(
+            steered_over_unsteered_rust_p50=ratio("chunk steered (rust)", "chunk unsteered (rust)"),
+            steered_over_unsteered_rust_mean=float(steered_chunk.mean() / plain_chunk.mean()),
+            steered_over_unsteered_rust_min=ratio(
+                "chunk steered (rust)", "chunk unsteered (rust)", best=True
             ),
-            "steered_over_unsteered_rust_mean": float(steered_chunk.mean() / plain_chunk.mean()),
-            # The best chunk of each: the least disturbed by other processes on a shared machine.
-            "steered_over_unsteered_rust_min": ratio(
-                "chunk steered (rust)", "chunk unsteered (rust)", "min_ms"
-            ),
-            "new_cue_each_chunk_over_unsteered_rust_p50": ratio(
+            new_cue_each_chunk_over_unsteered_rust_p50=ratio(
                 "chunk steered, new cue each chunk (rust)", "chunk unsteered (rust)"
             ),
-            "per_position_over_unsteered_rust_p50": ratio(
+            per_position_over_unsteered_rust_p50=ratio(
                 "chunk steered per-position (rust)", "chunk unsteered (rust)"
             ),
-            "steered_over_unsteered_loop_p50": ratio(
+            steered_over_unsteered_loop_p50=ratio(
                 "loop steered (torch, prefix+cue cached)", "loop unsteered (torch, prefix cached)"
             ),
-            "torch_over_rust_steered_p50": ratio("chunk steered (torch)", "chunk steered (rust)"),
-            "torch_over_rust_unsteered_p50": ratio(
+            torch_over_rust_steered_p50=ratio("chunk steered (torch)", "chunk steered (rust)"),
+            torch_over_rust_unsteered_p50=ratio(
                 "chunk unsteered (torch)", "chunk unsteered (rust)"
             ),
-        },
-    }
+        ),
+    )
 
 
-def format_report(result: dict[str, object]) -> str:
-    latency = result["latency"]
-    ratios = result["ratios"]
-    params = result["parameters"]
-    assert isinstance(latency, dict) and isinstance(ratios, dict) and isinstance(params, dict)
-    config = result["config"]
-    assert isinstance(config, dict)
+def format_report(result: PolicyBenchResult) -> str:
+    config, params = result.config, result.parameters
     lines = [
-        f"{config['rounds']} chunks per variant, {config['num_steps']} flow steps, "
-        f"{config['threads']} torch thread; load average {config['load_average_1min_before']:.2f} "
-        f"before, {config['load_average_1min_after']:.2f} after, on {config['cpus']} CPUs",
+        f"{config.rounds} chunks per variant, {config.num_steps} flow steps, "
+        f"{config.threads} torch thread; load average {config.load_average_1min_before:.2f} "
+        f"before, {config.load_average_1min_after:.2f} after, on {config.cpus} CPUs",
         "",
         "| variant | min ms | p50 ms | p99 ms | mean ms |",
         "|---|---:|---:|---:|---:|",
     ]
-    for name, s in latency.items():
+    for name, s in result.latency.items():
         lines.append(
-            f"| {name} | {s['min_ms']:.2f} | {s['p50_ms']:.2f} | {s['p99_ms']:.2f} | "
-            f"{s['mean_ms']:.2f} |"
+            f"| {name} | {s.min_ms:.2f} | {s.p50_ms:.2f} | {s.p99_ms:.2f} | {s.mean_ms:.2f} |"
         )
     lines.append("")
-    lines += [f"- {k}: {v:.3f}" for k, v in ratios.items()]
+    lines += [f"- {k}: {v:.3f}" for k, v in asdict(result.ratios).items()]
     lines.append(
-        f"- parameters: base {params['base']:,}, expert {params['expert']:,}, adapter "
-        f"{params['adapter']:,} ({100 * params['adapter'] / params['base']:.1f} % of the base; "
-        f"{params['adapter_deployed']:,} run at deployment)"
+        f"- parameters: base {params.base:,}, expert {params.expert:,}, adapter "
+        f"{params.adapter:,} ({100 * params.adapter / params.base:.1f} % of the base; "
+        f"{params.adapter_deployed:,} run at deployment)"
     )
     return "\n".join(lines)
 
@@ -210,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_report(result))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+            json.dump(result.to_json(), f, indent=2)
     return 0
 
 
