@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import timeit
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -78,38 +79,46 @@ def measure(fns: dict[str, Callable[[], object]], number: int, repeat: int) -> d
     return best
 
 
-def run(number: int = 2000, repeat: int = 15) -> list[dict[str, object]]:
+@dataclass(frozen=True)
+class IntegrateRow:
+    """One shape and call ("step" or the loop): best microseconds per implementation."""
+
+    shape: tuple[int, int, int]
+    what: str
+    us: dict[str, float]  # implementation ("rust", "numpy", "torch") -> µs per call
+
+    @property
+    def numpy_over_rust(self) -> float:
+        return self.us["numpy"] / self.us["rust"]
+
+    @property
+    def torch_over_rust(self) -> float:
+        return self.us["torch"] / self.us["rust"]
+
+
+def run(number: int = 2000, repeat: int = 15) -> list[IntegrateRow]:
     # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
 
     torch.set_num_threads(1)
-    rows: list[dict[str, object]] = []
+    rows: list[IntegrateRow] = []
     for shape in SHAPES:
         for what, fns in candidates(shape).items():
             us = measure(fns, number if what == "step" else number // 10, repeat)
-            rows.append(
-                {
-                    "shape": shape,
-                    "what": what,
-                    "us": us,
-                    "numpy_over_rust": us["numpy"] / us["rust"],
-                    "torch_over_rust": us["torch"] / us["rust"],
-                }
-            )
+            rows.append(IntegrateRow(shape, what, us))
     return rows
 
 
-def format_table(rows: list[dict[str, object]]) -> str:
+def format_table(rows: list[IntegrateRow]) -> str:
     lines = [
         "| shape | what | rust µs | numpy µs | torch µs | numpy/rust | torch/rust |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        us = r["us"]
-        assert isinstance(us, dict)
+        us = r.us
         lines.append(
-            f"| {r['shape']} | {r['what']} | {us['rust']:.2f} | {us['numpy']:.2f} | "
-            f"{us['torch']:.2f} | {r['numpy_over_rust']:.1f}x | {r['torch_over_rust']:.1f}x |"
+            f"| {r.shape} | {r.what} | {us['rust']:.2f} | {us['numpy']:.2f} | "
+            f"{us['torch']:.2f} | {r.numpy_over_rust:.1f}x | {r.torch_over_rust:.1f}x |"
         )
     return "\n".join(lines)
 

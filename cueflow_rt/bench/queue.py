@@ -17,6 +17,7 @@ import threading
 import time
 import timeit
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -77,7 +78,16 @@ def uncontended(number: int, repeat: int) -> list[tuple[str, float]]:
     return rows
 
 
-def contended(samples: int) -> dict[str, float]:
+@dataclass(frozen=True)
+class ContendedLatency:
+    """Per-call sample latency under a pushing producer, µs."""
+
+    p50: float
+    p99: float
+    max: float
+
+
+def contended(samples: int) -> ContendedLatency:
     """Per-call sample latency while a producer thread pushes (50, 7) chunks every 1 ms."""
     horizon, dim = 50, 7
     q = ChunkQueue(np.zeros(dim, np.float32))
@@ -105,7 +115,7 @@ def contended(samples: int) -> dict[str, float]:
         stop.set()
         producer.join()
     p50, p99 = np.percentile(durations, [50, 99])
-    return {"p50": float(p50), "p99": float(p99), "max": float(durations.max())}
+    return ContendedLatency(float(p50), float(p99), float(durations.max()))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| call | µs per call |", "|---|---:|"]
     lines += [f"| {name} | {us:.2f} |" for name, us in uncontended(args.number, args.repeat)]
     c = contended(args.contended_samples)
-    lines += [f"| sample D=7, producer pushing every 1 ms: {k} | {v:.2f} |" for k, v in c.items()]
+    lines += [
+        f"| sample D=7, producer pushing every 1 ms: {k} | {v:.2f} |" for k, v in asdict(c).items()
+    ]
     print("\n".join(lines))
     return 0
 
