@@ -25,7 +25,7 @@ import multiprocessing
 import statistics
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -49,6 +49,33 @@ from cueflow_rt.sim.render import (
 )
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint, wrist_camera
 from cueflow_rt.sim.setup import CameraSetup, build_scene
+
+
+@dataclass(frozen=True)
+class CellSummary:
+    """A cell's figures as reported (ratios to 4 places, medians to 3; None without samples)."""
+
+    setting: str
+    viewpoint: str
+    condition: str
+    n: int
+    top1_accuracy: float | None
+    wrong_object: int
+    parse_failures: int
+    outcomes: dict[str, int]  # the backend's outcome type name (or "parse_failure") -> count
+    median_centroid_error_patches: float | None
+    p95_centroid_error_patches: float | None
+    cue_peak_on_target: float | None
+    median_iou: float | None
+    median_ground_ms: float | None
+    median_ground_cpu_ms: float | None
+    tag_visible_n: int
+    tag_visible_top1: float | None
+    tag_hidden_by_arm: int
+    misses: tuple[str, ...]
+
+    def to_json(self) -> dict[str, object]:
+        return asdict(self) | {"misses": list(self.misses)}
 
 
 @dataclass
@@ -75,38 +102,37 @@ class CellResult:
         default_factory=list
     )  # "seed: what happened", for a person to look at
 
-    def summary(self) -> dict[str, object]:
+    def summary(self) -> CellSummary:
         def med(xs: list[float]) -> float | None:
             return round(statistics.median(xs), 3) if xs else None
 
-        return {
-            "setting": self.setting,
-            "viewpoint": self.viewpoint,
-            "condition": self.condition,
-            "n": self.n,
-            "top1_accuracy": round(self.correct / self.n, 4) if self.n else None,
-            "wrong_object": self.wrong_object,
-            "parse_failures": self.parse_failures,
-            "outcomes": self.outcomes,
-            "median_centroid_error_patches": med(self.centroid_errors),
-            "p95_centroid_error_patches": (
+        def share(count: int, of: int) -> float | None:
+            return round(count / of, 4) if of else None
+
+        return CellSummary(
+            setting=self.setting,
+            viewpoint=self.viewpoint,
+            condition=self.condition,
+            n=self.n,
+            top1_accuracy=share(self.correct, self.n),
+            wrong_object=self.wrong_object,
+            parse_failures=self.parse_failures,
+            outcomes=dict(self.outcomes),
+            median_centroid_error_patches=med(self.centroid_errors),
+            p95_centroid_error_patches=(
                 round(float(np.percentile(self.centroid_errors, 95)), 3)
                 if self.centroid_errors
                 else None
             ),
-            "cue_peak_on_target": round(self.peak_hits / self.n, 4) if self.n else None,
-            "median_iou": med(self.ious),
-            "median_ground_ms": med(self.times_ms),
-            "median_ground_cpu_ms": med(self.cpu_ms),
-            "tag_visible_n": self.tag_visible_n,
-            "tag_visible_top1": (
-                round(self.tag_visible_correct / self.tag_visible_n, 4)
-                if self.tag_visible_n
-                else None
-            ),
-            "tag_hidden_by_arm": self.tag_hidden_by_arm,
-            "misses": self.misses,
-        }
+            cue_peak_on_target=share(self.peak_hits, self.n),
+            median_iou=med(self.ious),
+            median_ground_ms=med(self.times_ms),
+            median_ground_cpu_ms=med(self.cpu_ms),
+            tag_visible_n=self.tag_visible_n,
+            tag_visible_top1=share(self.tag_visible_correct, self.tag_visible_n),
+            tag_hidden_by_arm=self.tag_hidden_by_arm,
+            misses=tuple(self.misses),
+        )
 
 
 def truth_spec(scene: Scene) -> TargetSpec:
@@ -414,20 +440,20 @@ def merge(cells: Sequence[CellResult]) -> list[CellResult]:
     return list(out.values())
 
 
-def _print_row(s: dict[str, object]) -> None:
-    def fmt(v: object, spec: str) -> str:
-        return format(v, spec) if isinstance(v, (int, float)) else "-"
+def _print_row(s: CellSummary) -> None:
+    def fmt(v: float | None, spec: str) -> str:
+        return "-" if v is None else format(v, spec)
 
     print(
-        f"{s['setting']!s:<8}{s['viewpoint']!s:<13}{s['condition']!s:<22}{s['n']!s:>5}"
-        f"{fmt(s['top1_accuracy'], '.3f'):>8}{fmt(s['median_centroid_error_patches'], '.3f'):>10}"
-        f"{fmt(s['cue_peak_on_target'], '.3f'):>7}{fmt(s['median_iou'], '.3f'):>7}"
-        f"{fmt(s['median_ground_ms'], '.1f'):>7}{fmt(s['median_ground_cpu_ms'], '.1f'):>7}"
-        f"{s['wrong_object']!s:>7}"
+        f"{s.setting:<8}{s.viewpoint:<13}{s.condition:<22}{s.n!s:>5}"
+        f"{fmt(s.top1_accuracy, '.3f'):>8}{fmt(s.median_centroid_error_patches, '.3f'):>10}"
+        f"{fmt(s.cue_peak_on_target, '.3f'):>7}{fmt(s.median_iou, '.3f'):>7}"
+        f"{fmt(s.median_ground_ms, '.1f'):>7}{fmt(s.median_ground_cpu_ms, '.1f'):>7}"
+        f"{s.wrong_object!s:>7}"
         + (
-            f"   digits in view: {s['tag_visible_n']}, top-1 {fmt(s['tag_visible_top1'], '.3f')};"
-            f" arm over digits: {s['tag_hidden_by_arm']}"
-            if s["setting"] == "III"
+            f"   digits in view: {s.tag_visible_n}, top-1 {fmt(s.tag_visible_top1, '.3f')};"
+            f" arm over digits: {s.tag_hidden_by_arm}"
+            if s.setting == "III"
             else ""
         ),
         flush=True,
@@ -537,19 +563,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     for s in summaries:
         _print_row(s)
     for s in summaries:
-        outcomes = s["outcomes"]
-        assert isinstance(outcomes, dict)
-        misses = {k: v for k, v in outcomes.items() if k != "Grounded"}
+        misses = {k: v for k, v in s.outcomes.items() if k != "Grounded"}
         if misses:
-            print(f"  {s['setting']} {s['viewpoint']} {s['condition']}: {misses}")
-            examples = s["misses"]
-            assert isinstance(examples, list)
-            print(f"    e.g. {examples[:3]}")
+            print(f"  {s.setting} {s.viewpoint} {s.condition}: {misses}")
+            print(f"    e.g. {list(s.misses[:3])}")
     if timings:
         print("render, median ms:", ", ".join(f"{k} {v}" for k, v in timings.items()))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "cells": summaries, "render_ms": timings}, f, indent=2)
+            # args: the command line as given (argparse's namespace), passed through as it is
+            cells = [s.to_json() for s in summaries]
+            json.dump({"args": vars(args), "cells": cells, "render_ms": timings}, f, indent=2)
     return 0
 
 
