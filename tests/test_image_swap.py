@@ -52,8 +52,13 @@ def test_follow_is_one_for_an_image_follower_and_zero_for_a_state_follower() -> 
     assert ignores.follow == pytest.approx(0.0) and ignores.to_state_handle_m == pytest.approx(0.0)
     assert looks.separation_m == pytest.approx(0.2)
     summary = summarize([looks, ignores])
-    assert summary[LATE_REACH]["pairs"] == 2
-    assert summary[LATE_REACH]["share_following_image"] == pytest.approx(0.5)
+    assert summary[LATE_REACH].pairs == 2
+    assert summary[LATE_REACH].share_following_image == pytest.approx(0.5)
+    assert summary[LATE_REACH].median_separation_cm == pytest.approx(20.0)
+    assert np.isnan(summary[FIRST_FRAME].median_follow) and summary[FIRST_FRAME].pairs == 0
+    figures = summary[LATE_REACH].to_json()
+    assert list(figures)[:3] == ["pairs", "median_follow", "share_following_image"]
+    assert figures["pairs"] == 2.0 and isinstance(figures["pairs"], float)
 
 
 def test_a_pair_without_the_named_bag_in_the_image_is_skipped() -> None:

@@ -228,26 +228,45 @@ def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
 
-def summarize(results: list[SwapResult]) -> dict[str, dict[str, float]]:
-    out: dict[str, dict[str, float]] = {}
+@dataclass(frozen=True)
+class ProbeSummary:
+    """The swapped pairs of one probe (a moment of the episode), as medians; NaN without pairs."""
+
+    pairs: int
+    median_follow: float
+    share_following_image: float  # pairs with follow > 0.5
+    median_to_state_handle_cm: float
+    median_to_image_handle_cm: float
+    median_own_to_state_handle_cm: float
+    median_separation_cm: float
+    median_shift_cm: float
+
+    def to_json(self) -> dict[str, float]:
+        # Every figure a float, the count too: the row is one kind of number in the file.
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+def summarize(results: list[SwapResult]) -> dict[str, ProbeSummary]:
+    """Per probe (late reach, first frame)."""
+    out: dict[str, ProbeSummary] = {}
     for probe in (LATE_REACH, FIRST_FRAME):
         rs = [r for r in results if r.probe == probe]
-        out[probe] = {
-            "pairs": float(len(rs)),
-            "median_follow": _median([r.follow for r in rs]),
-            "share_following_image": float(np.mean([r.follow > 0.5 for r in rs]))
+        out[probe] = ProbeSummary(
+            pairs=len(rs),
+            median_follow=_median([r.follow for r in rs]),
+            share_following_image=float(np.mean([r.follow > 0.5 for r in rs]))
             if rs
             else float("nan"),
-            "median_to_state_handle_cm": 100 * _median([r.to_state_handle_m for r in rs]),
-            "median_to_image_handle_cm": 100 * _median([r.to_image_handle_m for r in rs]),
-            "median_own_to_state_handle_cm": 100 * _median([r.own_to_state_handle_m for r in rs]),
-            "median_separation_cm": 100 * _median([r.separation_m for r in rs]),
-            "median_shift_cm": 100 * _median([r.shift_m for r in rs]),
-        }
+            median_to_state_handle_cm=100 * _median([r.to_state_handle_m for r in rs]),
+            median_to_image_handle_cm=100 * _median([r.to_image_handle_m for r in rs]),
+            median_own_to_state_handle_cm=100 * _median([r.own_to_state_handle_m for r in rs]),
+            median_separation_cm=100 * _median([r.separation_m for r in rs]),
+            median_shift_cm=100 * _median([r.shift_m for r in rs]),
+        )
     return out
 
 
-def markdown(summary: dict[str, dict[str, float]], base: str, steps_before_close: int) -> str:
+def markdown(summary: dict[str, ProbeSummary], base: str, steps_before_close: int) -> str:
     lines = [
         f"image swap ({base}): A's joint state, B's camera views; the chunk end's shift toward "
         "B's handle as a fraction of the A-to-B handle line (1 = follows the image, 0 = the state)",
@@ -263,11 +282,11 @@ def markdown(summary: dict[str, dict[str, float]], base: str, steps_before_close
     }
     for probe, row in summary.items():
         lines.append(
-            f"| {names[probe]} | {int(row['pairs'])} | {row['median_follow']:.2f} "
-            f"| {100 * row['share_following_image']:.0f} % "
-            f"| {row['median_to_state_handle_cm']:.1f} | {row['median_to_image_handle_cm']:.1f} "
-            f"| {row['median_own_to_state_handle_cm']:.1f} | {row['median_separation_cm']:.1f} "
-            f"| {row['median_shift_cm']:.1f} |"
+            f"| {names[probe]} | {row.pairs} | {row.median_follow:.2f} "
+            f"| {100 * row.share_following_image:.0f} % "
+            f"| {row.median_to_state_handle_cm:.1f} | {row.median_to_image_handle_cm:.1f} "
+            f"| {row.median_own_to_state_handle_cm:.1f} | {row.median_separation_cm:.1f} "
+            f"| {row.median_shift_cm:.1f} |"
         )
     return "\n".join(lines)
 
@@ -280,6 +299,9 @@ def image_swap_main(
     text = markdown(summary, str(base), STEPS_BEFORE_CLOSE)
     out.mkdir(parents=True, exist_ok=True)
     (out / "image_swap.md").write_text(text + "\n")
-    report = {"summary": summary, "pairs": [asdict(r) for r in results]}
+    report = {
+        "summary": {probe: row.to_json() for probe, row in summary.items()},
+        "pairs": [asdict(r) for r in results],
+    }
     (out / "image_swap.json").write_text(json.dumps(report, indent=1) + "\n")
     return text
