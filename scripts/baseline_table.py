@@ -14,8 +14,8 @@ import json
 import math
 import statistics
 from pathlib import Path
-from typing import Any
 
+from cueflow_rt.eval.episode import EpisodeRecord
 from cueflow_rt.eval.stats import wilson
 
 FILES = (
@@ -25,16 +25,15 @@ FILES = (
 ROWS = ("Base", "Base-L", "VP-VLA-style", "Ours")
 SETTINGS = ("I", "II", "III")
 
-Episodes = dict[str, dict[str, Any]]  # scene key -> record
+Episodes = dict[str, EpisodeRecord]  # scene key -> record
 
 
 def by_method_and_setting() -> dict[tuple[str, str], Episodes]:
     table: dict[tuple[str, str], Episodes] = collections.defaultdict(dict)
     for path in FILES:
         for line in Path(path).read_text().splitlines():
-            record = json.loads(line)
-            scene = record["key"].split("|", 1)[1]  # "<method>|table/<view>/<setting>/..."
-            table[(record["method"], scene.split("/")[2])][scene] = record
+            record = EpisodeRecord.from_json(json.loads(line))
+            table[(record.method, record.episode.setting)][record.episode.key] = record
     return table
 
 
@@ -42,23 +41,21 @@ def row(method: str, table: dict[tuple[str, str], Episodes]) -> str:
     cells, closest = [], []
     for setting in SETTINGS:
         episodes = list(table[(method, setting)].values())
-        rate = wilson(sum(e["success"] for e in episodes), len(episodes))
+        rate = wilson(sum(e.success for e in episodes), len(episodes))
         cells.append(
             f"{100 * rate.value:.1f} [{100 * rate.low:.1f}, {100 * rate.high:.1f}] "
             f"({rate.successes}/{rate.trials})"
         )
-        approach = [
-            e["closest_approach_m"] for e in episodes if e["closest_approach_m"] is not None
-        ]
+        approach = [e.closest_approach_m for e in episodes if e.closest_approach_m is not None]
         closest.append(f"{100 * statistics.median(approach):.1f}")
     return f"| {method} | " + " | ".join(cells) + " | " + " / ".join(closest) + " |"
 
 
 def mcnemar(a: Episodes, b: Episodes) -> str:
     scenes = set(a) & set(b)
-    only_a = sum(a[k]["success"] and not b[k]["success"] for k in scenes)
-    only_b = sum(b[k]["success"] and not a[k]["success"] for k in scenes)
-    both = sum(a[k]["success"] and b[k]["success"] for k in scenes)
+    only_a = sum(a[k].success and not b[k].success for k in scenes)
+    only_b = sum(b[k].success and not a[k].success for k in scenes)
+    both = sum(a[k].success and b[k].success for k in scenes)
     discordant = only_a + only_b
     chi2 = (abs(only_a - only_b) - 1) ** 2 / discordant if discordant else 0.0
     p = math.erfc(math.sqrt(chi2 / 2))  # chi-square with one degree of freedom
