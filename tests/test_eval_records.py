@@ -30,7 +30,7 @@ def test_a_results_file_reads_back_to_the_same_bytes() -> None:
 @pytest.mark.parametrize(
     "name", ["random_training_episodes.jsonl", "baselines_random_episodes.jsonl"]
 )
-def test_records_written_before_the_nearest_other_bag_read_without_it(name: str) -> None:
+def test_records_without_the_nearest_other_bag_read_it_as_null(name: str) -> None:
     for line in _lines(name):
         data = json.loads(line)
         assert "closest_other_m" not in data

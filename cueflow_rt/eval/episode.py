@@ -3,9 +3,9 @@ plain data) and :class:`EpisodeRecord` (one (method, episode) pair as ``episodes
 and the reports count it).
 
 Plain data only, no scene or model: the report reads records without loading the simulator.
-``EpisodeRecord.to_json`` gives the keys in the order the results file has always had, and
-``from_json`` reads a line back, with ``closest_other_m`` absent in files written before that
-figure was recorded.
+``EpisodeRecord.to_json`` gives the results file's keys in the file's order, and ``from_json``
+reads a line back, a missing ``closest_other_m`` as null (some results files in ``docs/results``
+do not record that figure).
 """
 
 from __future__ import annotations
