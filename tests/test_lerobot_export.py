@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 
 from cueflow_rt.cli import main
 from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset
-from cueflow_rt.policy.lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 from cueflow_rt.sim.dataset import DatasetWriter
 from cueflow_rt.sim.lerobot_export import ExportError, export_lerobot, integer_fps
 from cueflow_rt.sim.record import Demonstration

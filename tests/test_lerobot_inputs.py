@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 import torch
+from lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 
 from cueflow_rt.policy.errors import CameraKeyError, FlowTimeError, NormalizationError
 from cueflow_rt.policy.lerobot_flow import (
@@ -28,7 +29,6 @@ from cueflow_rt.policy.lerobot_flow import (
     policy_camera_keys,
     with_trailing_newline,
 )
-from cueflow_rt.policy.lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 from cueflow_rt.policy.protocol import Observation
 from cueflow_rt.policy.tokenizer import WordTokenizer
 

@@ -1,6 +1,6 @@
 """A LeRobot policy served, evaluated and steered through the same loader as the built-in base
 (``ChunkPredictor.from_checkpoints``: ``lerobot:DIR`` or a LeRobot directory), on the CPU
-stand-in of SmolVLA (policy/lerobot_standin.py) with two cameras, saved here with its
+stand-in of SmolVLA (tests/lerobot_standin.py) with two cameras, saved here with its
 normalizer statistics, and an adapter saved here; the server is the real websocket server on
 127.0.0.1, the episode the simulator's.
 """
@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 import torch
+from lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
@@ -26,7 +27,6 @@ from cueflow_rt.policy.config import tiny_base_config
 from cueflow_rt.policy.errors import CheckpointKindError
 from cueflow_rt.policy.lerobot_base import LeRobotBase
 from cueflow_rt.policy.lerobot_flow import load_lerobot_policy
-from cueflow_rt.policy.lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.protocol import Observation
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError

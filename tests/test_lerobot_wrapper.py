@@ -1,6 +1,7 @@
-"""The LeRobot flow-policy wrapper (policy/lerobot_flow.py), on the CPU STAND-IN of SmolVLA
-(policy/lerobot_standin.py), not on real lerobot: LeRobot 0.4.4, the last release for Python
-3.11, pins torch < 2.11 and transformers < 5, so it cannot live in the project's environment.
+"""The LeRobot flow-policy wrapper (policy/lerobot_flow.py) in the project's venv, on the CPU
+STAND-IN of SmolVLA (tests/lerobot_standin.py): LeRobot 0.4.4, the last release for Python
+3.11, pins torch < 2.11 and transformers < 5, so it cannot live in the project's environment;
+tests/lerobot_real/ runs the wrapper against the real package in .venv-lerobot.
 The stand-in has LeRobot 0.4.4's call signatures, tensor shapes, dict KV cache and sampling
 loop (time recomputed as 1 + k*dt each step, x_t = x_t + dt*v_t).
 
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 
 from cueflow_rt.policy.lerobot_flow import (
     InputConverter,
@@ -30,7 +32,6 @@ from cueflow_rt.policy.lerobot_flow import (
     Normalizer,
     load_lerobot_policy,
 )
-from cueflow_rt.policy.lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.sampling import sample_actions
 from cueflow_rt.policy.tokenizer import WordTokenizer
@@ -424,3 +425,26 @@ def test_train_adapter_cli_on_a_lerobot_policy_and_dataset(
     ]
     assert any(name.startswith("film.") for name in changed), changed
     assert trained.config.feature_dim == 24 and trained.config.action_dim == 8
+
+
+def test_the_shipped_loader_knows_no_stand_in(tmp_path: Path) -> None:
+    """The stand-in loads only because the tests register it; the package has no path to it,
+    and LeRobot's own types cannot be taken over by a registered builder."""
+    import importlib.util
+
+    from cueflow_rt.policy import lerobot_flow
+    from cueflow_rt.policy.errors import CheckpointKindError
+
+    assert importlib.util.find_spec("cueflow_rt.policy.lerobot_standin") is None
+    directory = StandinSmolVLAPolicy(CONFIG, stats()).save_pretrained(tmp_path / "p")
+    builders = dict(lerobot_flow._BUILDERS)
+    lerobot_flow._BUILDERS.clear()
+    try:
+        with pytest.raises(CheckpointKindError, match="supported are smolvla and pi0"):
+            load_lerobot_policy(directory)
+    finally:
+        lerobot_flow._BUILDERS.update(builders)
+    with pytest.raises(CheckpointKindError, match="LeRobot's own"):
+        lerobot_flow.register_policy_builder(
+            "smolvla", lerobot_flow._BUILDERS["cueflow_standin_smolvla"]
+        )

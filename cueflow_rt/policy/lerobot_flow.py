@@ -30,8 +30,9 @@ space (``normalize_actions`` / ``unnormalize_actions``), as the adapter does.
 
 ``load_lerobot_policy(dir)`` loads a pretrained directory: ``config.json``'s ``type`` picks
 LeRobot's policy class (``smolvla``, ``pi0``; lerobot must be installed and the model's VLM
-config and tokenizer in the local Hugging Face cache - nothing is downloaded, HF_HUB_OFFLINE is
-set) or the CPU stand-in (:mod:`cueflow_rt.policy.lerobot_standin`).
+config and tokenizer local - nothing is downloaded, HF_HUB_OFFLINE is set), or a builder
+registered for another type with :func:`register_policy_builder` (a policy class of one's own
+with LeRobot's model interface).
 """
 
 from __future__ import annotations
@@ -476,7 +477,20 @@ def _feature_normalizer(
     return Normalizer(mode, stats[feature], padded_dim)
 
 
-LEROBOT_TYPES = ("smolvla", "pi0")  # loadable with lerobot installed; plus the stand-in
+LEROBOT_TYPES = ("smolvla", "pi0")  # loadable with lerobot installed
+# type -> builder of (model, tokenizer) from (directory, config.json), beside LeRobot's own.
+PolicyBuilder = Callable[[Path, dict[str, Any]], tuple[nn.Module, TextTokenizer]]
+_BUILDERS: dict[str, PolicyBuilder] = {}
+
+
+def register_policy_builder(kind: str, builder: PolicyBuilder) -> None:
+    """Load directories whose config.json ``type`` is ``kind`` with ``builder``: a flow model
+    with LeRobot's interface that LeRobot does not ship. LeRobot's own types stay LeRobot's."""
+    if kind in LEROBOT_TYPES:
+        raise CheckpointKindError(f"policy type {kind!r} is LeRobot's own and loads with lerobot")
+    _BUILDERS[kind] = builder
+
+
 PROMPT_NEWLINE_TYPES = ("smolvla", "pi0")  # their processors end each task with a newline
 PADDING_BY_TYPE = {"pi0": PI0_PADDING, "smolvla": SMOLVLA_PADDING}
 
@@ -536,18 +550,14 @@ def _model_resolution(config: dict[str, Any]) -> int | None:
 
 
 def _build(kind: str, path: Path, config: dict[str, Any]) -> tuple[nn.Module, TextTokenizer]:
-    from cueflow_rt.policy.lerobot_standin import STANDIN_TYPE, StandinSmolVLAPolicy
-    from cueflow_rt.policy.tokenizer import WordTokenizer
-
-    if kind == STANDIN_TYPE:
-        standin = StandinSmolVLAPolicy.from_pretrained(path)
-        c = standin.config
-        return standin.model, WordTokenizer(c.vocab, c.tokenizer_max_length)
+    if kind in _BUILDERS:
+        return _BUILDERS[kind](path, config)
     if kind not in LEROBOT_TYPES:
+        registered = "".join(f", {k}" for k in sorted(_BUILDERS))
         raise CheckpointKindError(
-            f"policy type {kind!r}: supported are smolvla and pi0 (pi0.5 needs its state "
-            "discretized into the prompt; wrap its model with LeRobotFlowPolicy and your own "
-            f"InputConverter), or {STANDIN_TYPE}"
+            f"policy type {kind!r}: supported are smolvla and pi0{registered} (pi0.5 needs its "
+            "state discretized into the prompt; wrap its model with LeRobotFlowPolicy and your "
+            "own InputConverter)"
         )
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never the hub at run time
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")

@@ -1,9 +1,11 @@
-"""A STAND-IN for LeRobot's SmolVLA flow model, small enough for CPU tests. Not LeRobot code.
+"""A STAND-IN for LeRobot's SmolVLA flow model, small enough for CPU tests, for the tests that
+run in the project's venv, which has no LeRobot. Not LeRobot code, and not shipped: the tests
+against the real package are in tests/lerobot_real/ (run in .venv-lerobot).
 
 Why a stand-in: LeRobot 0.4.4 (the last release for Python 3.11) pins torch < 2.11 and
 transformers < 5, so it cannot share the project's environment (its own takes about 8.4 GB),
 and SmolVLA's constructor reads its VLM config and processor by name even with random weights.
-The project's tests run :mod:`cueflow_rt.policy.lerobot_flow` against this module instead.
+The main venv's tests run :mod:`cueflow_rt.policy.lerobot_flow` against this module.
 
 What it reproduces (LeRobot 0.4.4's ``VLAFlowMatching``, learned from its source, written anew):
 the call signatures and tensor shapes the wrapper depends on.
@@ -52,7 +54,8 @@ import torch.nn.functional as F  # noqa: N812
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from cueflow_rt.policy.tokenizer import DEFAULT_VOCAB
+from cueflow_rt.policy.lerobot_flow import register_policy_builder
+from cueflow_rt.policy.tokenizer import DEFAULT_VOCAB, WordTokenizer
 
 STANDIN_TYPE = "cueflow_standin_smolvla"
 NORMALIZER_FILE = "policy_preprocessor_step_0_normalizer_processor.safetensors"
@@ -455,3 +458,15 @@ class StandinSmolVLAPolicy(nn.Module):
             {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}, strict=True
         )
         return policy.eval()
+
+
+def build_standin(path: Path, config: dict[str, Any]) -> tuple[nn.Module, WordTokenizer]:
+    """The loader's builder for :data:`STANDIN_TYPE` directories (the model and its word
+    tokenizer)."""
+    standin = StandinSmolVLAPolicy.from_pretrained(path)
+    c = standin.config
+    return standin.model, WordTokenizer(c.vocab, c.tokenizer_max_length)
+
+
+# Importing the stand-in makes its directories loadable by load_lerobot_policy / lerobot:DIR.
+register_policy_builder(STANDIN_TYPE, build_standin)
