@@ -13,3 +13,7 @@ compile pyproject.toml --extra dev --extra lerobot -o requirements/dev.lock
 compile pyproject.toml requirements/build.in --extra robot -o requirements/robot.lock
 # openpi's client alone, without its dependencies (see the .in file).
 compile requirements/openpi-client.in --no-deps -o requirements/openpi-client.lock
+# The LeRobot venv (scripts/setup_lerobot.sh): LeRobot 0.4.4 and SmolVLA's dependencies with its
+# own torch < 2.11 and transformers < 5, plus what the project's workstation side needs there.
+compile pyproject.toml requirements/lerobot.in --extra workstation --extra lerobot \
+    -o requirements/lerobot.lock
