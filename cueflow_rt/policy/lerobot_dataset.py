@@ -10,9 +10,11 @@ Read with pyarrow (the ``lerobot`` extra) and OpenCV (video frames):
   (``video_path`` of info.json; each video starts at t = 0).
 
 A camera frame is the video frame at ``from_timestamp + timestamp`` (frame number rounded at
-the file's fps); ``image``-dtype features are PNG bytes in the parquet. OpenCV's pip wheels
-cannot decode AV1, LeRobot's default video codec: such a file raises with the fix (re-encode
-to H.264). Frames are decoded on access, one seek per camera - slow for long random-access
+the file's fps); ``image``-dtype features are PNG bytes in the parquet. Video frames are
+decoded with PyAV where it is installed (LeRobot depends on it, and its wheels decode AV1,
+LeRobot's default codec), else with OpenCV, whose wheels before 4.13 (the ones LeRobot 0.4.4
+allows) decode no AV1: such a file then raises with the fix (install PyAV, or re-encode to
+H.264). Frames are decoded on access, one seek per camera - slow for long random-access
 training runs; a decoded cache is the obvious next step.
 
 What LeRobot datasets do not carry, the cue: one (rows, cols) heatmap per episode, grounded
@@ -196,19 +198,7 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
             bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
         else:
             path, start = self._video(key, int(self._episode[row]))
-            capture = cv2.VideoCapture(str(path))
-            try:
-                fps = capture.get(cv2.CAP_PROP_FPS) or self.fps
-                index = round((start + float(self._timestamp[row])) * fps)
-                capture.set(cv2.CAP_PROP_POS_FRAMES, index)
-                ok, bgr = capture.read()
-            finally:
-                capture.release()
-            if not ok:
-                raise RuntimeError(
-                    f"{path}: OpenCV decoded no frame {index} (if the file is AV1, LeRobot's "
-                    "default, re-encode it: ffmpeg -i in.mp4 -c:v libx264 -pix_fmt yuv420p out.mp4)"
-                )
+            bgr = _video_frame(path, start + float(self._timestamp[row]), self.fps)
         if bgr is None:
             raise RuntimeError(f"camera {key}: frame {row} does not decode")
         image = np.asarray(bgr, dtype=np.uint8)
@@ -246,6 +236,51 @@ class LeRobotFormatDataset(Dataset[FlowSample]):
         path = self.root / "meta" / "stats.json"
         stats: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
         return stats
+
+
+def _video_frame(path: Path, seconds: float, fps: float) -> npt.NDArray[np.uint8]:
+    """The BGR frame of ``path`` at ``seconds`` (its frame number rounded at the file's fps):
+    PyAV when installed, else OpenCV."""
+    try:
+        av = importlib.import_module("av")
+    except ImportError:
+        return _video_frame_opencv(path, seconds, fps)
+    return _video_frame_pyav(av, path, seconds, fps)
+
+
+def _video_frame_pyav(av: Any, path: Path, seconds: float, fps: float) -> npt.NDArray[np.uint8]:
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        rate = float(stream.average_rate or fps)
+        index = round(seconds * rate)
+        # Seek to the key frame at or before the frame, then decode up to it; half a frame of
+        # slack absorbs the rounding of presentation times.
+        target = index / rate - 0.5 / rate
+        container.seek(max(0, int(target / stream.time_base)), stream=stream, backward=True)
+        for frame in container.decode(stream):
+            if frame.pts is not None and float(frame.pts * stream.time_base) >= target:
+                rgb: npt.NDArray[np.uint8] = frame.to_ndarray(format="rgb24")
+                return np.ascontiguousarray(rgb[:, :, ::-1])
+    raise RuntimeError(f"{path}: PyAV decoded no frame {index}")
+
+
+def _video_frame_opencv(path: Path, seconds: float, fps: float) -> npt.NDArray[np.uint8]:
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    try:
+        index = round(seconds * (capture.get(cv2.CAP_PROP_FPS) or fps))
+        capture.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, bgr = capture.read()
+    finally:
+        capture.release()
+    if not ok:
+        raise RuntimeError(
+            f"{path}: OpenCV decoded no frame {index} (if the file is AV1, LeRobot's default, "
+            "install PyAV (pip install av), or re-encode it: ffmpeg -i in.mp4 -c:v libx264 "
+            "-pix_fmt yuv420p out.mp4)"
+        )
+    return np.asarray(bgr, dtype=np.uint8)
 
 
 def load_lerobot_dataset(

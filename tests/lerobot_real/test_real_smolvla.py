@@ -22,11 +22,12 @@ pytest.importorskip(
 
 import tiny_smolvla as tiny
 import torch
+from lerobot.configs.types import NormalizationMode
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.processor.pipeline import PolicyProcessorPipeline
 
-from cueflow_rt.policy.errors import CameraKeyError
+from cueflow_rt.policy.errors import CameraKeyError, FlowTimeError
 from cueflow_rt.policy.lerobot_flow import (
     LoadedLeRobot,
     load_lerobot_policy,
@@ -130,13 +131,20 @@ def test_chunk_equals_sample_actions_through_both_integrators(loaded: LoadedLeRo
     assert (reference - eps).abs().max() > 0.1  # the flow moved the chunk
 
 
+@pytest.mark.parametrize("mode", ["MEAN_STD", "MIN_MAX", "QUANTILES", "QUANTILE10", "IDENTITY"])
 def test_chunk_equals_predict_action_chunk_with_lerobots_processors(
-    loaded: LoadedLeRobot, lerobot_policy: Any, policy_dir: Path
+    mode: str, vlm: Path, tmp_path: Path
 ) -> None:
     """LeRobot's whole path: its saved pre-processor (newline, tokenizer, normalizer), the
-    policy's prepare_images/prepare_state, predict_action_chunk, its post-processor."""
+    policy's prepare_images/prepare_state, predict_action_chunk, its post-processor; the state
+    and the actions normalized in each mode 0.4.4 has."""
+    modes = {"VISUAL": "IDENTITY", "STATE": mode, "ACTION": mode}
+    normalization = {k: NormalizationMode(v) for k, v in modes.items()}
+    tiny.save_smolvla(tmp_path, tiny.smolvla_config(vlm, normalization_mapping=normalization))
+    loaded = load_lerobot_policy(tmp_path)
+    lerobot_policy = SmolVLAPolicy.from_pretrained(str(tmp_path)).eval()
     images, eps = camera_images(1), noise(6)
-    pre, post = processors(policy_dir)
+    pre, post = processors(tmp_path)
     batch = pre(lerobot_batch(images))
     expected = post(lerobot_policy.predict_action_chunk(batch, noise=eps.clone()))
     policy = loaded.policy
@@ -147,10 +155,7 @@ def test_chunk_equals_predict_action_chunk_with_lerobots_processors(
         chunk = sample_actions(policy, policy.encode_prefix(obs), eps, integrator=integrator)
         actions = policy.unnormalize_actions(chunk)
         assert actions.shape == expected.shape == (B, tiny.CHUNK, tiny.ACTION_DIM)
-        assert torch.allclose(actions, expected, rtol=0, atol=1e-5), (
-            integrator,
-            (actions - expected).abs().max(),
-        )
+        assert torch.equal(actions, expected), (integrator, (actions - expected).abs().max())
 
 
 def test_every_step_sees_the_prefix_cache_unchanged(loaded: LoadedLeRobot) -> None:
@@ -206,3 +211,23 @@ def test_cameras_go_by_image_features_key(loaded: LoadedLeRobot, lerobot_policy:
     assert match_cameras(loaded.camera_keys, tuple(reversed(tiny.CAMERAS))) == tiny.CAMERAS
     with pytest.raises(CameraKeyError, match="missing"):
         match_cameras(loaded.camera_keys, ("observation.images.front", "observation.images.top"))
+
+
+def test_one_time_per_sample_as_0_4_4_takes_it(loaded: LoadedLeRobot) -> None:
+    """0.4.4's SmolVLA embeds one time per sample: the loader leaves per-position time off, a
+    (B, H) time that is the same at every position goes through as (B,), and one that varies
+    is refused with a typed error rather than passed to a model that cannot take it."""
+    policy = loaded.policy
+    assert policy.per_position_time is False
+    prefix = policy.encode_prefix(observation(loaded, camera_images(5)))
+    x = noise(10)
+    per_sample, _ = policy.step(prefix, x, torch.full((B,), 0.4))
+    uniform, _ = policy.step(prefix, x, torch.full((B, tiny.CHUNK), 0.4))
+    assert torch.equal(per_sample, uniform)
+    with pytest.raises(FlowTimeError, match="one time per sample"):
+        policy.step(prefix, x, torch.linspace(0.1, 0.9, tiny.CHUNK).expand(B, -1))
+    # The model itself refuses a (B, H) time: the flag's default is 0.4.4's truth.
+    with pytest.raises(ValueError, match="batch_size"):
+        policy.model.denoise_step(
+            **prefix.arguments, x_t=x, timestep=torch.full((B, tiny.CHUNK), 0.4)
+        )
