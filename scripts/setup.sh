@@ -3,8 +3,20 @@
 # locked set (requirements/dev.lock: workstation + robot + dev tools, hashes checked) and the
 # Rust extension built in release mode. Safe to run again: pip skips what is already there and
 # removes what the lock does not list.
+#
+#   scripts/setup.sh             the project's venv (.venv)
+#   scripts/setup.sh --lerobot   that, then the LeRobot 0.4.4 venv (.venv-lerobot) for the tests
+#                                against the real package (scripts/setup_lerobot.sh)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+LEROBOT=0
+for arg in "$@"; do
+    case "$arg" in
+        --lerobot) LEROBOT=1 ;;
+        *) echo "usage: scripts/setup.sh [--lerobot]" >&2; exit 2 ;;
+    esac
+done
 
 if ! command -v cargo >/dev/null; then
     echo "cueflow_rt needs a Rust toolchain (cargo, rustc >= 1.88): https://rustup.rs" >&2
@@ -25,3 +37,7 @@ pip_locked -r requirements/openpi-client.lock
 python scripts/prune_venv.py requirements/dev.lock requirements/openpi-client.lock
 # Builds the extension (release) and installs the package editable; its dependencies are in.
 maturin develop --release --quiet
+
+if [ "$LEROBOT" = 1 ]; then
+    bash scripts/setup_lerobot.sh
+fi

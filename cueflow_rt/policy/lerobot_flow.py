@@ -587,7 +587,7 @@ class HFTokenizer:
     """A Hugging Face tokenizer from the local cache only (``local_files_only``), padded on the
     right as LeRobot's processors pad: to ``max_length``, or to the longest prompt of the batch
     (SmolVLA's ``pad_language_to="longest"``). Needs transformers and the tokenizer's files;
-    the tests cover its prompt rule (:func:`with_trailing_newline`), not the tokenizer."""
+    tests/lerobot_real checks its ids and masks against LeRobot's tokenizer step."""
 
     def __init__(
         self, name: str, max_length: int, newline: bool = False, pad_to_longest: bool = False

@@ -18,50 +18,10 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 import numpy as np
 import torch
+from export_corpus import CAMERAS, FPS, LENGTHS, TASKS
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from cueflow_rt.cli import main
-from cueflow_rt.sim.dataset import DatasetWriter
 from cueflow_rt.sim.record import Demonstration
-from cueflow_rt.sim.rules import Outcome
-
-LENGTHS = (5, 3, 4)
-TASKS = ("give me the red bag", "give me the blue bag", "give me the red bag")
-CAMERAS = ("observation.images.third_person", "observation.images.wrist")
-FPS = 15
-
-
-def demo(seed: int, n: int, instruction: str) -> Demonstration:
-    rng = np.random.default_rng(seed)
-    cue = np.zeros((16, 16), np.float32)
-    cue[seed, 3] = 1.0
-    return Demonstration(
-        images=rng.integers(0, 256, (n, 2, 3, 64, 64), dtype=np.uint8),
-        state=rng.normal(size=(n, 7)).astype(np.float32),
-        action=rng.normal(size=(n, 7)).astype(np.float32),
-        target_mask=rng.random((24, 40)) > 0.5,
-        cue=cue,
-        instruction=instruction,
-        deploy_instruction="give me the bag",
-        outcome=Outcome.SUCCESS,
-    )
-
-
-@pytest.fixture(scope="module")
-def demos() -> list[Demonstration]:
-    return [demo(i + 1, n, t) for i, (n, t) in enumerate(zip(LENGTHS, TASKS, strict=True))]
-
-
-@pytest.fixture(scope="module")
-def exported(demos: list[Demonstration], tmp_path_factory: pytest.TempPathFactory) -> Path:
-    corpus = tmp_path_factory.mktemp("corpus")
-    writer = DatasetWriter(corpus, fps=float(FPS), corpus="test")
-    for d in demos:
-        writer.add(d)
-    writer.close()
-    out = tmp_path_factory.mktemp("lerobot") / "ds"
-    assert main(["export-lerobot", str(corpus), str(out)]) == 0
-    return out
 
 
 def frames() -> list[tuple[int, int]]:

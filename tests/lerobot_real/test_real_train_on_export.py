@@ -22,8 +22,8 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 import numpy as np
 import tiny_smolvla as tiny
 import torch
+from export_corpus import CAMERAS
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-from test_real_dataset import CAMERAS, demos, exported  # noqa: F401 (fixtures)
 from test_real_smolvla import processors
 
 from cueflow_rt.cli import main
