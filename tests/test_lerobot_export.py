@@ -81,7 +81,7 @@ def test_the_layout_follows_lerobot_v3(exported: Path) -> None:
         }
     for name in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert features[name]["shape"] == [1]
-    assert features["observation.cue"] == {"dtype": "float32", "shape": [256], "names": None}
+    assert features["cueflow.cue"] == {"dtype": "float32", "shape": [256], "names": None}
     assert not any("/" in k for k in features)
     # Column types as LeRobot's features map them: image -> {bytes, path} struct, a 1-D vector
     # -> a fixed-size list of its length, shape (1,) -> a scalar.
@@ -91,7 +91,7 @@ def test_the_layout_follows_lerobot_v3(exported: Path) -> None:
         [("bytes", pa.binary()), ("path", pa.string())]
     )
     assert schema.field("action").type == pa.list_(pa.float32(), 7)
-    assert schema.field("observation.cue").type == pa.list_(pa.float32(), 256)
+    assert schema.field("cueflow.cue").type == pa.list_(pa.float32(), 256)
     assert schema.field("timestamp").type == pa.float32()
     assert schema.field("episode_index").type == pa.int64()
     assert set(schema.names) == set(

@@ -14,8 +14,10 @@ What is written (the v3.0 layout of ``docs/datasets.md``):
   camera (``observation.images.third_person``, ``observation.images.wrist``: {bytes, path}
   structs), ``observation.state`` and ``action`` (fixed-size float32 lists), the five default
   columns (``timestamp``, ``frame_index``, ``episode_index``, ``index``, ``task_index``) and
-  ``observation.cue``, the episode's cue flattened row-major (rows x cols, given as
-  ``cue_grid`` in info.json), declared as a float32 feature.
+  ``cueflow.cue``, the episode's cue flattened row-major (rows x cols, given as ``cue_grid``
+  in info.json), declared as a float32 feature. Not ``observation.*``: LeRobot makes every
+  ``observation.*`` feature a policy input (STATE), so a policy ``lerobot-train`` trains on the
+  export would list the cue among the inputs its robot must supply.
 - ``meta/episodes/chunk-000/file-000.parquet``: per episode its tasks, length, data file and
   global frame range, plus ``deploy_instruction`` (the prompt without the target descriptor,
   for adapter training's generic-prompt switch; LeRobot keeps extra episode columns).
@@ -50,6 +52,8 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 CUES_FILE = "meta/cueflow_cues.npy"
 MASKS_FILE = "meta/cueflow_target_masks.npz"
+# The cue column: outside observation.*, which LeRobot would make a policy input.
+CUE_FEATURE = "cueflow.cue"
 IMAGE_STATS_MAX_FRAMES = 10_000  # LeRobot samples at most this many frames for image stats
 QUANTILES = (1, 10, 50, 90, 99)
 DEFAULT_COLUMNS = {
@@ -157,7 +161,7 @@ def data_schema(cameras: list[str], cue_size: int) -> Any:
     vector = pa.list_(pa.float32(), 7)
     fields = [(key, image) for key in cameras]
     fields += [("observation.state", vector), ("action", vector)]
-    fields += [("observation.cue", pa.list_(pa.float32(), cue_size))]
+    fields += [(CUE_FEATURE, pa.list_(pa.float32(), cue_size))]
     fields += [
         (name, pa.float32() if t == "float32" else pa.int64())
         for name, t in DEFAULT_COLUMNS.items()
@@ -178,7 +182,7 @@ def episode_table(
     columns["observation.state"] = episode["observation.state"].astype(np.float32).tolist()
     columns["action"] = episode["action"].astype(np.float32).tolist()
     cue = episode["cue"].astype(np.float32).reshape(-1).tolist()
-    columns["observation.cue"] = [cue] * n
+    columns[CUE_FEATURE] = [cue] * n
     columns["timestamp"] = episode["timestamp"].astype(np.float32)
     columns["frame_index"] = episode["frame_index"].astype(np.int64)
     columns["episode_index"] = np.full(n, index, dtype=np.int64)
@@ -233,7 +237,7 @@ def features(info: dict[str, Any], cameras: list[str], cue_size: int) -> dict[st
         "names": source["observation.state"]["names"],
     }
     out["action"] = {"dtype": "float32", "shape": [7], "names": source["action"]["names"]}
-    out["observation.cue"] = {"dtype": "float32", "shape": [cue_size], "names": None}
+    out[CUE_FEATURE] = {"dtype": "float32", "shape": [cue_size], "names": None}
     out.update({k: {"dtype": t, "shape": [1], "names": None} for k, t in DEFAULT_COLUMNS.items()})
     return out
 
@@ -337,7 +341,7 @@ def _write_stats(
     stats: dict[str, Any] = json.loads((src / "meta" / "stats.json").read_text())
     for c, key in enumerate(cameras):
         stats[key] = image_stats(frames[:, c])
-    stats["observation.cue"] = vector_stats(cues.reshape(len(cues), -1))
+    stats[CUE_FEATURE] = vector_stats(cues.reshape(len(cues), -1))
     (dst / "meta" / "stats.json").write_text(json.dumps(stats, indent=1) + "\n")
 
 

@@ -44,7 +44,7 @@ def test_lerobot_dataset_reads_every_frame(exported: Path, demos: list[Demonstra
             np.testing.assert_array_equal(pixels, demos[e].images[t, c])
         np.testing.assert_array_equal(item["observation.state"].numpy(), demos[e].state[t])
         np.testing.assert_array_equal(item["action"].numpy(), demos[e].action[t])
-        np.testing.assert_array_equal(item["observation.cue"].numpy(), demos[e].cue.ravel())
+        np.testing.assert_array_equal(item["cueflow.cue"].numpy(), demos[e].cue.ravel())
         assert item["task"] == TASKS[e]
         assert (int(item["episode_index"]), int(item["frame_index"]), int(item["index"])) == (
             e,

@@ -7,6 +7,7 @@ trains an adapter that then steers it."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -61,6 +62,13 @@ def trained(exported: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     assert (checkpoint / "config.json").exists()
     return checkpoint
+
+
+def test_the_trained_policy_takes_only_the_robots_inputs(trained: Path) -> None:
+    """LeRobot makes every observation.* feature a policy input: the export's cue column is
+    kept outside it, so the policy asks its robot for the cameras and the state alone."""
+    config = json.loads((trained / "config.json").read_text())
+    assert set(config["input_features"]) == {*CAMERAS, "observation.state"}
 
 
 def test_the_trained_checkpoint_equals_lerobots_own_inference(trained: Path) -> None:
