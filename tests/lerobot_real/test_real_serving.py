@@ -130,3 +130,31 @@ def test_serve_a_real_smolvla_with_an_adapter(
     expected = local.predict(views, state, standardized, cue, layout="hwc")
     np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-5)
     client.close()
+
+
+@pytest.mark.slow
+def test_evaluate_a_real_smolvla_with_an_adapter(checkpoints: tuple[Path, Path]) -> None:
+    """``cueflow eval``'s method builder on ``lerobot:DIR`` and an adapter: one simulator
+    episode of 16 steps, two chunks of 8."""
+    from cueflow_rt.arm.kinematics import PiperKinematics
+    from cueflow_rt.eval.methods import MethodSpec, PolicyMethod, build_method
+    from cueflow_rt.eval.rollout import run_episode
+    from cueflow_rt.sim.record import RecordConfig, Recorder
+    from cueflow_rt.sim.scene import Setting, Viewpoint
+    from cueflow_rt.sim.setup import CameraSetup, build_scene
+
+    policy, adapter = checkpoints
+    method = build_method(MethodSpec("Ours", "policy", f"lerobot:{policy}", str(adapter)))
+    assert isinstance(method, PolicyMethod) and isinstance(method.predictor.base, LeRobotBase)
+    config = method.policy_config
+    assert (config.image_size, config.cue_patch) == (tiny.SIDE, tiny.SIDE // CUE_GRID[0])
+    recorder = Recorder(
+        PiperKinematics.from_profile("piper"),
+        load_arm_profile("piper"),
+        RecordConfig(image_size=config.image_size, cue_patch=config.cue_patch),
+    )
+    scene = build_scene(Setting.II, 2, Viewpoint.TRAINING, CameraSetup.from_profiles())
+    instruction = f"give me the {scene.target_bag.spec.descriptor.value} bag"
+    result = run_episode(scene, method, recorder, instruction, max_steps=16)
+    assert result.refusal is None and result.outcome is not None
+    assert result.steps == 16 and result.chunks == 2
