@@ -25,7 +25,7 @@ import tiny_smolvla as tiny
 import torch
 
 from cueflow_rt.config import load_arm_profile
-from cueflow_rt.deploy.check import check_server
+from cueflow_rt.bridge.server_check import check_server
 from cueflow_rt.policy.lerobot_base import LeRobotBase
 from cueflow_rt.policy.lerobot_flow import load_lerobot_policy
 from cueflow_rt.runtime.client import PolicyClient
