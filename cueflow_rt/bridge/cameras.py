@@ -6,7 +6,9 @@ A :class:`CameraSource` delivers the image the runtime uses, RGB, after the prof
 letterboxed to the server's image size the way the policy was trained (openpi's resize with pad:
 :func:`letterbox`, kept equal to ``grounding.transform.PolicyImageTransform`` by a test; the
 robot side does not import System 2), and hands out the third-person camera's full frame for
-grounding. The simulated cameras of the embedded default live in
+grounding. A server whose policy was trained on other views says so (its ``views`` extra, read
+into :class:`PolicyViews`): the third-person image cut to a fixed region of the frame, the wrist
+image cropped to the square; :func:`policy_view` cuts them the same way. The simulated cameras of the embedded default live in
 :mod:`cueflow_rt.demo.sim_cameras`.
 """
 
@@ -23,7 +25,16 @@ import numpy.typing as npt
 from cueflow_rt.bridge.errors import CameraError
 from cueflow_rt.config import CameraProfile
 
-__all__ = ["CameraRig", "CameraSource", "Capture", "OpenCVCamera", "RealCameras", "letterbox"]
+__all__ = [
+    "CameraRig",
+    "CameraSource",
+    "Capture",
+    "OpenCVCamera",
+    "PolicyViews",
+    "RealCameras",
+    "letterbox",
+    "policy_view",
+]
 
 RgbFrame = npt.NDArray[np.uint8]
 
@@ -124,19 +135,87 @@ def letterbox(image: RgbFrame, size: int) -> RgbFrame:
     return out
 
 
+@dataclass(frozen=True)
+class PolicyViews:
+    """How the server's policy cuts its images from the cameras (``BaseConfig``'s view
+    options): ``third_person_roi`` (x, y, width, height in the third-person frame's pixels, or
+    None for the whole frame letterboxed), ``wrist_fit`` ("letterbox" or "crop"), and
+    ``cue_patch``, the policy-image pixels per cue cell (the region's grid)."""
+
+    third_person_roi: tuple[int, int, int, int] | None = None
+    wrist_fit: str = "letterbox"
+    cue_patch: int = 1
+
+    @staticmethod
+    def from_extras(image_size: int, extras: dict[str, Any]) -> PolicyViews:
+        """The views an action spec's extras announce (a server that says nothing: letterbox);
+        ValueError naming what is malformed."""
+        views = extras.get("views") or {}
+        roi = views.get("third_person_roi")
+        grid = extras.get("cue_grid") or [image_size]
+        if roi is not None and (len(roi) != 4 or not all(isinstance(v, int) for v in roi)):
+            raise ValueError(f"views.third_person_roi {roi!r}: four integers x, y, width, height")
+        fit = views.get("wrist_fit", "letterbox")
+        if fit not in ("letterbox", "crop"):
+            raise ValueError(f"views.wrist_fit {fit!r}: letterbox or crop")
+        cells = int(grid[0])
+        if cells < 1 or image_size % cells:
+            raise ValueError(f"cue_grid {grid} does not tile a {image_size} px image")
+        return PolicyViews(None if roi is None else tuple(roi), str(fit), image_size // cells)
+
+
+def policy_view(
+    image: RgbFrame,
+    size: int,
+    roi: tuple[int, int, int, int] | None = None,
+    fit: str = "letterbox",
+) -> RgbFrame:
+    """``image`` as the policy sees it: cut to ``roi`` (no padding: the region is square), or
+    letterboxed, or (``fit="crop"``) filled and centre-cropped, as
+    ``grounding.transform.PolicyImageTransform`` does (a test keeps them equal)."""
+    if roi is not None:
+        x, y, w, h = roi
+        if x < 0 or y < 0 or x + w > image.shape[1] or y + h > image.shape[0]:
+            raise CameraError(f"the policy's region {roi} reaches outside the "
+                              f"{image.shape[1]}x{image.shape[0]} frame")  # fmt: skip
+        region = np.ascontiguousarray(image[y : y + h, x : x + w])
+        return np.asarray(cv2.resize(region, (size, size), interpolation=cv2.INTER_AREA))
+    if fit == "letterbox":
+        return letterbox(image, size)
+    h, w = image.shape[:2]
+    s = max(size / w, size / h)
+    rw, rh = round(w * s), round(h * s)
+    resized = np.asarray(cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA))
+    ox, oy = -((size - rw) // 2), -((size - rh) // 2)  # the transform's (floored) centring
+    return np.ascontiguousarray(resized[oy : oy + size, ox : ox + size])
+
+
 class RealCameras:
     """The third-person and the wrist camera as the policy sees them."""
 
-    def __init__(self, third_person: CameraSource, wrist: CameraSource, image_size: int) -> None:
+    def __init__(
+        self,
+        third_person: CameraSource,
+        wrist: CameraSource,
+        image_size: int,
+        views: PolicyViews | None = None,
+    ) -> None:
         if image_size < 1:
             raise ValueError("image_size must be positive")
         self.third_person, self.wrist = third_person, wrist
         self.image_size = image_size
+        self.views = views or PolicyViews()
 
     def capture(self, now: float, *, full_frame: bool) -> Capture:
         tp, wr = self.third_person.read(), self.wrist.read()
-        views = np.stack([letterbox(tp, self.image_size), letterbox(wr, self.image_size)])
-        return Capture(views, tp if full_frame else None)
+        size, views = self.image_size, self.views
+        views_now = np.stack(
+            [
+                policy_view(tp, size, views.third_person_roi),
+                policy_view(wr, size, fit=views.wrist_fit),
+            ]
+        )
+        return Capture(views_now, tp if full_frame else None)
 
     def close(self) -> None:
         self.third_person.close()

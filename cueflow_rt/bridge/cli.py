@@ -134,7 +134,7 @@ def _run(args: argparse.Namespace) -> int:
             from cueflow_rt.demo.world import SimTask
 
             sim = SimTask.build(args.instruction, args.sim_setting, args.sim_seed, profile,
-                                contract.image_size)  # fmt: skip
+                                contract.image_size, contract.views)  # fmt: skip
             if args.emulate:
                 emulator = sim.start_emulator(profile)
                 stack.callback(sim.stop_emulator)
@@ -147,6 +147,7 @@ def _run(args: argparse.Namespace) -> int:
                 OpenCVCamera(tp, args.third_person_device),
                 OpenCVCamera(wr, args.wrist_device),
                 contract.image_size,
+                contract.views,
             )
         stack.callback(cameras.close)
         bus = open_bus(profile.can.interface, profile.can.channel,

@@ -17,8 +17,9 @@ hardware (python-can's in-process ``virtual`` bus, ``udp_multicast``); anything 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from cueflow_rt.bridge.cameras import PolicyViews
 from cueflow_rt.bridge.errors import ServerSpecMismatchError, SimCheckpointRefusedError
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.runtime.action_check import EMULATED_INTERFACES, expected_action_spec
@@ -49,6 +50,7 @@ class ServerContract:
     horizon: int
     trained_in: str
     execution_horizon: int = 1  # 1: a new observation every action step
+    views: PolicyViews = field(default_factory=PolicyViews)  # how to cut the cameras' images
 
 
 def is_real_arm(profile: ArmProfile) -> bool:
@@ -80,6 +82,11 @@ def check_server(
         problems.append(f"execution_horizon: server declares {execution_horizon}, "
                         f"outside 1..{action.horizon}")  # fmt: skip
     image_size = _check_observation(observation, want, problems)
+    views = PolicyViews()
+    try:
+        views = PolicyViews.from_extras(max(image_size, 1), action.extras)
+    except ValueError as error:
+        problems.append(f"views: {error}")
     if problems:
         raise ServerSpecMismatchError(
             f"refusing server for profile {profile.name!r}: " + "; ".join(problems)
@@ -90,7 +97,7 @@ def check_server(
             f"drives a real arm ({profile.can.interface}/{profile.can.channel}); pass "
             "--allow-sim-checkpoint to run it anyway"
         )
-    return ServerContract(image_size, action.horizon, action.trained_in, execution_horizon)
+    return ServerContract(image_size, action.horizon, action.trained_in, execution_horizon, views)
 
 
 def _check_observation(spec: ObservationSpec, want: RobotExpectation, problems: list[str]) -> int:

@@ -146,7 +146,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
         try:
             contract = connect_checked(link, checker, Backoff(max_attempts=3))
             sim = SimTask.build(options.instruction, setting, options.seed, profile,
-                                contract.image_size)  # fmt: skip
+                                contract.image_size, contract.views)  # fmt: skip
             emulator = sim.start_emulator(profile)
             bus = can.Bus(interface="virtual", channel=channel)
             arm = ArmBridge(profile, bus)

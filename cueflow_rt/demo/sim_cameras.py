@@ -4,7 +4,8 @@ The sim arm follows the real-time arm (:meth:`SimSide.judge` first syncs it: fro
 emulator through :class:`~cueflow_rt.sim.realtime.EmulatedArmWorld`, or from the bridge's joint
 feedback when the emulator runs elsewhere), then applies the grasp and success rules. The views
 are rendered the way the demonstrations were recorded (``render_policy_view`` through the
-policy's letterbox), the full frame is the third-person camera at its own resolution.
+policy's transform: letterbox, or the cuts the server's :class:`PolicyViews` announce), the full
+frame is the third-person camera at its own resolution.
 
 Workstation side: imports the simulator (and so the policy package's configuration).
 """
@@ -17,9 +18,9 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt.arm.kinematics import PiperKinematics
-from cueflow_rt.bridge.cameras import Capture
+from cueflow_rt.bridge.cameras import Capture, PolicyViews
 from cueflow_rt.bridge.observation_loop import StateSource
-from cueflow_rt.grounding.transform import PolicyImageTransform
+from cueflow_rt.grounding.transform import Mode, PolicyImageTransform
 from cueflow_rt.sim.realtime import EmulatedArmWorld
 from cueflow_rt.sim.render import Renderer, render_policy_view
 from cueflow_rt.sim.rules import Outcome
@@ -53,7 +54,12 @@ class SimSide:
     thread)."""
 
     def __init__(
-        self, scene: Scene, kinematics: PiperKinematics, image_size: int, sync: Sync
+        self,
+        scene: Scene,
+        kinematics: PiperKinematics,
+        image_size: int,
+        sync: Sync,
+        views: PolicyViews | None = None,
     ) -> None:
         self.scene = scene
         self.kinematics = kinematics
@@ -62,10 +68,16 @@ class SimSide:
         self._sync = sync
         self.action_hz = 15.0
         self._elapsed = 0.0
+        v = views or PolicyViews()
         k = scene.third_person.intrinsics
-        self._tp_transform = PolicyImageTransform(k.width, k.height, image_size, image_size, 1)
+        self._tp_transform = PolicyImageTransform(
+            k.width, k.height, image_size, image_size, v.cue_patch, roi=v.third_person_roi
+        )
         w = scene.wrist_intrinsics
-        self._wrist_transform = PolicyImageTransform(w.width, w.height, image_size, image_size, 1)
+        fit: Mode = "crop" if v.wrist_fit == "crop" else "letterbox"
+        self._wrist_transform = PolicyImageTransform(
+            w.width, w.height, image_size, image_size, v.cue_patch, fit
+        )
 
     @property
     def step(self) -> int:

@@ -16,6 +16,7 @@ import numpy as np
 
 from cueflow_rt.arm.emulator import PiperEmulator
 from cueflow_rt.arm.kinematics import PiperKinematics
+from cueflow_rt.bridge.cameras import PolicyViews
 from cueflow_rt.bridge.observation_loop import StateSource
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.demo.sim_cameras import SimSide, emulator_sync, feedback_sync
@@ -58,19 +59,21 @@ class SimTask:
     world: SimWorld
     kinematics: PiperKinematics
     emulator: PiperEmulator | None = None
+    views: PolicyViews = field(default_factory=PolicyViews)  # the server policy's image cuts
     _side: SimSide | None = field(default=None, repr=False)
 
     @classmethod
     def build(
         cls, instruction: str, setting: str | Setting, seed: int, profile: ArmProfile,
-        image_size: int,
+        image_size: int, views: PolicyViews | None = None,
     ) -> SimTask:  # fmt: skip
         s = setting if isinstance(setting, Setting) else Setting(setting)
         scene = build_scene(s, seed, Viewpoint.TRAINING, CameraSetup.from_profiles())
         target = instructed_bag(scene, instruction) or scene.target
         kinematics = PiperKinematics(profile)
         world = SimWorld(scene, kinematics, profile, target=target)
-        return cls(scene, instruction, target, image_size, world, kinematics)
+        return cls(scene, instruction, target, image_size, world, kinematics,
+                   views=views or PolicyViews())  # fmt: skip
 
     @property
     def waiting_q(self) -> np.ndarray:
@@ -103,5 +106,5 @@ class SimTask:
             else:
                 raise ValueError("the sim's cameras need the emulator or the bridge's feedback")
             render_kinematics = PiperKinematics(self.kinematics.profile)
-            self._side = SimSide(self.scene, render_kinematics, self.image_size, sync)
+            self._side = SimSide(self.scene, render_kinematics, self.image_size, sync, self.views)
         return self._side

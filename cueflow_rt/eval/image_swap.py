@@ -38,7 +38,7 @@ from cueflow_rt.eval.protocol import bag_value
 from cueflow_rt.grounding.instruction import COMMAND_TEMPLATE
 from cueflow_rt.sim.corpora import is_training_seed
 from cueflow_rt.sim.expert import Phase, PlanError, ScriptedExpert
-from cueflow_rt.sim.record import Recorder
+from cueflow_rt.sim.record import Recorder, record_config_for
 from cueflow_rt.sim.scene import Scene, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
@@ -188,15 +188,9 @@ def run_image_swap(
     recorder = Recorder(kinematics, profile)
     cameras = CameraSetup.from_profiles()
     model = ChunkEndModel(base, kinematics)
-    if model.predictor.base.config.image_size != recorder.config.image_size:
-        recorder = Recorder(
-            kinematics,
-            profile,
-            type(recorder.config)(
-                image_size=model.predictor.base.config.image_size,
-                cue_patch=model.predictor.base.config.cue_patch,
-            ),
-        )
+    wanted = record_config_for(model.predictor.base.config)
+    if wanted != recorder.config:
+        recorder = Recorder(kinematics, profile, wanted)
     probes: list[dict[str, Probe]] = []
     seeds = iter(held_out_seeds(first_seed, 10 * pairs + 10))
     results: list[SwapResult] = []

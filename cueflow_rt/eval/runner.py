@@ -35,7 +35,7 @@ from cueflow_rt.eval.protocol import EpisodeSpec
 from cueflow_rt.eval.rollout import ChunkMethod, EpisodeResult, Perturbation, run_episode
 from cueflow_rt.sim.geometry import Pose
 from cueflow_rt.sim.objects import WorldState
-from cueflow_rt.sim.record import RecordConfig, Recorder
+from cueflow_rt.sim.record import Recorder, record_config_for
 from cueflow_rt.sim.scene import Scene, SceneConfig, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
@@ -65,7 +65,7 @@ class _Context:
         self.recorder = Recorder(PiperKinematics.from_profile("piper"), load_arm_profile("piper"))
         self.cameras = CameraSetup.from_profiles()
         self.methods: dict[MethodSpec, ChunkMethod] = {}
-        self._recorders: dict[tuple[int, int], Recorder] = {}
+        self._recorders: dict[tuple[object, ...], Recorder] = {}
 
     def method(self, spec: MethodSpec) -> ChunkMethod:
         if spec not in self.methods:
@@ -74,22 +74,19 @@ class _Context:
         return self.methods[spec]
 
     def recorder_for(self, method: ChunkMethod) -> Recorder:
-        """A recorder rendering the views at the method's policy resolution (a checkpoint may
-        have another image size than the default, e.g. the tiny test model)."""
+        """A recorder rendering the views at the method's policy resolution and with its view
+        options (a checkpoint may have another image size than the default, e.g. the tiny test
+        model, or the workspace crop)."""
         config = getattr(method, "policy_config", None)
-        ours = self.recorder.config
-        if config is None or (config.image_size, config.cue_patch) == (
-            ours.image_size,
-            ours.cue_patch,
-        ):
+        if config is None:
             return self.recorder
-        key = (int(config.image_size), int(config.cue_patch))
+        wanted = record_config_for(config)
+        key = (wanted.image_size, wanted.cue_patch, wanted.third_person_roi, wanted.wrist_fit)
+        ours = self.recorder.config
+        if key == (ours.image_size, ours.cue_patch, ours.third_person_roi, ours.wrist_fit):
+            return self.recorder
         if key not in self._recorders:
-            self._recorders[key] = Recorder(
-                self.recorder.kinematics,
-                self.recorder.profile,
-                RecordConfig(image_size=key[0], cue_patch=key[1]),
-            )
+            self._recorders[key] = Recorder(self.recorder.kinematics, self.recorder.profile, wanted)
         return self._recorders[key]
 
 

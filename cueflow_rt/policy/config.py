@@ -19,14 +19,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from cueflow_rt.policy.errors import ViewConfigError
 from cueflow_rt.policy.tokenizer import DEFAULT_VOCAB
 
 if TYPE_CHECKING:
-    from cueflow_rt.grounding.transform import PolicyImageTransform
+    from cueflow_rt.grounding.transform import Mode, PolicyImageTransform
 
 ACTION_RATE_HZ = 15.0
 ROUND_TRIP_S = 0.080
 SAMPLING_BUDGET_S = 0.040
+CAMERA_NAMES = ("third_person", "wrist")  # the order of ``num_cameras`` in the images
+WRIST_FITS = ("letterbox", "crop")
 
 
 @dataclass(frozen=True)
@@ -59,8 +62,16 @@ class BaseConfig:
     # Training-time real-time chunking: weights of the delays d = 0, 1, ... drawn in training (the
     # first d positions clean, tau = 0, no loss on them). Empty: trained without prefixes.
     rtc_prefix_delays: tuple[float, ...] = ()
+    # Views (docs/policy.md, "View and stem options"; the shipped checkpoints use none of them).
+    # A fixed region of the third-person frame, (x, y, width, height) in its source pixels, that
+    # the policy's image is cut from with no padding (``sim.workspace.WORKSPACE_ROI`` is the
+    # simulator's workspace); None: the whole frame, letterboxed.
+    third_person_roi: tuple[int, int, int, int] | None = None
+    wrist_fit: str = "letterbox"  # "crop": fill the square, cut the sides (no padding)
+    stem_group_norm: bool = False  # GroupNorm after each stem conv
 
     def __post_init__(self) -> None:
+        self._check_views()
         if self.image_size % self.cue_patch:
             raise ValueError("image_size must be a whole number of cue patches")
         if self.image_size % (1 << len(self.image_channels)):
@@ -72,21 +83,55 @@ class BaseConfig:
         if self.rtc_prefix_delays:
             check_delay_weights(self.rtc_prefix_delays, self.horizon)
 
+    def _check_views(self) -> None:
+        if self.wrist_fit not in WRIST_FITS:
+            raise ViewConfigError(f"wrist_fit {self.wrist_fit!r}: one of {', '.join(WRIST_FITS)}")
+        roi = self.third_person_roi
+        if roi is None:
+            return
+        cells = self.image_size // self.cue_patch
+        if len(roi) != 4 or not all(isinstance(v, int) and v >= 0 for v in roi):
+            raise ViewConfigError(f"third_person_roi {roi!r}: four integers x, y, width, height")
+        if roi[2] != roi[3] or roi[2] % cells or roi[2] == 0:
+            raise ViewConfigError(
+                f"third_person_roi {roi}: the policy's image is square, so the region must be "
+                f"too, with a side that is a positive multiple of the {cells}-patch cue grid"
+            )
+
     @property
     def cue_grid(self) -> tuple[int, int]:
         """(rows, cols) of the patch grid the spatial cue lives on."""
         n = self.image_size // self.cue_patch
         return n, n
 
-    def image_transform(self, source_width: int, source_height: int) -> PolicyImageTransform:
-        """The camera-to-policy transform (letterbox, as openpi) whose patch grid is this
-        policy's cue grid: System 2 builds the cue through it, the policy's images come from it.
-        Imported here, not at module level: policy/ does not need OpenCV otherwise."""
+    def image_transform(
+        self, source_width: int, source_height: int, camera: str = "third_person"
+    ) -> PolicyImageTransform:
+        """A camera's transform to the policy's view, whose patch grid is this policy's cue
+        grid: System 2 builds the cue through the third-person one, the policy's images come
+        from both. Letterbox (as openpi) unless the view options say otherwise; a frame that
+        does not hold ``third_person_roi`` raises ``ImageGeometryError``. Imported here, not at
+        module level: policy/ does not need OpenCV otherwise."""
         from cueflow_rt.grounding.transform import PolicyImageTransform
 
+        if camera not in CAMERA_NAMES:
+            raise ViewConfigError(f"camera {camera!r}: one of {', '.join(CAMERA_NAMES)}")
+        size = self.image_size
+        if camera == "wrist":
+            mode: Mode = "crop" if self.wrist_fit == "crop" else "letterbox"
+            return PolicyImageTransform(
+                source_width, source_height, size, size, self.cue_patch, mode
+            )
         return PolicyImageTransform(
-            source_width, source_height, self.image_size, self.image_size, self.cue_patch
+            source_width, source_height, size, size, self.cue_patch, roi=self.third_person_roi
         )
+
+    @property
+    def view_options(self) -> dict[str, Any]:
+        """The options that decide what the policy's images show (JSON): a corpus records them,
+        a server announces them, and both must equal the policy's."""
+        roi = self.third_person_roi
+        return {"third_person_roi": None if roi is None else list(roi), "wrist_fit": self.wrist_fit}
 
     @property
     def image_tokens_per_camera(self) -> int:

@@ -29,3 +29,14 @@ class FlowTimeError(PolicyInputError):
 class DistributedTrainingError(PolicyInputError):
     """A run under torchrun whose settings or checkpoint cannot train the processes as one: a
     global batch that does not split evenly across them, or ranks resuming at different steps."""
+
+
+class ViewConfigError(PolicyInputError):
+    """Policy view options that no camera can be cut to: a workspace region of interest that
+    is not square whole pixels per cue patch, an unknown wrist fit, an unknown camera, or a
+    corpus recorded with other views than the policy's."""
+
+
+class AugmentConfigError(PolicyInputError):
+    """Training-time image augmentation out of range: a negative shift or one of half the image
+    or more, a colour jitter outside [0, 1)."""

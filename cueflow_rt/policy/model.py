@@ -14,6 +14,7 @@ weights); ``step`` works in normalized action space, as the adapter does.
 
 from __future__ import annotations
 
+import math
 import typing
 from dataclasses import dataclass
 
@@ -40,15 +41,23 @@ class PrefixCache:
         return int(self.key_mask.shape[0])
 
 
-class ImageStem(nn.Module):
-    """Stride-2 3x3 convs: (N, 3, S, S) uint8 -> (N, tokens, width)."""
+STEM_NORM_GROUPS = 8
 
-    def __init__(self, channels: tuple[int, ...], width: int) -> None:
+
+class ImageStem(nn.Module):
+    """Stride-2 3x3 convs: (N, 3, S, S) uint8 -> (N, tokens, width). ``group_norm`` puts a
+    GroupNorm (up to 8 groups) between each conv and its GELU: activations keep their scale
+    whatever the image's brightness, and a batch-size-free norm trains and serves alike."""
+
+    def __init__(self, channels: tuple[int, ...], width: int, group_norm: bool = False) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
         for c in channels:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GELU()]
+            layers.append(nn.Conv2d(c_in, c, 3, stride=2, padding=1))
+            if group_norm:
+                layers.append(nn.GroupNorm(math.gcd(STEM_NORM_GROUPS, c), c))
+            layers.append(nn.GELU())
             c_in = c
         self.convs = nn.Sequential(*layers)
         self.proj = nn.Linear(c_in, width)
@@ -73,7 +82,7 @@ class CueflowVLA(nn.Module):
         self.config = c
         w = c.width
         # Prefix.
-        self.stem = ImageStem(c.image_channels, w)
+        self.stem = ImageStem(c.image_channels, w, c.stem_group_norm)
         self.visual_pos = nn.Parameter(torch.randn(c.num_visual_tokens, w) * 0.02)
         self.word_embed = nn.Embedding(len(c.vocab), w)
         self.word_pos = nn.Parameter(torch.randn(c.max_tokens, w) * 0.02)

@@ -28,12 +28,17 @@ from typing import Protocol
 import torch
 from torch.utils.data import Dataset
 
+from cueflow_rt.policy.augment import ImageAugmentConfig, augment_images
 from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, load_base, save_base
 from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
-from cueflow_rt.policy.errors import DistributedTrainingError
+from cueflow_rt.policy.errors import (
+    AugmentConfigError,
+    DistributedTrainingError,
+    ViewConfigError,
+)
 from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
@@ -78,6 +83,7 @@ class FlowObjective:
         resuming: bool,
     ) -> ObjectiveParts:
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+            batch = augmented(batch, config.augment, g, model.config.cue_patch)
             return base_flow_loss(
                 model, tokenizer, batch, g, config.generic_prompt_prob, config.generic_prompt
             )
@@ -104,6 +110,18 @@ class BaseTrainConfig:
     generic_prompt_prob: float = 0.0
     generic_prompt: str | None = None  # for samples without a deploy_instruction
     objective: BaseObjective = field(default_factory=FlowObjective)
+    augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
+
+
+def augmented(
+    batch: Batch, config: ImageAugmentConfig, generator: torch.Generator, cue_patch: int
+) -> Batch:
+    """The batch with its images (and the cue, with the third-person image) augmented; the
+    same batch when augmentation is off (no draws from the generator either)."""
+    if not config.active:
+        return batch
+    images, cue = augment_images(batch.images, config, generator, batch.cue, cue_patch)
+    return replace(batch, images=images, cue=batch.cue if cue is None else cue)
 
 
 def train_base(
@@ -155,6 +173,17 @@ def train_base(
         stop_after=stop_after,
     )
     return model.eval()
+
+
+def check_dataset_views(dataset: Dataset[FlowSample], config: BaseConfig) -> None:
+    """ViewConfigError when a corpus says it was recorded with other views (workspace crop,
+    wrist fit) than the policy will be served with; datasets that do not say pass."""
+    recorded = getattr(dataset, "view_options", None)
+    if recorded is not None and recorded != config.view_options:
+        raise ViewConfigError(
+            f"the corpus was recorded with views {recorded}, the policy's are "
+            f"{config.view_options}: set the same options in --model-config"
+        )
 
 
 def _set_stats(model: CueflowVLA, dataset: Dataset[FlowSample]) -> None:
@@ -227,6 +256,20 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         help="training-time real-time chunking: weights of the delays d = 0, 1, ... steps (the "
         "first d actions given clean, no loss on them); with --init, fine-tunes that base so",
     )
+    parser.add_argument(
+        "--random-shift",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="training augmentation: pad each image by PX and cut it back at a random offset "
+        "(DrQ/RAD; 4 is their choice), per sample and camera",
+    )
+    parser.add_argument(
+        "--colour-jitter",
+        type=float,
+        default=0.0,
+        help="training augmentation: scale brightness and contrast by up to this fraction",
+    )
     for option in options:
         option.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -253,11 +296,19 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
     if args.init is not None:
         model_config = load_base(args.init).config
     dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
+    try:
+        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter)
+        check_dataset_views(dataset, model_config)
+    except (AugmentConfigError, ViewConfigError) as error:
+        if main_rank:
+            print(f"cueflow train base: {error}", file=sys.stderr)
+        return 2
     train_config = BaseTrainConfig(
         loop=loop_config_from(args, LoopConfig()),
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
         objective=objective,
+        augment=augment,
     )
     try:
         train_base(

@@ -55,6 +55,9 @@ class _Task:
     done: bool = False
 
 
+LETTERBOX_VIEWS: dict[str, Any] = {"third_person_roi": None, "wrist_fit": "letterbox"}
+
+
 class CueSteeredPolicy:
     """A :class:`~cueflow_rt.runtime.policy.Policy` over a :class:`ChunkPredictor` and System 2."""
 
@@ -106,6 +109,9 @@ class CueSteeredPolicy:
                 "image_size": side,
                 "cameras": cameras,
                 "cue_grid": list(self._config.cue_grid),
+                # How the images are cut from the cameras (a bridge cuts its own the same way);
+                # a LeRobot base has no view options: letterbox.
+                "views": getattr(self._config, "view_options", LETTERBOX_VIEWS),
                 "rtc_inputs": list(RTC_KEYS),  # accepted, optional: see runtime.rtc_fields
                 # "trained": the base was trained with committed prefixes of these delay weights
                 # (the leftover becomes the prefix, no guidance); "guided": inference-time RTC.

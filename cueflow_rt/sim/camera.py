@@ -64,6 +64,11 @@ class Intrinsics:
             (self.cy + 0.5) * sy - 0.5,
         )
 
+    def cropped(self, x: int, y: int, width: int, height: int) -> Intrinsics:
+        """The camera of the ``width`` x ``height`` window at (x, y) of this image: source pixel
+        (x, y) becomes pixel (0, 0), so the window renders as the cut of the full frame."""
+        return Intrinsics(width, height, self.fx, self.fy, self.cx - x, self.cy - y)
+
     def matrix(self) -> Array:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
@@ -100,3 +105,6 @@ class Camera:
 
     def with_resolution(self, width: int, height: int) -> Camera:
         return Camera(self.intrinsics.scaled_to(width, height), self.pose)
+
+    def cropped(self, x: int, y: int, width: int, height: int) -> Camera:
+        return Camera(self.intrinsics.cropped(x, y, width, height), self.pose)

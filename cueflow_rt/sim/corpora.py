@@ -30,6 +30,7 @@ from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
 from cueflow_rt.grounding.instruction import COMMAND_TEMPLATE, GENERIC_COMMAND
 from cueflow_rt.grounding.templates import PAPER_DESCRIPTOR_TEMPLATES
+from cueflow_rt.policy.config import WRIST_FITS
 from cueflow_rt.sim.dataset import DatasetWriter
 from cueflow_rt.sim.expert import PlanError
 from cueflow_rt.sim.pretrain_objects import recolour_scene
@@ -37,6 +38,7 @@ from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder
 from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.scene import Scene, SceneConfig, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
+from cueflow_rt.sim.workspace import WORKSPACE_ROI
 
 CORPORA = ("pretrain", "finetune", "counterfactual")
 DEFAULT_EPISODES = {"pretrain": 2000, "finetune": 80, "counterfactual": 80}
@@ -215,13 +217,21 @@ def write_corpus(
     progress: bool = True,
     workers: int = 1,
     action_noise_rad: float = 0.0,
+    third_person_roi: tuple[int, int, int, int] | None = None,
+    wrist_fit: str = "letterbox",
 ) -> GenerationReport:
+    """``third_person_roi`` and ``wrist_fit``: the view options of the policy the corpus is for
+    (``BaseConfig``); info.json records them, and training refuses a policy with others."""
     profile = load_arm_profile("piper")
     kinematics = PiperKinematics(profile)
     cameras = CameraSetup.from_profiles()
-    recorder = Recorder(kinematics, profile, RecordConfig(action_noise_rad=action_noise_rad))
+    config = RecordConfig(
+        action_noise_rad=action_noise_rad, third_person_roi=third_person_roi, wrist_fit=wrist_fit
+    )
+    views = config.policy_config().view_options  # checks the options before any recording
+    recorder = Recorder(kinematics, profile, config)
     report = GenerationReport(corpus)
-    writer = DatasetWriter(root, fps=profile.rates.action_hz, corpus=corpus)
+    writer = DatasetWriter(root, fps=profile.rates.action_hz, corpus=corpus, extra={"views": views})
     for demo in generate(
         corpus,
         episodes,
@@ -261,6 +271,18 @@ def corpora_main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="corrective (DART-style) demonstrations: joint offset std in rad on free moves",
     )
+    parser.add_argument(
+        "--workspace-crop",
+        action="store_true",
+        help="render the third-person view cut to the workspace (sim.workspace.WORKSPACE_ROI) "
+        "instead of letterboxed; the policy trained on it needs the same third_person_roi",
+    )
+    parser.add_argument(
+        "--wrist-fit",
+        choices=WRIST_FITS,
+        default="letterbox",
+        help="the wrist view: letterboxed (padded) or cropped to the square (no padding)",
+    )
     args = parser.parse_args(argv)
     names = CORPORA if args.corpus == "all" else (args.corpus,)
     for name in names:
@@ -274,6 +296,8 @@ def corpora_main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             workers=args.workers,
             action_noise_rad=args.action_noise,
+            third_person_roi=WORKSPACE_ROI if args.workspace_crop else None,
+            wrist_fit=args.wrist_fit,
         )
         print(
             f"{name}: {report.episodes} episodes, {report.frames} frames in {report.seconds:.1f} s "

@@ -38,14 +38,14 @@ from cueflow_rt.grounding.instruction import GENERIC_COMMAND
 from cueflow_rt.sim.corpora import episode_spec
 from cueflow_rt.sim.dataset import DatasetWriter, read_episodes
 from cueflow_rt.sim.expert import PlanError
-from cueflow_rt.sim.record import Demonstration, Recorder
+from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder, record_config_for
 from cueflow_rt.sim.replan import ReplanningExpert
 from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.setup import CameraSetup
 from cueflow_rt.sim.world import SimWorld
 
 if TYPE_CHECKING:
-    from cueflow_rt.steer.predictor import ChunkPredictor
+    from cueflow_rt.steer.predictor import ChunkPredictor, ServedView
 
 
 class ChunkPolicy(Protocol):
@@ -218,7 +218,10 @@ def write_dagger_corpus(
     cfg = config or DaggerConfig()
     profile = load_arm_profile("piper")
     kinematics = PiperKinematics(profile)
-    recorder = Recorder(kinematics, profile)
+    # The views the policy takes (its image size and view options), when it says.
+    view = getattr(policy, "policy_config", None)
+    record = RecordConfig() if view is None else record_config_for(view)
+    recorder = Recorder(kinematics, profile, record)
     labeller = ReplanningExpert(kinematics, recorder.config.expert, rules=recorder.config.rules)
     cameras = CameraSetup.from_profiles()
     report = DaggerReport(outcomes={})
@@ -233,7 +236,10 @@ def write_dagger_corpus(
             report.no_plan += 1
             continue
         save_part(path, demo)
-    writer = DatasetWriter(root, fps=profile.rates.action_hz, corpus="dagger")
+    views = record.policy_config().view_options
+    writer = DatasetWriter(
+        root, fps=profile.rates.action_hz, corpus="dagger", extra={"views": views}
+    )
     for seed, r in jobs:
         path = _part_path(root, seed, r)
         if not path.exists():
@@ -274,6 +280,10 @@ def predictor_policy(base: Path, seed: int = 0) -> ChunkPolicy:
 class _PredictorPolicy:
     def __init__(self, predictor: ChunkPredictor) -> None:
         self.predictor = predictor
+
+    @property
+    def policy_config(self) -> ServedView:
+        return self.predictor.base.config
 
     def reset(self) -> None:
         self.predictor.reset()

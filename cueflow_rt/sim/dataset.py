@@ -31,6 +31,7 @@ from cueflow_rt.grounding.cue import CueConfig, CueFormat, make_cue
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import FlowSample
+from cueflow_rt.policy.errors import ViewConfigError
 from cueflow_rt.sim.record import CAMERAS, Demonstration
 
 CODEBASE_VERSION = "cueflow-npz-1 (lerobot v3.0 metadata)"
@@ -304,12 +305,27 @@ class DemoDataset(Dataset[FlowSample]):
         height, width = mask.shape
         transform = self._transforms.get((width, height))
         if transform is None:
-            policy = BaseConfig(image_size=size, cue_patch=size // grid[0])
+            policy = self.recorded_policy(cue_patch=size // grid[0])
             transform = self._transforms[(width, height)] = policy.image_transform(width, height)
         if transform.grid_shape != grid:
             raise ValueError(f"stored cue grid {grid}, transform grid {transform.grid_shape}")
         config = CueConfig(format=cast(CueFormat, self.cue_format))
         return make_cue(transform, mask, config).astype(np.float32)
+
+    @property
+    def view_options(self) -> dict[str, Any]:
+        """The policy views the corpus was rendered with (older corpora: letterbox both)."""
+        fields = recorded_view_fields(self.info.get("views", {}))
+        roi = fields["third_person_roi"]
+        return {
+            "third_person_roi": None if roi is None else list(roi),
+            "wrist_fit": fields["wrist_fit"],
+        }
+
+    def recorded_policy(self, cue_patch: int) -> BaseConfig:
+        """A policy config with the corpus's image size and views (for its transforms)."""
+        fields = recorded_view_fields(self.info.get("views", {}))
+        return BaseConfig(image_size=int(self.info["image_size"]), cue_patch=cue_patch, **fields)
 
     def __len__(self) -> int:
         return int(self._starts[-1])
@@ -351,6 +367,15 @@ def load_demo_dataset(
     )
 
 
+def recorded_view_fields(views: dict[str, Any]) -> dict[str, Any]:
+    """``BaseConfig`` view fields from a corpus's ``views`` entry."""
+    roi = views.get("third_person_roi")
+    return {
+        "third_person_roi": None if roi is None else tuple(int(v) for v in roi),
+        "wrist_fit": str(views.get("wrist_fit", "letterbox")),
+    }
+
+
 class JoinedDemoDataset(Dataset[FlowSample]):
     """Several corpora read as one (adapter training: the fine-tuning set and its
     counterfactuals). Episode ids are offset per corpus, so two corpora's episode 0 stay
@@ -362,8 +387,12 @@ class JoinedDemoDataset(Dataset[FlowSample]):
         formats = sorted({p.cue_format for p in parts})
         if len(formats) > 1:
             raise ValueError(f"the corpora disagree on the cue format: {formats}")
+        views = [p.view_options for p in parts]
+        if any(v != views[0] for v in views):
+            raise ViewConfigError(f"the corpora were recorded with different views: {views}")
         self.parts = parts
         self.cue_format = formats[0]
+        self.view_options = views[0]
         self._starts = np.cumsum([0] + [len(p) for p in parts])
         self._episode_offsets = np.cumsum([0] + [len(p.episodes) for p in parts])
 

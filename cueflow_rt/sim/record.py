@@ -1,8 +1,9 @@
 """Recording one expert demonstration: what the policy would have seen, and what the expert did.
 
 Observations are pixels and joint state only: both cameras rendered at the policy's resolution
-(through the letterbox transform the policy applies, ``BaseConfig.image_transform``) and the arm's
-7-value state. The ground truth enters twice, both labelled as such: the expert's plan, and the
+(through the transform the policy applies, ``BaseConfig.image_transform``: letterbox, or the
+workspace crop and the wrist crop when the view options ask for them) and the arm's 7-value
+state. The ground truth enters twice, both labelled as such: the expert's plan, and the
 first frame's target mask (from the renderer's id buffer, the oracle) that the cue is built from,
 on the full-resolution frame System 2 would get, exactly as the runtime grounds an episode once.
 """
@@ -42,9 +43,31 @@ class RecordConfig:
     action_noise_rad: float = 0.0  # stationary standard deviation per joint
     action_noise_correlation: float = 0.9  # per step (an AR(1) process: about 0.7 s)
     noise_seed: int = 0
+    # The policy's view options (``BaseConfig.third_person_roi``, ``BaseConfig.wrist_fit``).
+    third_person_roi: tuple[int, int, int, int] | None = None
+    wrist_fit: str = "letterbox"
 
     def policy_config(self) -> BaseConfig:
-        return BaseConfig(image_size=self.image_size, cue_patch=self.cue_patch)
+        return BaseConfig(
+            image_size=self.image_size,
+            cue_patch=self.cue_patch,
+            third_person_roi=self.third_person_roi,
+            wrist_fit=self.wrist_fit,
+        )
+
+
+def record_config_for(view: object) -> RecordConfig:
+    """Recording (or evaluation) that renders the views a served policy takes: its image size,
+    cue patch and view options (a LeRobot base has no view options: letterbox)."""
+    roi = getattr(view, "third_person_roi", None)
+    return RecordConfig(
+        image_size=int(getattr(view, "image_size")),  # noqa: B009 - any served view
+        cue_patch=int(getattr(view, "cue_patch")),  # noqa: B009
+        third_person_roi=None
+        if roi is None
+        else (int(roi[0]), int(roi[1]), int(roi[2]), int(roi[3])),
+        wrist_fit=str(getattr(view, "wrist_fit", "letterbox")),
+    )
 
 
 @dataclass(eq=False)
@@ -86,11 +109,10 @@ class Recorder:
         tp = scene.third_person.camera(step)
         wrist = wrist_camera(scene, self.kinematics.flange_pose(scene.world.arm.q))
         views = []
-        for camera in (tp, wrist):
+        for name, camera in zip(CAMERAS, (tp, wrist), strict=True):
             k = camera.intrinsics
-            frame = render_policy_view(
-                self.renderer, scene.world, camera, policy.image_transform(k.width, k.height)
-            )
+            transform = policy.image_transform(k.width, k.height, name)
+            frame = render_policy_view(self.renderer, scene.world, camera, transform)
             views.append(frame.rgb.transpose(2, 0, 1))
         return np.stack(views)
 

@@ -430,6 +430,8 @@ class PolicyResize(Protocol):
     def resized_size(self) -> tuple[int, int]: ...
     @property
     def offset(self) -> tuple[int, int]: ...
+    @property
+    def region(self) -> tuple[int, int, int, int]: ...
 
 
 def render_policy_view(
@@ -440,15 +442,16 @@ def render_policy_view(
     *,
     with_ids: bool = False,
 ) -> Frame:
-    """The policy's downscaled copy of a camera, rendered directly at the resized size (scaled
-    intrinsics) and padded or cropped like the policy's transform: the same geometry as
-    transforming the full-resolution frame, at a fraction of the cost. The returned frame's
-    camera is the scaled one (before padding)."""
+    """The policy's downscaled copy of a camera, rendered directly at the resized size (the
+    intrinsics shifted to the transform's region, then scaled) and padded or cropped like the
+    policy's transform: the same geometry as transforming the full-resolution frame, at a
+    fraction of the cost. The returned frame's camera is the scaled one (before padding)."""
     k = camera.intrinsics
     if (k.width, k.height) != (resize.source_width, resize.source_height):
         raise ValueError("the transform is for another camera resolution")
     rw, rh = resize.resized_size
-    small = renderer.render(world, camera.with_resolution(rw, rh), with_ids=with_ids)
+    region = camera.cropped(*resize.region)
+    small = renderer.render(world, region.with_resolution(rw, rh), with_ids=with_ids)
     ox, oy = resize.offset
     x0, y0 = max(ox, 0), max(oy, 0)
     x1, y1 = min(ox + rw, resize.width), min(oy + rh, resize.height)
