@@ -129,7 +129,58 @@ def main() -> int:
             f"patches, {(np.ptp(cols[:, 0]) + 1) / 4:.1f} x {(np.ptp(cols[:, 1]) + 1) / 4:.1f} "
             "image tokens"
         )
+    _print_wrist_at_pregrasp(cameras)
     return 0
+
+
+def _print_wrist_at_pregrasp(
+    cameras: CameraSetup, seeds: range = range(2_000_000, 2_000_006)
+) -> None:
+    """The wrist view where the expert starts its descent (fine-tuning scenes): 3 cm across
+    the target's handle, letterbox against crop."""
+    from cueflow_rt.arm.kinematics import PiperKinematics
+    from cueflow_rt.config import load_arm_profile
+    from cueflow_rt.sim.expert import Phase, PlanError, ScriptedExpert
+    from cueflow_rt.sim.scene import Setting, Viewpoint, wrist_camera
+    from cueflow_rt.sim.setup import build_scene
+    from cueflow_rt.sim.world import SimWorld
+
+    profile = load_arm_profile("piper")
+    kinematics = PiperKinematics(profile)
+    k = cameras.wrist
+    fits = {
+        "letterbox": PolicyImageTransform(k.width, k.height, 64, 64, 4, "letterbox"),
+        "crop": PolicyImageTransform(k.width, k.height, 64, 64, 4, "crop"),
+    }
+    spans: dict[str, list[float]] = {name: [] for name in fits}
+    inside = dict.fromkeys(fits, 0)
+    for seed in seeds:
+        scene = build_scene(Setting.I, seed, Viewpoint.TRAINING, cameras)
+        world = SimWorld(scene, kinematics, profile, target=scene.target)
+        expert = ScriptedExpert(kinematics)
+        try:
+            expert.reset(scene.world, scene.target)
+        except PlanError:
+            continue
+        for _ in range(400):
+            target = expert.act(world.arm_position)
+            if expert.phase is Phase.DESCEND:
+                break
+            world.step(target)
+        camera = wrist_camera(scene, kinematics.flange_pose(scene.world.arm.q))
+        handle = scene.world.bag(scene.target).grasp_point[None]
+        pixel, _ = camera.project(handle)
+        for name, t in fits.items():
+            spans[name].extend(pixels_per_span(camera, t, handle).tolist())
+            col, row = t.to_policy(pixel)[0]
+            inside[name] += int(0 <= col < t.width and 0 <= row < t.height)
+    for name, t in fits.items():
+        got = np.asarray(spans[name])
+        print(
+            f"wrist {name:9s} 3 cm at the handle at the pre-grasp pose ({len(got)} scenes): "
+            f"{got.min():.1f}-{got.max():.1f} px; padding {100 * padding_fraction(t):.1f} %; "
+            f"handle in view in {inside[name]}"
+        )
 
 
 if __name__ == "__main__":
