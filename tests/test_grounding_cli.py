@@ -62,3 +62,28 @@ def test_vlm_backend_needs_local_weights(scene_png: tuple[Path, int], tmp_path: 
     assert ground_main([str(path), "the red bag", "--backend", "vlm"]) == 1
     missing = str(tmp_path / "nothing-here")
     assert ground_main([str(path), "the red bag", "--backend", "vlm", "--vlm", missing]) == 1
+
+
+def test_a_workspace_crop_grounds_on_its_own_grid(
+    scene_png: tuple[Path, int], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cueflow_rt.grounding.transform import PolicyImageTransform
+
+    path, tag = scene_png
+    instruction = f"Give me the bag with order number {tag}"
+    crop = ["--policy-size", "64x64", "--patch", "2", "-o", str(tmp_path / "c.png")]
+    roi = (242, 48, 672, 672)
+    for box in (None, roi):
+        extra = [] if box is None else ["--roi", ",".join(map(str, box))]
+        assert ground_main([str(path), instruction, *crop, *extra]) == 0
+        line = next(x for x in capsys.readouterr().out.splitlines() if "patch (row" in x)
+        centroid = line.split("(")[1].split(")")[0]
+        x, y = (float(v) for v in centroid.split(","))
+        row, col = PolicyImageTransform(1280, 720, 64, 64, 2, roi=box).patch_index((x, y))
+        assert f"patch (row {row}, col {col}) of 32x32" in line, box
+        if box is None:
+            letterboxed = (row, col)
+    assert (row, col) != letterboxed  # the cut moved the bag to another patch
+    # A box that leaves the frame is refused with the transform's own message.
+    assert ground_main([str(path), instruction, *crop, "--roi", "900,48,672,672"]) == 1
+    assert "outside the 1280x720 frame" in capsys.readouterr().out

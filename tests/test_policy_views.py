@@ -266,3 +266,15 @@ def test_bad_augmentation_settings_are_typed_errors(kwargs: dict[str, float]) ->
 def test_a_shift_of_half_the_image_is_refused() -> None:
     with pytest.raises(AugmentConfigError, match="leaves nothing"):
         random_shift(torch.zeros((1, 1, 3, 8, 8), dtype=torch.uint8), 4, _generator())
+
+
+def test_the_cue_peaks_where_the_cropped_policy_sees_the_object() -> None:
+    from cueflow_rt.grounding.cue import CueConfig, make_cue
+
+    mask = np.zeros((720, 1280), bool)
+    mask[380:420, 580:620] = True  # centred on (599.5, 399.5)
+    for roi in (None, ROI):
+        t = BaseConfig(third_person_roi=roi).image_transform(1280, 720)
+        cue = make_cue(t, mask, CueConfig())
+        peak = np.unravel_index(int(np.argmax(cue)), cue.shape)
+        assert (int(peak[0]), int(peak[1])) == t.patch_index((599.5, 399.5)), roi

@@ -28,6 +28,13 @@ def _size(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
+def _roi(text: str) -> tuple[int, int, int, int]:
+    parts = [int(v) for v in text.split(",")]
+    if len(parts) != 4:
+        raise argparse.ArgumentTypeError(f"--roi {text!r}: expected X,Y,W,H")
+    return parts[0], parts[1], parts[2], parts[3]
+
+
 def _backend(kind: str, vlm: Path | None, sam: Path | None) -> GroundingBackend:
     if kind == "offline":
         return OfflineBackend()
@@ -57,6 +64,13 @@ def ground_main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--policy-size", default="224x224", help="policy image WxH")
     parser.add_argument("--patch", type=int, default=14, help="policy patch size, px")
     parser.add_argument("--mode", choices=("letterbox", "crop", "stretch"), default="letterbox")
+    parser.add_argument(
+        "--roi",
+        type=_roi,
+        metavar="X,Y,W,H",
+        help="cut this box of the image first (a policy trained on the workspace crop: "
+        "sim.workspace.WORKSPACE_ROI is 242,48,672,672)",
+    )
     parser.add_argument("--backend", choices=("offline", "vlm"), default="offline")
     parser.add_argument("--vlm", type=Path, help="local Qwen3-VL-class model directory")
     parser.add_argument("--sam", type=Path, help="local SAM 2 directory (default: GrabCut)")
@@ -70,7 +84,7 @@ def ground_main(argv: Sequence[str] | None = None) -> int:
     try:
         width, height = _size(args.policy_size)
         transform = PolicyImageTransform(
-            image.shape[1], image.shape[0], width, height, args.patch, args.mode
+            image.shape[1], image.shape[0], width, height, args.patch, args.mode, args.roi
         )
     except ValueError as e:
         print(f"error: {e}")
