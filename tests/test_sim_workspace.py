@@ -3,6 +3,8 @@ holding every object a scene places, rendered directly exactly as the cut of the
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -125,3 +127,29 @@ def test_the_crop_gives_the_bags_more_pixels_and_no_padding(cameras: CameraSetup
     assert before.max() < 1.0 < 1.5 < after.min()
     assert padding_fraction(letterbox) == pytest.approx(1 - 36 / 64)
     assert padding_fraction(crop) == 0.0
+
+
+def test_a_cropped_corpus_records_its_views_and_remakes_its_cues_through_them(
+    tmp_path: Path,
+) -> None:
+    from cueflow_rt.grounding.cue import CueConfig, make_cue
+    from cueflow_rt.policy.errors import ViewConfigError
+    from cueflow_rt.sim.corpora import write_corpus
+    from cueflow_rt.sim.dataset import DemoDataset, JoinedDemoDataset, load_episode
+
+    cropped, plain = tmp_path / "cropped", tmp_path / "plain"
+    write_corpus("finetune", cropped, 1, progress=False, third_person_roi=WORKSPACE_ROI,
+                 wrist_fit="crop")  # fmt: skip
+    data = DemoDataset(cropped, cue_format="binary")
+    assert data.view_options == {"third_person_roi": list(WORKSPACE_ROI), "wrist_fit": "crop"}
+    mask = load_episode(cropped, 0)["target_mask"]
+    policy = BaseConfig(third_person_roi=WORKSPACE_ROI, wrist_fit="crop")
+    want = make_cue(policy.image_transform(1280, 720), mask, CueConfig(format="binary"))
+    np.testing.assert_array_equal(data[0]["cue"], want)
+    letterboxed = make_cue(BaseConfig().image_transform(1280, 720), mask, CueConfig("binary"))
+    assert not np.array_equal(want, letterboxed)
+    # Corpora of other views do not train one policy together.
+    write_corpus("finetune", plain, 1, progress=False)
+    assert DemoDataset(plain).view_options["third_person_roi"] is None
+    with pytest.raises(ViewConfigError, match="different views"):
+        JoinedDemoDataset([DemoDataset(cropped), DemoDataset(plain)])
