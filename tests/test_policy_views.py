@@ -278,3 +278,41 @@ def test_the_cue_peaks_where_the_cropped_policy_sees_the_object() -> None:
         cue = make_cue(t, mask, CueConfig())
         peak = np.unravel_index(int(np.argmax(cue)), cue.shape)
         assert (int(peak[0]), int(peak[1])) == t.patch_index((599.5, 399.5)), roi
+
+
+# ---- the command line ---------------------------------------------------------------------
+
+
+def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
+    from cueflow_rt import cli
+
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps({"stem_group_norm": True, "wrist_fit": "crop"}))
+    argv = [
+        "train", "base", "--tiny", "--model-config", str(config), "--dataset", "synthetic:2",
+        "--steps", "2", "--batch-size", "4", "--warmup-steps", "1", "--save-every", "2",
+        "--threads", "1", "--random-shift", "2", "--colour-jitter", "0.1",
+    ]  # fmt: skip
+    assert cli.main([*argv, "--out", str(tmp_path / "run")]) == 0
+    saved = load_base(tmp_path / "run").config
+    assert saved.stem_group_norm and saved.wrist_fit == "crop"
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--colour-jitter", "1.5"],
+        ["--random-shift", "-1"],
+        ["--visual-prompt", "--random-shift", "2"],
+    ],
+)
+def test_train_base_refuses_bad_or_unused_augmentation(
+    tmp_path: Path, flags: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cueflow_rt import cli
+
+    argv = ["train", "base", "--tiny", "--dataset", "synthetic:2", "--steps", "1",
+            "--threads", "1", "--out", str(tmp_path / "run")]  # fmt: skip
+    assert cli.main([*argv, *flags]) == 2
+    assert "cueflow train base:" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -298,6 +298,10 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
     dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
     try:
         augment = ImageAugmentConfig(args.random_shift, args.colour_jitter)
+        if augment.active and not isinstance(objective, FlowObjective):
+            # Another objective builds its own batches (the VP-VLA baseline draws on them).
+            raise AugmentConfigError("--random-shift and --colour-jitter apply to the flow "
+                                     "objective only")  # fmt: skip
         check_dataset_views(dataset, model_config)
     except (AugmentConfigError, ViewConfigError) as error:
         if main_rank:
