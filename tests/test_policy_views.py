@@ -246,9 +246,9 @@ def test_augmentation_off_leaves_the_batch_and_the_generator_alone() -> None:
     )
     g = _generator(3)
     state = g.get_state()
-    assert augmented(batch, ImageAugmentConfig(), g, 4) is batch
+    assert augmented(batch, ImageAugmentConfig(), g) is batch
     assert torch.equal(g.get_state(), state)
-    on = augmented(batch, ImageAugmentConfig(shift_px=4, colour_jitter=0.1), g, 4)
+    on = augmented(batch, ImageAugmentConfig(shift_px=4, colour_jitter=0.1), g)
     assert on.images.shape == batch.images.shape and not torch.equal(on.images, batch.images)
     assert torch.equal(on.state, batch.state) and torch.equal(on.actions, batch.actions)
     images, cue = augment_images(batch.images, ImageAugmentConfig(shift_px=2), _generator(), None)
@@ -316,3 +316,32 @@ def test_train_base_refuses_bad_or_unused_augmentation(
     assert cli.main([*argv, *flags]) == 2
     assert "cueflow train base:" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_train_adapter_runs_with_augmentation_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    from cueflow_rt.policy.train import train_base_main
+    from cueflow_rt.steer.train import train_adapter_main
+
+    run = ["--dataset", "synthetic:2", "--steps", "2", "--batch-size", "4", "--warmup-steps",
+           "1", "--save-every", "2", "--threads", "1"]  # fmt: skip
+    assert train_base_main([*run, "--tiny", "--out", str(tmp_path / "base")]) == 0
+    adapter = [*run, "--base", str(tmp_path / "base"), "--random-shift", "2"]
+    assert (
+        train_adapter_main([*adapter, "--colour-jitter", "0.1", "--out", str(tmp_path / "a")]) == 0
+    )
+    assert train_adapter_main([*adapter, "--colour-jitter", "2", "--out", str(tmp_path / "b")]) == 2
+
+
+def test_augmented_batches_move_the_cue_by_the_images_cells() -> None:
+    images = torch.zeros((4, 2, 3, 32, 32), dtype=torch.uint8)
+    images[:, 0, :, 16, 12] = 255
+    cue = torch.zeros((4, 8, 8))
+    cue[:, 4, 3] = 1.0
+    batch = Batch(images, torch.zeros(4, 7), torch.zeros(4, 8, 7), cue, torch.arange(4),
+                  ("a",) * 4, (None,) * 4)  # fmt: skip
+    out = augmented(batch, ImageAugmentConfig(shift_px=4), _generator(5))
+    for b in range(4):
+        _, xs = torch.nonzero(out.images[b, 0, 0] == 255, as_tuple=True)
+        cols = torch.arange(8.0)[None, :].expand(8, 8)
+        cx = float((out.cue[b] * cols).sum() / out.cue[b].sum())
+        assert cx == pytest.approx(3 + (int(xs[0]) - 12) / 4, abs=1e-5)  # 32 px / 8 cells

@@ -83,7 +83,7 @@ class FlowObjective:
         resuming: bool,
     ) -> ObjectiveParts:
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-            batch = augmented(batch, config.augment, g, model.config.cue_patch)
+            batch = augmented(batch, config.augment, g)
             return base_flow_loss(
                 model, tokenizer, batch, g, config.generic_prompt_prob, config.generic_prompt
             )
@@ -113,13 +113,13 @@ class BaseTrainConfig:
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
 
 
-def augmented(
-    batch: Batch, config: ImageAugmentConfig, generator: torch.Generator, cue_patch: int
-) -> Batch:
-    """The batch with its images (and the cue, with the third-person image) augmented; the
-    same batch when augmentation is off (no draws from the generator either)."""
+def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generator) -> Batch:
+    """The batch with its images (and the cue, with the third-person image: image pixels per
+    cue cell from the shapes) augmented; the same batch when augmentation is off (no draws from
+    the generator either)."""
     if not config.active:
         return batch
+    cue_patch = int(batch.images.shape[-1]) // max(int(batch.cue.shape[-1]), 1)
     images, cue = augment_images(batch.images, config, generator, batch.cue, cue_patch)
     return replace(batch, images=images, cue=batch.cue if cue is None else cue)
 
@@ -173,6 +173,24 @@ def train_base(
         stop_after=stop_after,
     )
     return model.eval()
+
+
+def add_augment_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--random-shift",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="training augmentation: pad each image by PX and cut it back at a random offset "
+        "(DrQ/RAD; 4 is their choice), per sample and camera; the cue moves with the "
+        "third-person image",
+    )
+    parser.add_argument(
+        "--colour-jitter",
+        type=float,
+        default=0.0,
+        help="training augmentation: scale brightness and contrast by up to this fraction",
+    )
 
 
 def check_dataset_views(dataset: Dataset[FlowSample], config: BaseConfig) -> None:
@@ -256,20 +274,7 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         help="training-time real-time chunking: weights of the delays d = 0, 1, ... steps (the "
         "first d actions given clean, no loss on them); with --init, fine-tunes that base so",
     )
-    parser.add_argument(
-        "--random-shift",
-        type=int,
-        default=0,
-        metavar="PX",
-        help="training augmentation: pad each image by PX and cut it back at a random offset "
-        "(DrQ/RAD; 4 is their choice), per sample and camera",
-    )
-    parser.add_argument(
-        "--colour-jitter",
-        type=float,
-        default=0.0,
-        help="training augmentation: scale brightness and contrast by up to this fraction",
-    )
+    add_augment_arguments(parser)
     for option in options:
         option.add_arguments(parser)
     args = parser.parse_args(argv)

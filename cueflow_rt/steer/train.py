@@ -39,6 +39,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cueflow_rt._rust import CueflowError
+from cueflow_rt.policy.augment import ImageAugmentConfig
 from cueflow_rt.policy.checkpoint import (
     CONFIG,
     WEIGHTS,
@@ -50,14 +51,20 @@ from cueflow_rt.policy.checkpoint import (
 from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
-from cueflow_rt.policy.errors import DistributedTrainingError
+from cueflow_rt.policy.errors import AugmentConfigError, DistributedTrainingError, ViewConfigError
 from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
 from cueflow_rt.policy.flow_loss import choose_instructions
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.loop import LoopConfig, run_loop
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.tokenizer import WordTokenizer
-from cueflow_rt.policy.train import add_loop_arguments, loop_config_from
+from cueflow_rt.policy.train import (
+    add_augment_arguments,
+    add_loop_arguments,
+    augmented,
+    check_dataset_views,
+    loop_config_from,
+)
 from cueflow_rt.steer.adapter import CueAdapter, load_adapter, save_adapter
 from cueflow_rt.steer.config import AdapterConfig, ModulationForm
 from cueflow_rt.steer.losses import same_target_mask
@@ -84,6 +91,9 @@ class AdapterTrainConfig:
     generic_prompt: str | None = None  # for samples without a deploy_instruction
     swap_prob: float = 0.0
     visual_mask_prob: float = 0.0
+    # Random shift and colour jitter of the images (policy/augment.py), the cue shifted with the
+    # third-person image so cue and pixels stay aligned; off by default.
+    augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)
 
 
 def nearest_neighbour_swap(
@@ -179,6 +189,7 @@ def train_adapter(
     adapter.train()
 
     def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        batch = augmented(batch, train_config.augment, g)
         return adapter_batch_loss(
             base, adapter, tokenizer, batch, g, train_config, num_visual_tokens
         )
@@ -255,6 +266,7 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
     parser.add_argument("--swap-prob", type=float, default=defaults.swap_prob)
     parser.add_argument("--visual-mask-prob", type=float, default=defaults.visual_mask_prob)
+    add_augment_arguments(parser)
     parser.add_argument(
         "--allow-base-change",
         action="store_true",
@@ -277,6 +289,12 @@ def _train_adapter_command(
 ) -> int:
     ranks = current_ranks()
     modulation: ModulationForm = args.modulation
+    try:
+        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter)
+    except AugmentConfigError as error:
+        if ranks.is_main:
+            print(f"cueflow train adapter: {error}", file=sys.stderr)
+        return 2
     train_config = AdapterTrainConfig(
         loop=loop_config_from(args, defaults.loop),
         weights=LossWeights(args.lambda_sp, args.lambda_res, args.lambda_reg),
@@ -289,6 +307,7 @@ def _train_adapter_command(
         generic_prompt=args.generic_prompt,
         swap_prob=args.swap_prob,
         visual_mask_prob=args.visual_mask_prob,
+        augment=augment,
     )
     base: TrainablePolicy
     tokenizer: TextTokenizer
@@ -306,6 +325,12 @@ def _train_adapter_command(
         builtin = load_base(base_dir, device)
         bc = builtin.config
         dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
+        try:
+            check_dataset_views(dataset, bc)  # the cue must sit where the base sees the bag
+        except ViewConfigError as error:
+            if ranks.is_main:
+                print(f"cueflow train adapter: {error}", file=sys.stderr)
+            return 2
         adapter_config = AdapterConfig.for_policy(
             builtin.spec, bc.cue_grid, modulation, dataset_cue_format(dataset)
         )
