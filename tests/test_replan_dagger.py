@@ -12,7 +12,13 @@ import pytest
 from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
 from cueflow_rt.sim.corpora import episode_spec
-from cueflow_rt.sim.dagger import DaggerConfig, load_part, write_dagger_corpus
+from cueflow_rt.sim.dagger import (
+    ChunkPolicy,
+    DaggerConfig,
+    load_part,
+    predictor_policy,
+    write_dagger_corpus,
+)
 from cueflow_rt.sim.dataset import DemoDataset
 from cueflow_rt.sim.expert import ScriptedExpert
 from cueflow_rt.sim.replan import ReplanningExpert
@@ -126,15 +132,21 @@ class _StillPolicy:
     def __init__(self) -> None:
         self.calls = 0
         self.resets = 0
+        self.cues: list[npt.NDArray[np.float32]] = []
 
     def reset(self) -> None:
         self.resets += 1
 
     def __call__(
-        self, views: npt.NDArray[np.uint8], state: npt.NDArray[np.float32], instruction: str
+        self,
+        views: npt.NDArray[np.uint8],
+        state: npt.NDArray[np.float32],
+        instruction: str,
+        cue: npt.NDArray[np.float32],
     ) -> npt.NDArray[np.float32]:
         self.calls += 1
         assert views.dtype == np.uint8 and views.shape[0] == 2
+        self.cues.append(cue)
         return np.repeat(state[None, :], 16, axis=0)
 
 
@@ -144,6 +156,9 @@ def test_dagger_corpus_labels_the_visited_states_and_resumes(tmp_path: Path) -> 
     policy = _StillPolicy()
     report = write_dagger_corpus(root, [SEED], policy, config=config, progress=False)
     assert report.rollouts == 1 and policy.calls == 3 and policy.resets == 1
+    # Every call gets the episode's cue (the one the corpus records), peaked on the cued bag.
+    assert all(np.array_equal(c, policy.cues[0]) for c in policy.cues)
+    assert policy.cues[0].max() > 0.5
     dataset = DemoDataset(root, horizon=16)
     assert len(dataset) == 24
     sample = dataset[10]
@@ -186,3 +201,28 @@ def test_a_shorter_horizon_reads_the_head_of_each_labelled_chunk(tmp_path: Path)
     assert np.array_equal(short[5]["actions"], full[5]["actions"][:8])
     longer = DemoDataset(root, horizon=20)[5]["actions"]
     assert np.array_equal(longer[16:], np.repeat(full[5]["actions"][-1:], 4, axis=0))
+
+
+def test_a_steered_driver_hears_the_deployment_prompt_and_follows_the_cue() -> None:
+    checkpoints = Path(__file__).resolve().parents[1] / "checkpoints"
+    steered = predictor_policy(checkpoints / "base", adapter=checkpoints / "adapter")
+    plain = predictor_policy(checkpoints / "base")
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 255, size=(2, 3, 64, 64), dtype=np.uint8)
+    state = np.zeros(7, dtype=np.float32)
+    left, right = np.zeros((16, 16), np.float32), np.zeros((16, 16), np.float32)
+    left[8, 3], right[8, 12] = 1.0, 1.0
+
+    def chunk(
+        policy: ChunkPolicy, instruction: str, cue: npt.NDArray[np.float32]
+    ) -> npt.NDArray[np.float32]:
+        policy.reset()
+        return np.asarray(policy(views, state, instruction, cue))
+
+    # Unsteered, the cue is ignored; steered, it moves the chunk and the words do not (the base
+    # hears the standardized command whatever the episode's instruction).
+    assert np.array_equal(chunk(plain, "pick the bag", left), chunk(plain, "pick the bag", right))
+    assert not np.allclose(
+        chunk(steered, "pick the bag", left), chunk(steered, "pick the bag", right)
+    )
+    assert np.array_equal(chunk(steered, "pick the bag", left), chunk(steered, "anything", left))

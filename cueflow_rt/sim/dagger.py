@@ -54,9 +54,14 @@ class ChunkPolicy(Protocol):
         rollouts ran before it, so a resumed collection equals an uninterrupted one)."""
 
     def __call__(
-        self, views: npt.NDArray[np.uint8], state: npt.NDArray[np.float32], instruction: str
+        self,
+        views: npt.NDArray[np.uint8],
+        state: npt.NDArray[np.float32],
+        instruction: str,
+        cue: npt.NDArray[np.float32],
     ) -> npt.ArrayLike:
-        """(cameras, 3, S, S) uint8 views, the (7,) state, the prompt -> (H, 7) targets."""
+        """(cameras, 3, S, S) uint8 views, the (7,) state, the episode's instruction and its
+        cue on the policy's patch grid -> (H, 7) targets. An unsteered policy ignores the cue."""
 
 
 PARTS = "parts"
@@ -113,7 +118,7 @@ def dagger_rollout(
                 chunk = label
                 expert_chunks += 1
             else:
-                chunk = np.asarray(policy(views, state.astype(np.float32), spec.instruction))
+                chunk = np.asarray(policy(views, state.astype(np.float32), spec.instruction, cue))
                 policy_chunks += 1
             pending = [np.asarray(a, dtype=np.float64) for a in chunk[: config.execution_horizon]]
         if world.step(pending.pop(0)).done:
@@ -267,14 +272,15 @@ def scene_seeds(corpus_root: Path) -> list[int]:
     return [int(e["seed"]) for e in read_episodes(corpus_root)]
 
 
-def predictor_policy(base: Path, seed: int = 0) -> ChunkPolicy:
-    """The base checkpoint as a ``ChunkPolicy`` (unsteered, one torch thread)."""
+def predictor_policy(base: Path, seed: int = 0, adapter: Path | None = None) -> ChunkPolicy:
+    """The base checkpoint as a ``ChunkPolicy`` (one torch thread): unsteered, or steered by
+    ``adapter`` as deployment steers it (the standardized command, the episode's cue)."""
     import torch
 
     from cueflow_rt.steer.predictor import ChunkPredictor
 
     torch.set_num_threads(1)
-    return _PredictorPolicy(ChunkPredictor.from_checkpoints(base, seed=seed))
+    return _PredictorPolicy(ChunkPredictor.from_checkpoints(base, adapter, seed=seed))
 
 
 class _PredictorPolicy:
@@ -289,14 +295,25 @@ class _PredictorPolicy:
         self.predictor.reset()
 
     def __call__(
-        self, views: npt.NDArray[np.uint8], state: npt.NDArray[np.float32], instruction: str
+        self,
+        views: npt.NDArray[np.uint8],
+        state: npt.NDArray[np.float32],
+        instruction: str,
+        cue: npt.NDArray[np.float32],
     ) -> npt.NDArray[np.float32]:
-        return self.predictor.predict(views, state, instruction)
+        if self.predictor.adapter is None:
+            return self.predictor.predict(views, state, instruction)
+        # Steered, the base hears the deployment prompt (the target descriptor removed: System 2
+        # passes it on so) and the adapter gets the cue: the states visited are Ours' states.
+        return self.predictor.predict(views, state, GENERIC_COMMAND, cue)
 
 
 def dagger_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cueflow_rt.sim.dagger", description=__doc__)
     parser.add_argument("--base", type=Path, required=True, help="the policy that drives")
+    parser.add_argument(
+        "--adapter", type=Path, help="steer the driving base with this adapter and the cue"
+    )
     parser.add_argument(
         "--scenes-from", type=Path, required=True, help="a corpus whose scene seeds to roll out"
     )
@@ -313,7 +330,7 @@ def dagger_main(argv: list[str] | None = None) -> int:
     report = write_dagger_corpus(
         args.out,
         scene_seeds(args.scenes_from),
-        predictor_policy(args.base, args.seed),
+        predictor_policy(args.base, args.seed, args.adapter),
         rollouts=args.rollouts,
         config=config,
         progress=not args.no_progress,
