@@ -188,6 +188,7 @@ def harness(
     time_limit: float = 60.0,
     backoff: Backoff | None = None,
     execution_horizon: int = 1,
+    rtc_method: str | None = None,
 ) -> Harness:
     """A loop over the fakes; by default it asks every action step (``execution_horizon`` 1)."""
     clock = FakeClock()
@@ -197,7 +198,11 @@ def harness(
     guard = StallGuard(arm, 0.2, clock())
     contract = ServerContract(SIZE, HORIZON, "sim", execution_horizon)
     config = LoopConfig(
-        "Give me the bag with order number 2", "t1", rtc=rtc, episode_time_limit_s=time_limit
+        "Give me the bag with order number 2",
+        "t1",
+        rtc=rtc,
+        episode_time_limit_s=time_limit,
+        rtc_method=rtc_method,
     )
     loop = ObservationLoop(
         link, arm, guard, cameras, states, config, contract,

@@ -196,6 +196,8 @@ def test_report_structure_table_and_plots(tmp_path: Path) -> None:
     assert "| 40 | rtc | 5 (5, 0) |" in table and "| limits | 0 | - |" in table
     assert "40 ms, rtc: 0 steps with nothing planned (underruns + idle) (0): met" in table
     assert "| 7 (+0) |" in table  # sync's underruns, no idle steps
+    assert rtc["boundary_jerk"]["n"] == 0  # no chunk was accepted into a plan: nothing read
+    assert "| - / - (-) | - |" in table
     assert e2e.main(["--render", str(tmp_path / "out")]) == 0  # from the saved files alone
     for png in ("latency_hist.png", "tick_jitter_hist.png"):
         assert (tmp_path / "out" / png).stat().st_size > 0
@@ -212,3 +214,15 @@ def test_bad_options_are_typed_errors() -> None:
         e2e.Options(adapter=Path("a")).check()
     with pytest.raises(SystemExit):
         e2e.main(["--cycles", "0", "--bus", "virtual"])
+
+
+def test_trained_and_guided_modes_name_their_method_and_record_the_plan() -> None:
+    for mode in ("trained", "guided"):
+        seg, sent = run_loop(mode)
+        with_leftover = [o for o in sent if "rtc/leftover" in o]
+        assert with_leftover and all(o["rtc/method"] == mode for o in with_leftover)
+        assert not any("rtc/method" in o for o in sent if "rtc/leftover" not in o)
+        accepted = [c for c in seg.chunks if c.status == "accepted"]
+        assert len(seg.plan.boundaries) == len(accepted)
+    seg, sent = run_loop("rtc")  # the server's declared method: none named
+    assert not any("rtc/method" in o for o in sent)

@@ -53,6 +53,7 @@ class Scripted:
     def __init__(self) -> None:
         self.start: npt.NDArray[np.float32] | None = None
         self.calls: list[tuple[str, int, int, npt.NDArray[np.float32] | None]] = []
+        self.methods: list[str | None] = []  # the method each RTC request named
 
     def begin(self, scene: Scene, first_frame: object, instruction: str) -> str | None:
         return None
@@ -78,8 +79,10 @@ class Scripted:
         leftover: npt.NDArray[np.float32],
         delay_steps: int,
         execution_horizon: int,
+        method: str | None = None,
     ) -> npt.NDArray[np.float32]:
         self.calls.append(("rtc", delay_steps, execution_horizon, leftover.copy()))
+        self.methods.append(method)
         return self._chunk(state)
 
 
@@ -214,3 +217,37 @@ def test_sweep_report_and_cli(recorder: Recorder, tmp_path: Path) -> None:
     saved = json.loads((tmp_path / "out" / "results.json").read_text())
     assert saved["horizon"] == H and len(saved["cells"]) == 4
     assert (tmp_path / "out" / "table.md").read_text().startswith("Delivery success")
+
+
+@pytest.mark.parametrize("method", ["guided", "trained"])
+def test_a_named_method_reaches_every_rtc_request(recorder: Recorder, method: str) -> None:
+    scripted = Scripted()
+    settings = LatencySettings(80.0, rtc=True, execution_horizon=6, max_steps=14, rtc_method=method)
+    ep = run_latency_episode(scene(), scripted, recorder, "give me the black bag", settings,
+                             horizon=H)  # fmt: skip
+    assert ep.rtc_chunks == ep.chunks - 1 > 0
+    assert scripted.methods == [method] * ep.rtc_chunks
+
+
+def test_trained_mode_samples_with_the_prefix_and_guided_mode_with_guidance(
+    recorder: Recorder,
+) -> None:
+    torch.manual_seed(0)
+    predictor = ChunkPredictor(CueflowVLA(tiny_base_config(rtc_prefix_delays=(1.0, 1.0, 1.0))))
+    guided_calls = {"n": 0}
+    original = predictor.sampler._sample_guided
+
+    def counted(*args: object, **kwargs: object) -> torch.Tensor:
+        guided_calls["n"] += 1
+        return original(*args, **kwargs)  # type: ignore[arg-type]
+
+    predictor.sampler._sample_guided = counted  # type: ignore[method-assign]
+    method = PredictorMethod(predictor)
+    for mode, expect_guided in (("trained", False), ("guided", True)):
+        guided_calls["n"] = 0
+        settings = LatencySettings(80.0, rtc=True, execution_horizon=6, max_steps=10,
+                                   rtc_method=mode)  # fmt: skip
+        ep = run_latency_episode(scene(1), method, recorder, "give me the black bag", settings,
+                                 horizon=H)  # fmt: skip
+        assert ep.rtc_chunks == 2
+        assert guided_calls["n"] == (ep.rtc_chunks if expect_guided else 0)

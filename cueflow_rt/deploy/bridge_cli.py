@@ -63,6 +63,9 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
                    help="accept a checkpoint trained in simulation on a real arm")  # fmt: skip
     p.add_argument("--horizon", type=int, help="refuse a server whose horizon differs")
     p.add_argument("--rtc", action="store_true", help="send real-time chunking inputs")
+    p.add_argument("--rtc-method", choices=("guided", "trained"),
+                   help="real-time chunking (implies --rtc) honoured this way (default: the server's "
+                        "declared rtc_mode; refused where the server does not offer it)")  # fmt: skip
     p.add_argument("--execution-horizon", type=int,
                    help="actions executed from each chunk before the next observation "
                         "(default: the server's, its checkpoint's)")  # fmt: skip
@@ -115,7 +118,7 @@ def _run(args: argparse.Namespace) -> int:
     base = SimulatedBase(max(1, round(args.base_drive * profile.rates.command_hz)))
     checker = ServerChecker(
         profile,
-        RobotExpectation(horizon=args.horizon),
+        RobotExpectation(horizon=args.horizon, rtc_method=args.rtc_method),
         allow_sim_checkpoint=args.allow_sim_checkpoint,
     )
     link = ClientLink(args.server, api_key=args.api_key)
@@ -160,7 +163,8 @@ def _run(args: argparse.Namespace) -> int:
             action_hz=profile.rates.action_hz,
             request_timeout_s=args.request_timeout,
             episode_time_limit_s=args.time_limit,
-            rtc=args.rtc,
+            rtc=args.rtc or args.rtc_method is not None,  # a method asks for RTC
+            rtc_method=args.rtc_method,
             execution_horizon=args.execution_horizon,
         )
         session = TaskSession(arm, link, checker, contract, cameras, config, judge,

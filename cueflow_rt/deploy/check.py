@@ -8,7 +8,10 @@ operator pins one. The execution horizon ``s`` (steps of each chunk executed bef
 observation) is the one the server declares, the one its checkpoint was trained and evaluated
 with, or ``horizon // 2`` from a server that declares none. The observations: the server must
 accept what this bridge sends (its cameras as ``(cameras, S, S, 3)`` uint8, the 7-value state,
-the prompt and the task id).
+the prompt and the task id). Real-time chunking: a bridge that names a method (``guided`` or
+``trained``) needs a server that lists it in its ``rtc_modes`` (a base trained with committed
+prefixes offers both, any other ``guided`` only); one that names none gets the server's
+``rtc_mode``.
 
 A checkpoint trained in simulation is refused on a real arm unless the operator overrides it.
 A profile counts as emulated only when its name says so *and* its CAN interface reaches no
@@ -39,6 +42,7 @@ class RobotExpectation:
     state_dim: int = 7
     min_horizon: int = 4
     horizon: int | None = None  # pinned by the operator: the server's must equal it
+    rtc_method: str | None = None  # real-time chunking asked of the server; None: its default
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ class ServerContract:
     horizon: int
     trained_in: str
     execution_horizon: int = 1  # 1: a new observation every action step
+    rtc_mode: str = "guided"  # what a real-time-chunking request without a method gets
 
 
 def is_real_arm(profile: ArmProfile) -> bool:
@@ -79,6 +84,11 @@ def check_server(
     if not 1 <= execution_horizon <= action.horizon:
         problems.append(f"execution_horizon: server declares {execution_horizon}, "
                         f"outside 1..{action.horizon}")  # fmt: skip
+    rtc_mode = str(action.extras.get("rtc_mode", "guided"))
+    offered = [str(m) for m in action.extras.get("rtc_modes", [rtc_mode])]
+    if want.rtc_method is not None and want.rtc_method not in offered:
+        problems.append(f"rtc: the bridge asks for {want.rtc_method!r} real-time chunking, "
+                        f"the server offers {offered}")  # fmt: skip
     image_size = _check_observation(observation, want, problems)
     if problems:
         raise ServerSpecMismatchError(
@@ -90,7 +100,8 @@ def check_server(
             f"drives a real arm ({profile.can.interface}/{profile.can.channel}); pass "
             "--allow-sim-checkpoint to run it anyway"
         )
-    return ServerContract(image_size, action.horizon, action.trained_in, execution_horizon)
+    chosen = want.rtc_method or rtc_mode
+    return ServerContract(image_size, action.horizon, action.trained_in, execution_horizon, chosen)
 
 
 def _check_observation(spec: ObservationSpec, want: RobotExpectation, problems: list[str]) -> int:

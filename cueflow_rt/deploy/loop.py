@@ -118,6 +118,7 @@ class LoopConfig:
     first_request_timeout_s: float = 20.0  # grounding and a cold policy
     episode_time_limit_s: float = 60.0
     rtc: bool = False
+    rtc_method: str | None = None  # "guided" or "trained" (with rtc); None: the server's
     execution_horizon: int | None = None  # s; None: the server's (its checkpoint's) value
     arrive_tolerance_rad: float = 0.03
     settle_timeout_s: float = 3.0  # after the return path ends
@@ -132,6 +133,8 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be positive and finite, got {value}")
         if not self.task_id:
             raise ValueError("LoopConfig.task_id must not be empty")
+        if self.rtc_method not in (None, "guided", "trained"):
+            raise ValueError(f"LoopConfig.rtc_method is guided or trained, got {self.rtc_method!r}")
         if self.execution_horizon is not None and self.execution_horizon < 1:
             raise ValueError(f"LoopConfig.execution_horizon must be at least 1, "
                              f"got {self.execution_horizon}")  # fmt: skip
@@ -256,7 +259,10 @@ class ObservationLoop:
 
     def _scheduler_config(self) -> SchedulerConfig:
         mode = Mode.RTC if self.config.rtc else Mode.ASYNC
-        return SchedulerConfig(self.contract.horizon, self.execution_horizon, mode)
+        method = self.config.rtc_method if self.config.rtc else None
+        return SchedulerConfig(
+            self.contract.horizon, self.execution_horizon, mode, rtc_method=method
+        )
 
     def _note_flushes(self) -> None:
         """A stall flush (the tick's guard) or a pause since last seen voids the replies in

@@ -19,10 +19,16 @@ code as on the robot.
   horizon of the scheduler's request, read back as the server reads them
   (:func:`~cueflow_rt.runtime.rtc_fields.rtc_request`). Where nothing is planned (the first chunk
   of an episode, or after the plan ran out) the chunk is a plain one: there is nothing to inpaint.
+* ``guided``: as ``rtc``, always with inference-time guidance (a vector-Jacobian product per flow
+  step), whatever the base was trained for.
+* ``trained``: training-time real-time chunking: the leftover's first ``d`` rows are the clean
+  prefix (flow time 0 there) of a base trained with committed prefixes
+  (``BaseConfig.rtc_prefix_delays``), no guidance; refused for a base trained without them.
 * ``naive``: the plain chunk replaces the plan; its first ``d`` actions are stale and dropped.
 
 The inference time is a parameter (``--infer-ms``, default 25 ms: ``cueflow bench policy``'s
-chunk p50 on one thread), not measured here, so runs are reproducible. Each episode records
+chunk p50 on one thread; ``--guided-infer-ms`` for the ``guided`` cells, whose guidance costs
+more), not measured here, so runs are reproducible. Each episode records
 which chunk and which of its rows every executed step came from.
 """
 
@@ -42,6 +48,7 @@ import numpy.typing as npt
 from cueflow_rt._rust import ChunkQueue, CueflowError
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
+    RTC_METHODS,
     Arrival,
     ChunkScheduler,
     Mode,
@@ -54,7 +61,15 @@ from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.sim.world import SimWorld
 
-MODES = ("rtc", "naive")
+MODES = ("rtc", "naive", "guided", "trained")
+# Per mode: whether requests carry real-time chunking, and the method they name (None: the
+# base's own, what its server would declare).
+MODE_RTC: dict[str, tuple[bool, str | None]] = {
+    "rtc": (True, None),
+    "naive": (False, None),
+    "guided": (True, "guided"),
+    "trained": (True, "trained"),
+}
 
 
 class LatencyConfigError(CueflowError, ValueError):
@@ -69,8 +84,12 @@ class LatencySettings:
     execution_horizon: int = 8  # s: the next observation goes out s - d steps after one
     action_hz: float = 15.0
     max_steps: int = 400
+    rtc_method: str | None = None  # "guided" or "trained" (rtc only); None: the base's
 
     def __post_init__(self) -> None:
+        if self.rtc_method is not None and (not self.rtc or self.rtc_method not in RTC_METHODS):
+            raise LatencyConfigError(f"rtc_method is one of {RTC_METHODS} with rtc on, "
+                                     f"got {self.rtc_method!r}")  # fmt: skip
         for name in ("round_trip_ms", "infer_ms"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -121,6 +140,7 @@ class LatencyMethod(Protocol):
         leftover: npt.NDArray[np.float32],
         delay_steps: int,
         execution_horizon: int,
+        method: str | None = None,
     ) -> npt.NDArray[np.float32]: ...
 
 
@@ -177,6 +197,7 @@ class PredictorMethod:
         leftover: npt.NDArray[np.float32],
         delay_steps: int,
         execution_horizon: int,
+        method: str | None = None,
     ) -> npt.NDArray[np.float32]:
         from cueflow_rt.steer.rtc_predict import predict_rtc
 
@@ -190,7 +211,20 @@ class PredictorMethod:
             leftover,
             delay_steps,
             execution_horizon,
+            method=method,
         )
+
+    def check_modes(self, modes: list[str]) -> None:
+        """LatencyConfigError when a mode names a method this base cannot sample with."""
+        from cueflow_rt.steer.rtc_predict import RtcRequestError, check_rtc_method
+
+        for mode in modes:
+            method = MODE_RTC.get(mode, (False, None))[1]
+            if method is not None:
+                try:
+                    check_rtc_method(self.predictor, method)
+                except RtcRequestError as error:
+                    raise LatencyConfigError(f"mode {mode}: {error}") from error
 
 
 @dataclass
@@ -234,7 +268,10 @@ def run_latency_episode(
     world = SimWorld(scene, recorder.kinematics, recorder.profile, rules=recorder.config.rules)
     queue = ChunkQueue(world.arm_position.astype(np.float32))
     mode = Mode.RTC if settings.rtc else Mode.ASYNC
-    scheduler = ChunkScheduler(SchedulerConfig(horizon, settings.execution_horizon, mode))
+    config = SchedulerConfig(
+        horizon, settings.execution_horizon, mode, rtc_method=settings.rtc_method
+    )
+    scheduler = ChunkScheduler(config)
     source: dict[int, tuple[int, int]] = {}  # planned step -> (chunk, row)
     # (arrives at step, request, chunk index, chunk): the scheduler keeps one in flight
     pending: tuple[int, Request, int, npt.NDArray[np.float32]] | None = None
@@ -268,8 +305,9 @@ def run_latency_episode(
             rtc = rtc_request(dict(request.fields))  # what a server would read from it
             if rtc is not None:
                 actions = method.chunk_rtc(
-                    images, state, rtc.leftover, rtc.delay_steps, rtc.execution_horizon
-                )
+                    images, state, rtc.leftover, rtc.delay_steps, rtc.execution_horizon,
+                    rtc.method,
+                )  # fmt: skip
                 rtc_chunks += 1
             else:
                 actions = method.chunk(images, state)
@@ -333,8 +371,10 @@ def sweep(
     execution_horizon: int = 8,
     max_steps: int = 400,
     viewpoint: str = "training",
+    guided_infer_ms: float | None = None,
 ) -> dict[str, object]:
-    """Every (mode, delay) cell on the same seeded scenes; a JSON-able report."""
+    """Every (mode, delay) cell on the same seeded scenes; a JSON-able report.
+    ``guided_infer_ms`` is the ``guided`` cells' inference time (default ``infer_ms``)."""
     from cueflow_rt.eval.stats import wilson
     from cueflow_rt.grounding.templates import prompt_for
     from cueflow_rt.sim.scene import Setting, Viewpoint
@@ -348,8 +388,8 @@ def sweep(
     cells: list[dict[str, object]] = []
     # Check every cell's settings before the first episode runs.
     grid = [
-        (mode, delay, LatencySettings(delay, infer_ms, mode == "rtc", execution_horizon,
-                                      max_steps=max_steps))
+        (mode, delay, settings_for(mode, delay, infer_ms, guided_infer_ms, execution_horizon,
+                                    max_steps))
         for mode in modes for delay in delays_ms
     ]  # fmt: skip
     for _, _, cell_settings in grid:
@@ -372,6 +412,7 @@ def sweep(
             {
                 "mode": mode,
                 "round_trip_ms": delay,
+                "infer_ms": cell_settings.infer_ms,
                 "delay_steps": cell_settings.delay_steps,
                 "launch_every": cell_settings.launch_every(horizon),
                 "successes": rate.successes,
@@ -393,6 +434,7 @@ def sweep(
         "episodes": episodes,
         "first_seed": first_seed,
         "infer_ms": infer_ms,
+        "guided_infer_ms": guided_infer_ms if guided_infer_ms is not None else infer_ms,
         "execution_horizon": execution_horizon,
         "max_steps": max_steps,
         "horizon": horizon,
@@ -400,12 +442,28 @@ def sweep(
     }
 
 
+def settings_for(
+    mode: str,
+    round_trip_ms: float,
+    infer_ms: float,
+    guided_infer_ms: float | None,
+    execution_horizon: int,
+    max_steps: int,
+) -> LatencySettings:
+    """One cell's settings: the mode's real-time chunking and its inference time."""
+    rtc, method = MODE_RTC[mode]
+    infer = guided_infer_ms if mode == "guided" and guided_infer_ms is not None else infer_ms
+    return LatencySettings(round_trip_ms, infer, rtc, execution_horizon, max_steps=max_steps,
+                           rtc_method=method)  # fmt: skip
+
+
 def markdown(report: dict[str, object]) -> str:
     cells = report["cells"]
     assert isinstance(cells, list)
     lines = [
         f"Delivery success vs injected round trip, setting {report['setting']}, "
-        f"{report['episodes']} episodes per cell, inference {report['infer_ms']} ms assumed, "
+        f"{report['episodes']} episodes per cell, inference {report['infer_ms']} ms assumed "
+        f"({report.get('guided_infer_ms', report['infer_ms'])} ms for guided), "
         f"H = {report['horizon']}.",
         "",
         "| mode | round trip ms | delay steps | launch every | success | Wilson 95 % "
@@ -445,6 +503,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--viewpoint", default="training")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--infer-ms", type=float, default=25.0)
+    parser.add_argument(
+        "--guided-infer-ms", type=float, help="the guided cells' (default: --infer-ms)"
+    )
     parser.add_argument("--execution-horizon", type=int, help="default: the base's")
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("runs/latency_success"))
@@ -475,6 +536,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     try:
+        method.check_modes(modes)
         report = sweep(
             method,
             recorder,
@@ -488,6 +550,7 @@ def main(argv: list[str] | None = None) -> int:
             execution_horizon=args.execution_horizon or c.execution_horizon,
             max_steps=args.max_steps,
             viewpoint=args.viewpoint,
+            guided_infer_ms=args.guided_infer_ms,
         )
     except LatencyConfigError as error:
         parser.error(str(error))
@@ -508,6 +571,7 @@ __all__ = [
     "PredictorMethod",
     "main",
     "run_latency_episode",
+    "settings_for",
     "sweep",
 ]
 

@@ -13,6 +13,10 @@ them (``cueflow serve`` and the benchmark's server alike).
 * ``rtc/execution_horizon`` (int, optional): ``s``; default ``max(1, d)``, as a client that asks
   every action step executes about ``d`` steps of a chunk before the next replaces it. Clipped
   into ``[max(1, d), H - d]`` by :func:`~cueflow_rt.steer.rtc_predict.rtc_bounds`.
+* ``rtc/method`` (text, optional): ``guided`` (inference-time guidance onto the leftover) or
+  ``trained`` (the leftover given as the clean prefix a base trained with committed prefixes
+  expects; no guidance). Default: the server's declared ``rtc_mode``; a server refuses a method
+  its base was not trained for (its action spec lists ``rtc_modes``).
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ __all__ = ["RTC_ARRAYS", "RTC_KEYS", "RtcRequest", "rtc_request"]
 
 LEFTOVER = "rtc/leftover"
 RTC_ARRAYS = {LEFTOVER: FieldSpec((-1, 7), "float32")}
-RTC_KEYS = (LEFTOVER, "rtc/real_steps", "rtc/delay_steps", "rtc/execution_horizon")
+METHOD = "rtc/method"
+RTC_KEYS = (LEFTOVER, "rtc/real_steps", "rtc/delay_steps", "rtc/execution_horizon", METHOD)
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,6 +42,7 @@ class RtcRequest:
     leftover: npt.NDArray[np.float32]  # (n, 7) the real plan, raw units, unpadded
     delay_steps: int
     execution_horizon: int
+    method: str | None = None  # "guided" or "trained"; None: the server's declared mode
 
 
 def rtc_request(obs: dict[str, Any]) -> RtcRequest | None:
@@ -53,7 +59,10 @@ def rtc_request(obs: dict[str, Any]) -> RtcRequest | None:
         raise ObservationError(f"rtc/real_steps: expected 1..{len(leftover)}, got {real}")
     delay = _int_field(obs, "rtc/delay_steps", None)
     horizon = _int_field(obs, "rtc/execution_horizon", max(1, delay))
-    return RtcRequest(np.array(leftover[:real]), delay, horizon)
+    method = obs.get(METHOD)
+    if method is not None and not isinstance(method, str):
+        raise ObservationError(f"{METHOD}: expected text, got {type(method).__name__}")
+    return RtcRequest(np.array(leftover[:real]), delay, horizon, method)
 
 
 def _int_field(obs: dict[str, Any], key: str, default: int | None) -> int:

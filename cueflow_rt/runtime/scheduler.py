@@ -29,6 +29,8 @@ The rules, and why (docs/queue.md, "One scheduler"):
   ``[max(1, d), H - d]``. That is the paper's ``s``: the steps the plan's chunk has run since its
   observation, so its guidance ramp ends exactly where the real leftover ends and never pulls
   toward padding. It holds whatever the cadence (the bridge's ``s - d``, or one chunk a step).
+  With ``rtc_method`` set (``guided`` or ``trained``) the request names how the server must
+  honour it (``rtc/method``); unset, the server's declared ``rtc_mode`` applies.
 * **Flush.** A flush (a stall, a pause, a reset) makes every reply then in flight void: the
   queue already refuses chunks stamped before it, but not one captured in the very step of the
   flush, which carries the same stamp as a fresh one; the scheduler's generation catches it.
@@ -66,6 +68,9 @@ class Mode(enum.Enum):
     RTC = "rtc"  # as async, each request carrying the plan it must continue
 
 
+RTC_METHODS = ("guided", "trained")  # as the server's rtc/method reads them
+
+
 class Arrival(enum.Enum):
     PUSH = "push"  # hand the chunk to the queue
     DISCARDED_STALE = "discarded_stale"  # captured before a flush: never queued
@@ -77,6 +82,7 @@ class SchedulerConfig:
     execution_horizon: int  # s: rows of each chunk the policy was evaluated executing
     mode: Mode = Mode.ASYNC
     max_in_flight: int = 1
+    rtc_method: str | None = None  # "guided" or "trained" (RTC only); None: the server's
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -86,6 +92,14 @@ class SchedulerConfig:
                                  f"got {self.execution_horizon}")  # fmt: skip
         if self.max_in_flight < 1:
             raise SchedulerError(f"max_in_flight must be at least 1, got {self.max_in_flight}")
+        if self.rtc_method is not None and (
+            self.mode is not Mode.RTC or self.rtc_method not in RTC_METHODS
+        ):
+            raise SchedulerError(f"rtc_method is one of {RTC_METHODS} and needs the rtc mode, "
+                                 f"got {self.rtc_method!r} in {self.mode.value}")  # fmt: skip
+
+
+RequestField = npt.NDArray[np.float32] | np.int64 | str
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,13 +109,13 @@ class Request:
     seq: int
     k_obs: int
     generation: int
-    fields: dict[str, npt.NDArray[np.float32] | np.int64] = field(default_factory=dict)
+    fields: dict[str, RequestField] = field(default_factory=dict)
 
     @property
     def rtc_delay(self) -> int:
         """The ``d`` this request asked for; -1 when it carries no real-time chunking."""
         value = self.fields.get("rtc/delay_steps")
-        return -1 if value is None else int(value)
+        return -1 if value is None or isinstance(value, str) else int(value)
 
 
 def rtc_execution_horizon(horizon: int, real_steps: int, delay: int) -> int:
@@ -162,7 +176,7 @@ class ChunkScheduler:
         h = self.config.horizon
         leftover = queue.leftover(pad_to=h)
         k_obs = int(leftover.start_step)
-        fields: dict[str, npt.NDArray[np.float32] | np.int64] = {}
+        fields: dict[str, RequestField] = {}
         if self.config.mode is Mode.RTC and self._skip_rtc:
             self._skip_rtc = False
         elif self.config.mode is Mode.RTC and leftover.real_steps > 0:
@@ -174,6 +188,8 @@ class ChunkScheduler:
                 "rtc/delay_steps": np.int64(delay),
                 "rtc/execution_horizon": np.int64(rtc_execution_horizon(h, real, delay)),
             }
+            if self.config.rtc_method is not None:
+                fields["rtc/method"] = self.config.rtc_method
         request = Request(self._seq, k_obs, self.generation, fields)
         self._seq += 1
         self._in_flight[request.seq] = request

@@ -42,7 +42,13 @@ from cueflow_rt.runtime.spec import (
 )
 from cueflow_rt.steer.adapter import cue_config_for
 from cueflow_rt.steer.predictor import ChunkPredictor
-from cueflow_rt.steer.rtc_predict import RtcRequestError, predict_rtc
+from cueflow_rt.steer.rtc_predict import (
+    RtcRequestError,
+    check_rtc_method,
+    default_rtc_method,
+    predict_rtc,
+    supported_rtc_methods,
+)
 
 LOCAL_CLIENT = "local"  # the client of in-process calls to infer()
 
@@ -109,7 +115,9 @@ class CueSteeredPolicy:
                 "rtc_inputs": list(RTC_KEYS),  # accepted, optional: see runtime.rtc_fields
                 # "trained": the base was trained with committed prefixes of these delay weights
                 # (the leftover becomes the prefix, no guidance); "guided": inference-time RTC.
-                "rtc_mode": "trained" if self._config.rtc_prefix_delays else "guided",
+                # The default a request without rtc/method gets, and every method it may ask.
+                "rtc_mode": default_rtc_method(predictor),
+                "rtc_modes": list(supported_rtc_methods(predictor)),
                 "rtc_prefix_delays": list(self._config.rtc_prefix_delays),
             },
         )
@@ -120,6 +128,7 @@ class CueSteeredPolicy:
 
     def infer_for(self, client: Hashable, obs: dict[str, Any]) -> dict[str, Any]:
         rtc = rtc_request(obs)  # checked before System 2 runs: a bad request costs nothing
+        method = None if rtc is None else self._rtc_method(rtc)
         done = _task_done(obs)
         task_id = str(obs["task/id"])
         if "task/first_frame" in obs:
@@ -138,7 +147,17 @@ class CueSteeredPolicy:
             "cue": cue,
             "grounding": {"status": "ready", "prompt": task.prompt, "label": task.label},
             "rtc": rtc is not None,
+            "rtc_method": method,  # "guided" or "trained" where it took the RTC path
         }
+
+    def _rtc_method(self, rtc: RtcRequest) -> str:
+        """The method a request gets: the one it asks for, else the declared default."""
+        if rtc.method is None:
+            return default_rtc_method(self.predictor)
+        try:
+            return check_rtc_method(self.predictor, rtc.method)
+        except RtcRequestError as error:
+            raise ObservationError(str(error)) from error
 
     def forget(self, client: Hashable) -> None:
         """Drops a client's tasks (its connection ended)."""
@@ -162,7 +181,8 @@ class CueSteeredPolicy:
             return self.predictor.predict(images, state, prompt, cue, layout="hwc")
         try:
             actions = predict_rtc(self.predictor, images, state, prompt, cue, rtc.leftover,
-                                  rtc.delay_steps, rtc.execution_horizon, layout="hwc")  # fmt: skip
+                                  rtc.delay_steps, rtc.execution_horizon, layout="hwc",
+                                  method=rtc.method)  # fmt: skip
         except RtcRequestError as error:
             raise ObservationError(str(error)) from error
         self.rtc_chunks += 1

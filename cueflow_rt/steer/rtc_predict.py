@@ -11,10 +11,13 @@ A base trained with committed prefixes (``BaseConfig.rtc_prefix_delays``: traini
 chunking) gets the leftover's first ``delay_steps`` rows as its clean prefix instead
 (:class:`~cueflow_rt.steer.rtc.CommittedPrefix`): no guidance, so a chunk costs what plain
 sampling costs. Policies trained without prefixes (LeRobot ones, our older bases) keep the
-guidance.
+guidance; a base trained with prefixes can still be guided (``method="guided"``), which is how
+the benchmarks compare the two on one set of weights.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -28,6 +31,33 @@ from cueflow_rt.steer.sampling import SteerOptions
 
 class RtcRequestError(CueflowError, ValueError):
     """A real-time-chunking request that cannot be honoured (shapes, d/s out of range)."""
+
+
+RtcMethod = Literal["guided", "trained"]
+RTC_METHODS: tuple[RtcMethod, ...] = ("guided", "trained")
+
+
+def default_rtc_method(predictor: ChunkPredictor) -> RtcMethod:
+    """What a base was trained for: ``trained`` (committed prefixes) or ``guided``."""
+    return "trained" if predictor.base.config.rtc_prefix_delays else "guided"
+
+
+def supported_rtc_methods(predictor: ChunkPredictor) -> tuple[RtcMethod, ...]:
+    """Guidance works on any flow policy; a committed prefix only on one trained with them."""
+    return RTC_METHODS if predictor.base.config.rtc_prefix_delays else ("guided",)
+
+
+def check_rtc_method(predictor: ChunkPredictor, method: str) -> RtcMethod:
+    """``method`` if this base can sample with it; RtcRequestError if not."""
+    for known in supported_rtc_methods(predictor):
+        if method == known:
+            return known
+    if method in RTC_METHODS:
+        raise RtcRequestError(
+            "real-time chunking 'trained' needs a base trained with committed prefixes "
+            "(BaseConfig.rtc_prefix_delays); this one was not: ask for 'guided'"
+        )
+    raise RtcRequestError(f"unknown real-time-chunking method {method!r}; one of {RTC_METHODS}")
 
 
 def rtc_bounds(horizon: int, delay_steps: int, execution_horizon: int) -> int:
@@ -56,11 +86,16 @@ def predict_rtc(
     layout: ImageLayout = "chw",
     strength: float | None = None,
     max_guidance: float = 5.0,
+    method: str | None = None,
 ) -> npt.NDArray[np.float32]:
     """As ``predictor.predict``, inpainted onto ``leftover`` ((n, 7) raw units, the plan for
     steps ``k_obs, k_obs + 1, ...``) with ``delay_steps`` frozen; ``execution_horizon`` is
-    clipped into ``[max(1, d), H - d]``. Returns (H, 7) float32 in raw units."""
+    clipped into ``[max(1, d), H - d]``. ``method`` is ``guided`` or ``trained`` (None: what
+    the base was trained for). Returns (H, 7) float32 in raw units."""
     c = predictor.base.config
+    chosen = (
+        default_rtc_method(predictor) if method is None else check_rtc_method(predictor, method)
+    )
     real = np.asarray(leftover, dtype=np.float32)
     if real.ndim != 2 or real.shape[0] == 0 or real.shape[1] != c.action_dim:
         raise RtcRequestError(f"the leftover must be (n >= 1, {c.action_dim}), got {real.shape}")
@@ -75,7 +110,7 @@ def predict_rtc(
     with torch.no_grad():
         target = predictor.base.normalize_actions(padded)
     noise, options = predictor.next_noise(), SteerOptions(strength)
-    if c.rtc_prefix_delays:  # trained with committed prefixes: the leftover is the prefix
+    if chosen == "trained":  # trained with committed prefixes: the leftover is the prefix
         # No longer a prefix than training drew: the queue drops the rows for steps already run.
         committed = CommittedPrefix(target, min(int(delay_steps), len(c.rtc_prefix_delays) - 1))
         normalized = predictor.sampler.sample(

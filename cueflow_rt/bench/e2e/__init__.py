@@ -1,6 +1,7 @@
 """Benchmark: the whole loop, observation -> chunk -> 200 Hz tick -> CAN, at the 15 Hz action rate.
 
-``cueflow bench e2e [--cycles 1000] [--rtt-ms 0 40 80] [--modes rtc async sync] --out DIR``
+``cueflow bench e2e [--cycles 1000] [--rtt-ms 0 40 80] [--modes rtc guided trained async sync]
+--out DIR``
 
 Three processes, as on a robot with an off-board workstation:
 
@@ -24,7 +25,12 @@ Per injected round trip and client mode (``--cycles`` action periods each, 66.7 
   after an accepted chunk's (``d`` the queue's recent delay); each carries the leftover padded to
   the horizon, its real steps, ``d`` and the steps the plan's chunk has run (the scheduler's
   rules); the server inpaints the chunk onto it. When nothing is planned (the first chunk, or
-  after the plan ran out) the request is a plain one.
+  after the plan ran out) the request is a plain one. The server honours it its declared way
+  (``rtc_mode``).
+* ``guided`` / ``trained``: as ``rtc``, each request naming the method (``rtc/method``):
+  inference-time guidance onto the leftover, or the leftover as the clean prefix of a base
+  trained with committed prefixes (no guidance; only where the server offers it, else the run
+  is refused before it starts).
 * ``async``: the same loop without the leftover: each chunk replaces the plan, its stale first
   steps dropped by the queue (naive asynchronous chunking; ``cueflow bridge`` without ``--rtc``).
 * ``sync``: synchronous chunking (openpi's ActionChunkBroker, ``cueflow eval``): the first ``s``
@@ -34,7 +40,9 @@ Per injected round trip and client mode (``--cycles`` action periods each, 66.7 
 Reported: obs -> chunk latency p50/p99/max (capture to push, the injected round trip included),
 the server's own inference time, deadline misses (a chunk later than one action period), queue
 underruns (steps that passed with nothing planned, after the first chunk), the 200 Hz tick's
-period jitter and work, and a breakdown by component. The arm-side components (queue, limits,
+period jitter and work, the joint jerk of the executed 15 Hz plan across chunk boundaries
+(:mod:`~cueflow_rt.bench.e2e.jerk`; beside sync's at the same round trip), and a breakdown by
+component. The arm-side components (queue, limits,
 Ruckig, codec, bus send) are timed inside the live ticks of this run; the policy-side ones
 (System 2 grounding, prefix encoding, sampling unsteered / steered / steered with RTC, the Rust
 integrator alone) on the same models in this process after the loop, one torch thread.

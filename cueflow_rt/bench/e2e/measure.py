@@ -12,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import QueueStats
+from cueflow_rt.bench.e2e.jerk import ExecutedPlan
 from cueflow_rt.bench.e2e.options import PERIOD_S
 
 
@@ -100,6 +101,8 @@ class Segment:
     estops: list[str] = field(default_factory=list)
     seconds: float = 0.0
     errors: list[str] = field(default_factory=list)  # what ended the producer early
+    plan: ExecutedPlan = field(default_factory=ExecutedPlan)  # what the accepted chunks planned
+    end_step: int = 0  # the queue's next step when the configuration ended
 
 
 def summarize(seg: Segment, cycles: int) -> dict[str, Any]:
@@ -129,4 +132,8 @@ def summarize(seg: Segment, cycles: int) -> dict[str, Any]:
         "producer_errors": seg.errors,
         "tick_jitter_us": percentiles(jitter, 1e6),
         "tick_work_us": percentiles(seg.tick_work.values, 1e6),
+        # Joint jerk of the executed 15 Hz plan across chunk boundaries (rad/s³), and the
+        # largest away from any boundary, for scale.
+        "boundary_jerk": percentiles(seg.plan.boundary_jerk(seg.end_step, PERIOD_S)),
+        "interior_jerk_max": seg.plan.interior_jerk(seg.end_step, PERIOD_S),
     }

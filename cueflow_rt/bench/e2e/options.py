@@ -9,7 +9,16 @@ from pathlib import Path
 from cueflow_rt._rust import CueflowError
 
 PERIOD_S = 1.0 / 15.0
-MODES = ("rtc", "async", "sync")
+MODES = ("rtc", "guided", "trained", "async", "sync")
+# Per client mode: the scheduler's mode and the real-time-chunking method its requests name
+# (None: the server's declared rtc_mode).
+SCHEDULER_MODES: dict[str, tuple[str, str | None]] = {
+    "rtc": ("rtc", None),
+    "guided": ("rtc", "guided"),
+    "trained": ("rtc", "trained"),
+    "async": ("async", None),
+    "sync": ("sync", None),
+}
 
 
 class BenchConfigError(CueflowError, ValueError):

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from cueflow_rt.bench.e2e.measure import ChunkRecord, Segment
-from cueflow_rt.bench.e2e.options import PERIOD_S
+from cueflow_rt.bench.e2e.options import PERIOD_S, SCHEDULER_MODES
 from cueflow_rt.runtime.scheduler import (
     Arrival,
     ChunkScheduler,
@@ -26,8 +26,9 @@ SYNC_POLL_S = 0.001  # how often sync mode looks whether the plan ran out
 
 
 class InferenceLoop:
-    """``mode`` is a :class:`~cueflow_rt.runtime.scheduler.Mode` value: ``rtc``, ``async`` or
-    ``sync``. ``s`` (``execution_horizon``) sets the cadence of every mode, as on the robot."""
+    """``mode`` is one of the benchmark's modes (``options.MODES``): ``rtc`` (the server's
+    declared method), ``guided``, ``trained``, ``async`` or ``sync``. ``s``
+    (``execution_horizon``) sets the cadence of every mode, as on the robot."""
 
     def __init__(
         self,
@@ -44,7 +45,8 @@ class InferenceLoop:
         self.infer, self.bridge, self.obs = infer, bridge, obs
         self.rtt_s = rtt_s
         self.segment = segment
-        config = SchedulerConfig(horizon, execution_horizon, Mode(mode))
+        scheduling, method = SCHEDULER_MODES[mode]
+        config = SchedulerConfig(horizon, execution_horizon, Mode(scheduling), rtc_method=method)
         self.scheduler = ChunkScheduler(config)
         self.stop = threading.Event()
 
@@ -101,6 +103,8 @@ class InferenceLoop:
         result = self.bridge.push_chunk(chunk, request.k_obs)
         t1 = time.perf_counter()
         self.scheduler.pushed(request, result, self.bridge.queue)
+        if result.accepted:
+            self.segment.plan.accept(request.k_obs, int(result.delay_steps), chunk)
         self.segment.chunks.append(
             ChunkRecord(
                 request.k_obs,

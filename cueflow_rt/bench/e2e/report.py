@@ -25,9 +25,12 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "| RTT ms | mode | chunks (RTC, expired) | obs→chunk p50 / p99 / max ms | server infer p50 / p99 ms "
         "| deadline misses | delay steps p50 / max | underruns (+ idle) | stale dropped | hold ticks "
-        "| tick jitter p50 / p99 / max µs | tick work p50 / p99 µs | e-stops |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| tick jitter p50 / p99 / max µs | tick work p50 / p99 µs | e-stops "
+        "| boundary jerk p50 / max rad/s³ (max ÷ sync's) | interior jerk max rad/s³ |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    sync_jerk = {r["rtt_ms"]: r["boundary_jerk"]["max"] for r in results["configs"]
+                 if r["mode"] == "sync" and "boundary_jerk" in r}  # fmt: skip
     for r in results["configs"]:
         lat, inf, dl = r["latency_ms"], r["server_infer_ms"], r["delay_steps"]
         jit, work = r["tick_jitter_us"], r["tick_work_us"]
@@ -40,13 +43,17 @@ def markdown(results: dict[str, Any]) -> str:
             f"(+{r['queue'].get('idle_steps', 0)}) | "
             f"{r['queue'].get('stale_steps_dropped', 0)} | {r['hold_ticks']} | "
             f"{_f(jit['p50'], 0)} / {_f(jit['p99'], 0)} / {_f(jit['max'], 0)} | "
-            f"{_f(work['p50'], 0)} / {_f(work['p99'], 0)} | {len(r['estops'])} |"
+            f"{_f(work['p50'], 0)} / {_f(work['p99'], 0)} | {len(r['estops'])} | "
+            f"{_jerk(r, sync_jerk.get(r['rtt_ms'], math.nan))} |"
         )
     lines += [
         "",
         "Underruns: steps that passed with nothing planned; (+ idle): steps held after the "
         "queue was reset (an e-stop's recovery) until a chunk was accepted again, which are "
-        "late steps too. Expired: chunks whose every action was for a step already run.",
+        "late steps too. Expired: chunks whose every action was for a step already run. "
+        "Jerk: the third difference of the executed 15 Hz plan (rebuilt from the accepted "
+        "chunks, holds included) over the period cubed, joints 1-6; at a boundary, across the "
+        "first step a new chunk owns; interior: every other window.",
     ]
     first = results["info"].get("first_request_ms")
     if first is not None:
@@ -60,10 +67,19 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _jerk(r: dict[str, Any], sync_max: float) -> str:
+    jerk = r.get("boundary_jerk")
+    if jerk is None:  # a run saved before jerk was measured
+        return "- | -"
+    ratio = jerk["max"] / sync_max if sync_max > 0 else math.nan
+    return (f"{_f(jerk['p50'], 0)} / {_f(jerk['max'], 0)} ({_f(ratio, 2)}) | "
+            f"{_f(r.get('interior_jerk_max', math.nan), 0)}")  # fmt: skip
+
+
 def targets(results: dict[str, Any]) -> list[str]:
     out = []
     by = {(r["rtt_ms"], r["mode"]): r for r in results["configs"]}
-    for mode in ("rtc", "async"):
+    for mode in ("rtc", "guided", "trained", "async"):
         r = by.get((0.0, mode))
         if r is not None:
             ok = r["latency_ms"]["p99"] < 66.0 and r["deadline_misses"] == 0
@@ -71,13 +87,13 @@ def targets(results: dict[str, Any]) -> list[str]:
                 f"0 ms, {mode}: obs→chunk p99 {_f(r['latency_ms']['p99'])} ms (< 66), "
                 f"{r['deadline_misses']} deadline misses (0): {'met' if ok else 'NOT met'}"
             )
-    for rtt in (40.0, 80.0):
-        r = by.get((rtt, "rtc"))
+    for rtt, mode in ((rtt, mode) for rtt in (40.0, 80.0) for mode in ("rtc", "guided", "trained")):
+        r = by.get((rtt, mode))
         if r is not None:
             late = r["underruns"] + r["queue"].get("idle_steps", 0)
             ok = late == 0
             out.append(
-                f"{rtt:g} ms, rtc: {late} steps with nothing planned (underruns + idle) (0): "
+                f"{rtt:g} ms, {mode}: {late} steps with nothing planned (underruns + idle) (0): "
                 f"{'met' if ok else 'NOT met'}"
             )
     if results["configs"]:

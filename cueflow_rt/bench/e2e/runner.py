@@ -20,7 +20,7 @@ import numpy as np
 
 from cueflow_rt.bench.e2e.components import policy_components
 from cueflow_rt.bench.e2e.measure import Segment, queue_counts, summarize
-from cueflow_rt.bench.e2e.options import PERIOD_S, Options
+from cueflow_rt.bench.e2e.options import PERIOD_S, SCHEDULER_MODES, BenchConfigError, Options
 from cueflow_rt.bench.e2e.probes import ArmProbes
 from cueflow_rt.bench.e2e.processes import (
     Arm,
@@ -82,6 +82,8 @@ class _Run:
         }
         self._ground(client, obs)
         self.info["horizon"], self.info["execution_horizon"] = horizon, s
+        self.info["rtc_mode"] = client.action_spec.extras.get("rtc_mode", "guided")
+        check_modes(self.options.modes, client.action_spec.extras)
 
         def infer(o: dict[str, Any]) -> dict[str, Any]:
             reply: dict[str, Any] = client.infer(o, timeout_s=30)
@@ -106,6 +108,7 @@ class _Run:
                 start = time.perf_counter()
                 self._produce(loop(seg, mode, rtt_ms), _past(start + seconds))
                 self.probes.segment = None
+                seg.end_step = int(self.bridge.queue.next_step)
                 seg.seconds = time.perf_counter() - start
                 seg.queue = queue_counts(before, self.bridge.queue.stats())
                 self.segments.append(seg)
@@ -160,6 +163,18 @@ class _Run:
                     self.abort.set()
                     return
                 self.probes.attach_smoother(bridge)
+
+
+def check_modes(modes: tuple[str, ...], extras: dict[str, Any]) -> None:
+    """BenchConfigError for a mode naming a method the server does not declare."""
+    offered = extras.get("rtc_modes", [extras.get("rtc_mode", "guided")])
+    for mode in modes:
+        method = SCHEDULER_MODES[mode][1]
+        if method is not None and method not in offered:
+            raise BenchConfigError(
+                f"mode {mode}: the server offers real-time chunking {offered} only (a base "
+                "trained with committed prefixes offers 'trained')"
+            )
 
 
 def _past(deadline: float) -> Callable[[], bool]:
