@@ -147,3 +147,15 @@ def test_the_emulated_arm_starts_as_every_demonstration_does() -> None:
         np.testing.assert_allclose(emulator.dynamics.q, sim.waiting_q, atol=2e-3)  # unpowered sag
     finally:
         sim.stop_emulator()
+
+
+def test_the_demo_refuses_a_method_the_server_does_not_offer(
+    checkpoints: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A base trained without committed prefixes offers guided real-time chunking only: asking
+    for trained is refused at connect, before the arm starts (the error is the run's result)."""
+    base, adapter = checkpoints
+    result = run_demo(DemoOptions(base=base, adapter=adapter, out=tmp_path / "run",
+                                  rtc_method="trained", video=False))  # fmt: skip
+    assert not result.success and result.outcome is None
+    assert result.error is not None and "offers ['guided']" in result.error

@@ -43,6 +43,7 @@ from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.config import ArmProfile, load_arm_profile
 from cueflow_rt.deploy.artifacts import frame_strip, latency_histogram, trajectory_plot, write_png
 from cueflow_rt.deploy.cameras import Capture
+from cueflow_rt.deploy.check import RobotExpectation
 from cueflow_rt.deploy.client_link import ClientLink
 from cueflow_rt.deploy.link import Backoff
 from cueflow_rt.deploy.loop import LoopConfig
@@ -79,6 +80,8 @@ class DemoOptions:
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
     request_timeout_s: float = 0.5  # a later reply is a stall: reconnect
     first_request_timeout_s: float = 20.0  # the first reply grounds the task
+    rtc: bool = False  # send real-time-chunking inputs, as `cueflow bridge --rtc`
+    rtc_method: str | None = None  # "guided" or "trained" (implies rtc); None: the server's
 
 
 @dataclass
@@ -142,7 +145,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
     server.__enter__()
     try:
         link = ClientLink(server.uri)
-        checker = ServerChecker(profile)
+        checker = ServerChecker(profile, RobotExpectation(rtc_method=options.rtc_method))
         try:
             contract = connect_checked(link, checker, Backoff(max_attempts=3))
             sim = SimTask.build(options.instruction, setting, options.seed, profile,
@@ -166,6 +169,8 @@ def run_demo(options: DemoOptions) -> DemoResult:
                 request_timeout_s=options.request_timeout_s,
                 first_request_timeout_s=options.first_request_timeout_s,
                 episode_time_limit_s=options.time_limit_s,
+                rtc=options.rtc or options.rtc_method is not None,
+                rtc_method=options.rtc_method,
             )
             try:
                 arm.configure()
@@ -324,6 +329,10 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
+    p.add_argument("--rtc", action="store_true", help="send real-time chunking inputs")
+    p.add_argument("--rtc-method", choices=("guided", "trained"),
+                   help="real-time chunking (implies --rtc) honoured this way (default: the "
+                        "server's declared rtc_mode)")  # fmt: skip
     args = p.parse_args(argv)
     if not args.time_limit > 0:
         p.error("--time-limit must be positive")
@@ -337,6 +346,8 @@ def demo_main(argv: list[str] | None = None) -> int:
         time_limit_s=args.time_limit,
         threads=args.threads,
         video=not args.no_video,
+        rtc=args.rtc,
+        rtc_method=args.rtc_method,
     )
     try:
         result = run_demo(options)
