@@ -18,29 +18,30 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
         sched="other", component_reps=1, warmup_chunks=1,
     )  # fmt: skip
     results = e2e.run(options)
-    assert results["info"]["grounding"]["status"] == "ready"  # System 2 once, at task start
-    configs = results["configs"]
+    grounding = results.info.grounding
+    assert grounding is not None and grounding["status"] == "ready"  # System 2 once, at start
+    configs = results.configs
     expected = [(0.0, "rtc"), (0.0, "sync"), (40.0, "rtc"), (40.0, "sync")]
-    aborted = results["info"].get("aborted")  # an e-stop that could not be recovered: a result
+    aborted = results.info.aborted  # an e-stop that could not be recovered: a result
     if aborted is None:
-        assert [(c["rtt_ms"], c["mode"]) for c in configs] == expected, results["info"]
+        assert [(c.rtt_ms, c.mode) for c in configs] == expected, results.info
     else:
         assert isinstance(aborted, str) and len(configs) <= len(expected)
     for c in configs:
-        assert c["cycles"] == 8 and 0 <= c["deadline_misses"] <= c["chunks"]
+        assert c.cycles == 8 and 0 <= c.deadline_misses <= c.chunks
         # RTC requests (those that found a plan to inpaint) took the server's RTC path; no
         # synchronous one did.
-        assert c["chunks_rtc"] <= c["chunks"] if c["mode"] == "rtc" else c["chunks_rtc"] == 0
-        assert c["underruns"] >= 0 and c["tick_jitter_us"]["n"] > 0
-        if c["chunks"]:
-            lat = c["latency_ms"]
+        assert c.chunks_rtc <= c.chunks if c.mode == "rtc" else c.chunks_rtc == 0
+        assert c.underruns >= 0 and c.tick_jitter_us["n"] > 0
+        if c.chunks:
+            lat = c.latency_ms
             assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
-    assert set(results["components_us"]) >= {
+    assert set(results.components_us) >= {
         "grounding_system2", "prefix_encoding", "sampling_unsteered", "sampling_steered",
         "sampling_steered_rtc", "sampling_steered_committed", "rust_integrator", "queue_sample",
         "queue_push", "limits", "ruckig", "codec", "bus_send_tick",
     }  # fmt: skip
-    assert results["components_us"]["ruckig"]["n"] > 0  # timed inside the live ticks
+    assert results.components_us["ruckig"]["n"] > 0  # timed inside the live ticks
     table = e2e.write_outputs(results, tmp_path)
     assert (tmp_path / "results.json").exists() and "| component |" in table
     if configs:

@@ -143,7 +143,7 @@ def test_async_mode_sends_plain_observations_and_sync_truncates() -> None:
     assert all(b - a >= 3 for a, b in itertools.pairwise(starts))
 
 
-def synthetic_results() -> dict[str, Any]:
+def synthetic_results() -> e2e.E2EResult:
     segments = []
     for mode in ("rtc", "sync"):
         seg = e2e.Segment(40.0, mode)
@@ -158,33 +158,33 @@ def synthetic_results() -> dict[str, Any]:
         segments.append(seg)
     probes = e2e.ArmProbes()
     probes.series["codec"].add(2e-6)
-    return {
-        "options": {"cycles": 100, "bus": "virtual"},
-        "machine": {"cpus": 2, "load_before": [1.0, 1.0, 1.0]},
-        "period_ms": 1000 / 15,
-        "info": {"scheduling": "SCHED_OTHER", "horizon": 16},
-        "configs": [e2e.summarize(s, 100) for s in segments],
-        "components_us": {
+    return e2e.E2EResult(
+        options={"cycles": 100, "bus": "virtual"},
+        machine=e2e.Machine(2, (1.0, 1.0, 1.0)),
+        period_ms=1000 / 15,
+        info=e2e.RunInfo(scheduling="SCHED_OTHER", horizon=16),
+        configs=tuple(e2e.summarize(s, 100) for s in segments),
+        components_us={
             "sampling_steered": e2e.percentiles([1e-3, 2e-3], 1e6),
             **probes.summary(),
         },
-        "_raw": {
-            "latency_ms": {f"{s.mode}@40": [c.latency_s * 1e3 for c in s.chunks] for s in segments},
-            "jitter_us": {f"{s.mode}@40": [10.0, 200.0] for s in segments},
-        },
-    }
+        raw=e2e.RawSeries(
+            latency_ms={f"{s.mode}@40": [c.latency_s * 1e3 for c in s.chunks] for s in segments},
+            jitter_us={f"{s.mode}@40": [10.0, 200.0] for s in segments},
+        ),
+    )
 
 
 def test_report_structure_table_and_plots(tmp_path: Path) -> None:
     results = synthetic_results()
-    rtc, sync = results["configs"]
-    assert rtc["chunks"] == 5 and rtc["chunks_rtc"] == 5 and sync["chunks_rtc"] == 0
-    assert rtc["deadline_misses"] == 3  # 70, 80, 90 ms > 66.7 ms
-    assert rtc["underruns"] == 0 and sync["underruns"] == 7
-    assert rtc["tick_jitter_us"]["n"] == 99
-    assert rtc["tick_jitter_us"]["max"] == pytest.approx(200.0, abs=1e-6)
-    assert results["components_us"]["codec"]["n"] == 1
-    assert results["components_us"]["limits"]["n"] == 0  # nothing timed: NaN, shown as "-"
+    rtc, sync = results.configs
+    assert rtc.chunks == 5 and rtc.chunks_rtc == 5 and sync.chunks_rtc == 0
+    assert rtc.deadline_misses == 3  # 70, 80, 90 ms > 66.7 ms
+    assert rtc.underruns == 0 and sync.underruns == 7
+    assert rtc.tick_jitter_us["n"] == 99
+    assert rtc.tick_jitter_us["max"] == pytest.approx(200.0, abs=1e-6)
+    assert results.components_us["codec"]["n"] == 1
+    assert results.components_us["limits"]["n"] == 0  # nothing timed: NaN, shown as "-"
     table = e2e.write_outputs(results, tmp_path / "out")
     saved = json.loads((tmp_path / "out" / "results.json").read_text())
     assert "_raw" not in saved and len(saved["configs"]) == 2
@@ -196,7 +196,8 @@ def test_report_structure_table_and_plots(tmp_path: Path) -> None:
     assert "| 40 | rtc | 5 (5, 0) |" in table and "| limits | 0 | - |" in table
     assert "40 ms, rtc: 0 steps with nothing planned (underruns + idle) (0): met" in table
     assert "| 7 (+0) |" in table  # sync's underruns, no idle steps
-    assert rtc["boundary_jerk"]["n"] == 0  # no chunk was accepted into a plan: nothing read
+    assert rtc.boundary_jerk is not None
+    assert rtc.boundary_jerk["n"] == 0  # no chunk was accepted into a plan: nothing read
     assert "| - / - (-) | - |" in table
     assert e2e.main(["--render", str(tmp_path / "out")]) == 0  # from the saved files alone
     for png in ("latency_hist.png", "tick_jitter_hist.png"):

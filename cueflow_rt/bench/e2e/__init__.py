@@ -60,6 +60,7 @@ from cueflow_rt.bench.e2e.cli import main
 from cueflow_rt.bench.e2e.components import policy_components
 from cueflow_rt.bench.e2e.measure import (
     ChunkRecord,
+    ConfigSummary,
     Segment,
     Series,
     percentiles,
@@ -67,10 +68,17 @@ from cueflow_rt.bench.e2e.measure import (
     summarize,
     underrun_gaps,
 )
-from cueflow_rt.bench.e2e.options import MODES, PERIOD_S, BenchConfigError, Options
+from cueflow_rt.bench.e2e.options import (
+    MODES,
+    PERIOD_S,
+    BenchConfigError,
+    BenchResultError,
+    Options,
+)
 from cueflow_rt.bench.e2e.probes import ArmProbes
 from cueflow_rt.bench.e2e.producer import InferenceLoop
 from cueflow_rt.bench.e2e.report import markdown, targets, write_outputs
+from cueflow_rt.bench.e2e.results import E2EResult, Machine, RawSeries, RunInfo
 from cueflow_rt.bench.e2e.runner import run
 
 __all__ = [
@@ -78,9 +86,15 @@ __all__ = [
     "PERIOD_S",
     "ArmProbes",
     "BenchConfigError",
+    "BenchResultError",
     "ChunkRecord",
+    "ConfigSummary",
+    "E2EResult",
     "InferenceLoop",
+    "Machine",
     "Options",
+    "RawSeries",
+    "RunInfo",
     "Segment",
     "Series",
     "main",

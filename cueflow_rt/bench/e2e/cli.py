@@ -11,6 +11,7 @@ from pathlib import Path
 from cueflow_rt.bench.e2e.options import MODES, BenchConfigError, Options
 from cueflow_rt.bench.e2e.processes import NETNS_ENV, reexec_in_private_netns
 from cueflow_rt.bench.e2e.report import write_outputs
+from cueflow_rt.bench.e2e.results import E2EResult
 from cueflow_rt.bench.e2e.runner import run
 
 DESCRIPTION = "Benchmark: the whole loop, observation -> chunk -> 200 Hz tick -> CAN, at 15 Hz."
@@ -39,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.render is not None:
         saved = json.loads((args.render / "results.json").read_text())
-        saved["_raw"] = json.loads((args.render / "raw.json").read_text())
-        print(write_outputs(saved, args.render))
+        raw = json.loads((args.render / "raw.json").read_text())
+        print(write_outputs(E2EResult.from_json(saved, raw), args.render))
         return 0
     options = Options(
         cycles=args.cycles, rtt_ms=tuple(args.rtt_ms), modes=tuple(args.modes),

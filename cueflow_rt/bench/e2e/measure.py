@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -13,7 +13,7 @@ import numpy.typing as npt
 
 from cueflow_rt._rust import QueueStats
 from cueflow_rt.bench.e2e.jerk import ExecutedPlan
-from cueflow_rt.bench.e2e.options import PERIOD_S
+from cueflow_rt.bench.e2e.options import PERIOD_S, BenchResultError
 
 
 class Series:
@@ -105,35 +105,92 @@ class Segment:
     end_step: int = 0  # the queue's next step when the configuration ended
 
 
-def summarize(seg: Segment, cycles: int) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ConfigSummary:
+    """One configuration's figures, as the table and ``results.json`` give them."""
+
+    rtt_ms: float
+    mode: str
+    cycles: int
+    seconds: float
+    chunks: int
+    chunks_rtc: int  # the server took the RTC path
+    latency_ms: dict[str, float]  # obs -> chunk, the injected round trip included
+    server_infer_ms: dict[str, float]
+    deadline_misses: int  # chunks later than one action period
+    chunks_accepted: int
+    delay_steps: dict[str, float]  # every chunk's, rejected (expired) ones included
+    rtc_delay_asked: dict[str, float]
+    queue: dict[str, int]  # the queue's counts over the configuration
+    underruns: int
+    hold_ticks: int
+    faults: dict[str, int]
+    estops: tuple[str, ...]
+    producer_errors: tuple[str, ...]  # what ended the producer early
+    tick_jitter_us: dict[str, float]
+    tick_work_us: dict[str, float]
+    # Joint jerk of the executed 15 Hz plan across chunk boundaries (rad/s³), and the largest
+    # away from any boundary, for scale. None in a run saved before jerk was measured.
+    boundary_jerk: dict[str, float] | None = None
+    interior_jerk_max: float | None = None
+
+    def to_json(self) -> dict[str, object]:
+        """The ``results.json`` entry (the jerk keys only where they were measured)."""
+        out: dict[str, object] = {
+            f.name: getattr(self, f.name) for f in fields(self) if f.name not in _JERK_KEYS
+        }
+        out["estops"], out["producer_errors"] = list(self.estops), list(self.producer_errors)
+        if self.boundary_jerk is not None:
+            out["boundary_jerk"] = self.boundary_jerk
+        if self.interior_jerk_max is not None:
+            out["interior_jerk_max"] = self.interior_jerk_max
+        return out
+
+    @classmethod
+    def from_json(cls, saved: dict[str, Any]) -> ConfigSummary:
+        """An entry of a saved ``results.json``; a key the summary does not know is an error."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(saved) - known)
+        if unknown:
+            raise BenchResultError(f"a saved configuration has unknown keys {unknown}")
+        values = dict(saved)
+        values["estops"] = tuple(saved.get("estops", ()))
+        values["producer_errors"] = tuple(saved.get("producer_errors", ()))
+        try:
+            return cls(**values)
+        except TypeError as error:  # a key missing
+            raise BenchResultError(f"a saved configuration is incomplete: {error}") from error
+
+
+_JERK_KEYS = ("boundary_jerk", "interior_jerk_max")
+
+
+def summarize(seg: Segment, cycles: int) -> ConfigSummary:
     lat = np.array([c.latency_s for c in seg.chunks])
     starts = seg.tick_start.values
     jitter = np.abs(np.diff(starts) - 0.005) if starts.size > 1 else np.zeros(0)
     accepted = [c for c in seg.chunks if c.status == "accepted"]
-    return {
-        "rtt_ms": seg.rtt_ms,
-        "mode": seg.mode,
-        "cycles": cycles,
-        "seconds": seg.seconds,
-        "chunks": len(seg.chunks),
-        "chunks_rtc": sum(c.rtc for c in seg.chunks),
-        "latency_ms": percentiles(lat, 1e3),
-        "server_infer_ms": percentiles([c.server_infer_ms for c in seg.chunks]),
-        "deadline_misses": int((lat > PERIOD_S).sum()),
-        "chunks_accepted": len(accepted),
-        # Every chunk's delay, rejected (expired) ones included: their latency is real.
-        "delay_steps": percentiles([c.delay_steps for c in seg.chunks]),
-        "rtc_delay_asked": percentiles([c.rtc_delay for c in seg.chunks if c.rtc_delay >= 0]),
-        "queue": seg.queue,
-        "underruns": seg.queue.get("underruns", 0),
-        "hold_ticks": seg.hold_ticks,
-        "faults": dict(seg.faults),
-        "estops": seg.estops,
-        "producer_errors": seg.errors,
-        "tick_jitter_us": percentiles(jitter, 1e6),
-        "tick_work_us": percentiles(seg.tick_work.values, 1e6),
-        # Joint jerk of the executed 15 Hz plan across chunk boundaries (rad/s³), and the
-        # largest away from any boundary, for scale.
-        "boundary_jerk": percentiles(seg.plan.boundary_jerk(seg.end_step, PERIOD_S)),
-        "interior_jerk_max": seg.plan.interior_jerk(seg.end_step, PERIOD_S),
-    }
+    return ConfigSummary(
+        rtt_ms=seg.rtt_ms,
+        mode=seg.mode,
+        cycles=cycles,
+        seconds=seg.seconds,
+        chunks=len(seg.chunks),
+        chunks_rtc=sum(c.rtc for c in seg.chunks),
+        latency_ms=percentiles(lat, 1e3),
+        server_infer_ms=percentiles([c.server_infer_ms for c in seg.chunks]),
+        deadline_misses=int((lat > PERIOD_S).sum()),
+        chunks_accepted=len(accepted),
+        delay_steps=percentiles([c.delay_steps for c in seg.chunks]),
+        rtc_delay_asked=percentiles([c.rtc_delay for c in seg.chunks if c.rtc_delay >= 0]),
+        queue=seg.queue,
+        underruns=seg.queue.get("underruns", 0),
+        hold_ticks=seg.hold_ticks,
+        faults=dict(seg.faults),
+        estops=tuple(seg.estops),
+        producer_errors=tuple(seg.errors),
+        tick_jitter_us=percentiles(jitter, 1e6),
+        tick_work_us=percentiles(seg.tick_work.values, 1e6),
+        boundary_jerk=percentiles(seg.plan.boundary_jerk(seg.end_step, PERIOD_S)),
+        interior_jerk_max=seg.plan.interior_jerk(seg.end_step, PERIOD_S),
+    )

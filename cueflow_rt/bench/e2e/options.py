@@ -25,6 +25,10 @@ class BenchConfigError(CueflowError, ValueError):
     """Options the benchmark cannot run with."""
 
 
+class BenchResultError(CueflowError, ValueError):
+    """A saved run's results that the report cannot read back."""
+
+
 @dataclass(frozen=True)
 class Options:
     cycles: int = 1000

@@ -30,7 +30,26 @@ from cueflow_rt.bench.e2e.processes import (
     stop_server,
 )
 from cueflow_rt.bench.e2e.producer import InferenceLoop
+from cueflow_rt.bench.e2e.results import E2EResult, Machine, RawSeries, RunInfo
 from cueflow_rt.bench.e2e.scene import policy_view, scene_first_frame
+
+
+@dataclass
+class _InfoSoFar:
+    """:class:`RunInfo` as the run fills it in (the tick's thread and the controller's)."""
+
+    scheduling: str | None = None
+    producer_scheduling: str | None = None
+    first_request_ms: float | None = None
+    grounding: dict[str, object] | None = None
+    horizon: int | None = None
+    execution_horizon: int | None = None
+    rtc_mode: str | None = None
+    estops: list[str] = field(default_factory=list)
+    aborted: str | None = None
+
+    def frozen(self) -> RunInfo:
+        return RunInfo(**{**asdict(self), "estops": tuple(self.estops)})
 
 
 @dataclass
@@ -44,7 +63,7 @@ class _Run:
     instruction: str
     probes: ArmProbes = field(default_factory=ArmProbes)
     segments: list[Segment] = field(default_factory=list)
-    info: dict[str, Any] = field(default_factory=dict)
+    info: _InfoSoFar = field(default_factory=_InfoSoFar)
     errors: list[BaseException] = field(default_factory=list)
     done: threading.Event = field(default_factory=threading.Event)
     abort: threading.Event = field(default_factory=threading.Event)  # the arm is lost: stop
@@ -57,7 +76,7 @@ class _Run:
             # which inherit it): real-time below the tick, or the default. Under SCHED_OTHER on a
             # loaded machine a producer thread can be descheduled while it holds the GIL, and the
             # FIFO tick then waits for it (priority inversion).
-            self.info["producer_scheduling"] = producer_scheduling(self.options.sched)
+            self.info.producer_scheduling = producer_scheduling(self.options.sched)
             client = PolicyClient(f"ws://127.0.0.1:{self.port}")
             try:
                 self._configurations(client)
@@ -81,8 +100,8 @@ class _Run:
             "task/id": "bench",
         }
         self._ground(client, obs)
-        self.info["horizon"], self.info["execution_horizon"] = horizon, s
-        self.info["rtc_mode"] = client.action_spec.extras.get("rtc_mode", "guided")
+        self.info.horizon, self.info.execution_horizon = horizon, s
+        self.info.rtc_mode = str(client.action_spec.extras.get("rtc_mode", "guided"))
         check_modes(self.options.modes, client.action_spec.extras)
 
         def infer(o: dict[str, Any]) -> dict[str, Any]:
@@ -119,10 +138,10 @@ class _Run:
         """The task's first request: System 2 grounds the instruction once."""
         t0 = time.perf_counter()
         first = client.infer({**obs, "task/first_frame": self.frame}, timeout_s=60)
-        self.info["first_request_ms"] = (time.perf_counter() - t0) * 1e3
-        self.info["grounding"] = first.get("grounding", {})
-        if self.info["grounding"].get("status") != "ready":
-            raise RuntimeError(f"the benchmark's task did not ground: {self.info['grounding']}")
+        self.info.first_request_ms = (time.perf_counter() - t0) * 1e3
+        self.info.grounding = dict(first.get("grounding", {}))
+        if self.info.grounding.get("status") != "ready":
+            raise RuntimeError(f"the benchmark's task did not ground: {self.info.grounding}")
 
     def _produce(self, loop: InferenceLoop, finished: Callable[[], bool]) -> None:
         """One producer thread until ``finished()`` (or the arm is lost, or the loop ends)."""
@@ -153,13 +172,13 @@ class _Run:
                 text = f"{type(error).__name__}: {bridge.stop_fault}"
                 if self.probes.segment is not None:
                     self.probes.segment.estops.append(text)
-                self.info.setdefault("estops", []).append(text)
+                self.info.estops.append(text)
                 time.sleep(0.2)
                 try:
                     bridge.recover()
                     bridge.activate()
                 except BridgeError as failed:  # not at rest, or the arm will not come back
-                    self.info["aborted"] = f"no recovery after {text}: {failed}"
+                    self.info.aborted = f"no recovery after {text}: {failed}"
                     self.abort.set()
                     return
                 self.probes.attach_smoother(bridge)
@@ -188,7 +207,7 @@ def _drive(state: _Run) -> None:
     # Threads first (they inherit this thread's policy at creation; the controller resets).
     thread = threading.Thread(target=state.controller, name="bench-controller", daemon=True)
     fifo = state.options.sched == "fifo"
-    state.info["scheduling"] = use_fifo_scheduling() if fifo else "SCHED_OTHER (asked for)"
+    state.info.scheduling = use_fifo_scheduling() if fifo else "SCHED_OTHER (asked for)"
     state.probes.attach(state.bridge)
     thread.start()
     state.tick_until_done()
@@ -199,10 +218,10 @@ def _drive(state: _Run) -> None:
         raise state.errors[0]
 
 
-def run(options: Options) -> dict[str, Any]:
-    """Run every configuration and the component timings; the results as a JSON-able dict."""
+def run(options: Options) -> E2EResult:
+    """Run every configuration and the component timings."""
     options.check()
-    load_before = list(os.getloadavg())
+    load_before = os.getloadavg()
     seconds = options.cycles * PERIOD_S
     total = len(options.rtt_ms) * len(options.modes) * (seconds + 5.0) + 120.0
     server, port = start_server(options)
@@ -226,25 +245,25 @@ def run(options: Options) -> dict[str, Any]:
     return _results(options, state, load_before, policy_components(options))
 
 
-def _results(options: Options, state: _Run, load_before: list[float],
-             policy_side: dict[str, dict[str, float]]) -> dict[str, Any]:  # fmt: skip
+def _results(options: Options, state: _Run, load_before: tuple[float, ...],
+             policy_side: dict[str, dict[str, float]]) -> E2EResult:  # fmt: skip
     segments = state.segments
-    return {
-        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
-        "machine": {"cpus": os.cpu_count(), "load_before": load_before},
-        "period_ms": PERIOD_S * 1e3,
-        "info": state.info,
-        "configs": [summarize(s, options.cycles) for s in segments],
-        "components_us": {**policy_side, **state.probes.summary()},
-        "_raw": {
-            "latency_ms": {
+    return E2EResult(
+        options={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
+        machine=Machine(os.cpu_count(), load_before),
+        period_ms=PERIOD_S * 1e3,
+        info=state.info.frozen(),
+        configs=tuple(summarize(s, options.cycles) for s in segments),
+        components_us={**policy_side, **state.probes.summary()},
+        raw=RawSeries(
+            latency_ms={
                 f"{s.mode}@{s.rtt_ms:g}": [c.latency_s * 1e3 for c in s.chunks] for s in segments
             },
-            "jitter_us": {
+            jitter_us={
                 f"{s.mode}@{s.rtt_ms:g}": (
                     np.abs(np.diff(s.tick_start.values) - 0.005) * 1e6
                 ).tolist()
                 for s in segments
             },
-        },
-    }
+        ),
+    )
