@@ -200,8 +200,48 @@ def test_report_structure_table_and_plots(tmp_path: Path) -> None:
     assert rtc.boundary_jerk["n"] == 0  # no chunk was accepted into a plan: nothing read
     assert "| - / - (-) | - |" in table
     assert e2e.main(["--render", str(tmp_path / "out")]) == 0  # from the saved files alone
+    # Read back and written again, the saved run is unchanged.
+    assert json.loads((tmp_path / "out" / "results.json").read_text()) == saved
+    assert (tmp_path / "out" / "table.md").read_text() == table
     for png in ("latency_hist.png", "tick_jitter_hist.png"):
         assert (tmp_path / "out" / png).stat().st_size > 0
+
+
+def test_a_run_saved_by_an_earlier_version_renders_and_is_written_back_unchanged(
+    tmp_path: Path,
+) -> None:
+    saved = synthetic_results().to_json()
+    info = saved["info"]
+    configs = saved["configs"]
+    assert isinstance(info, dict) and isinstance(configs, list)
+    info["execution_horizon_sync"] = 3  # a key this version no longer records
+    for config in configs:  # saved before jerk was measured
+        del config["boundary_jerk"], config["interior_jerk_max"]
+    (tmp_path / "results.json").write_text(json.dumps(saved))
+    (tmp_path / "raw.json").write_text(json.dumps(synthetic_results().raw.to_json()))
+    before = json.loads((tmp_path / "results.json").read_text())  # NaN as json's one constant
+    assert e2e.main(["--render", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "results.json").read_text()) == before
+    assert (
+        before["info"]["execution_horizon_sync"] == 3
+        and "boundary_jerk" not in before["configs"][0]
+    )
+    assert "| - | - |" in (tmp_path / "table.md").read_text()  # no jerk figures to show
+
+
+def test_saved_results_the_report_cannot_read_are_typed_errors() -> None:
+    saved = synthetic_results().to_json()
+    raw = synthetic_results().raw.to_json()
+    with pytest.raises(e2e.BenchResultError):
+        e2e.E2EResult.from_json({k: v for k, v in saved.items() if k != "machine"}, raw)
+    configs = saved["configs"]
+    assert isinstance(configs, list)
+    configs[0]["latency"] = {}  # a key no configuration has
+    with pytest.raises(e2e.BenchResultError):
+        e2e.E2EResult.from_json(saved, raw)
+    del configs[0]["latency"], configs[0]["chunks"]
+    with pytest.raises(e2e.BenchResultError):
+        e2e.E2EResult.from_json(saved, raw)
 
 
 def test_bad_options_are_typed_errors() -> None:
