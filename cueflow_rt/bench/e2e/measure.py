@@ -183,7 +183,7 @@ def summarize(seg: Segment, cycles: int) -> ConfigSummary:
         chunks_accepted=len(accepted),
         delay_steps=percentiles([c.delay_steps for c in seg.chunks]),
         rtc_delay_asked=percentiles([c.rtc_delay for c in seg.chunks if c.rtc_delay >= 0]),
-        queue=seg.queue,
+        queue=dict(seg.queue),
         underruns=seg.queue.get("underruns", 0),
         hold_ticks=seg.hold_ticks,
         faults=dict(seg.faults),
