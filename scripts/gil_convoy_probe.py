@@ -26,7 +26,7 @@ import numpy as np
 from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.arm.can_bus import DEFAULT_MULTICAST_GROUP, open_bus
 from cueflow_rt.arm.realtime import use_fifo_scheduling
-from cueflow_rt.bench.e2e import _scene_first_frame
+from cueflow_rt.bench.e2e.scene import scene_first_frame
 from cueflow_rt.bench.tick import _start_emulator
 from cueflow_rt.config import load_arm_profile
 
@@ -37,7 +37,7 @@ def busy(load: str, stop: threading.Event) -> None:
     use_fifo_scheduling(30)
     while not stop.is_set():
         if load == "render":
-            _scene_first_frame()
+            scene_first_frame()
         elif load == "python":
             total = 0
             for i in range(200_000):

@@ -74,3 +74,19 @@ if only dagger; then
         --out "$TRAIN/base_dagger2" --steps 1200 --lr 1e-4 --warmup-steps 50 \
         --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0
 fi
+
+if only dagger_adapter; then
+    # The adapter on the DAgger-2 base (docs/results/steered_dagger.md): one more round of
+    # rollouts driven by that base, then the shipped adapter recipe on the fine-tuning set, its
+    # counterfactuals and those rollouts. Needs STAGE=dagger first (or the committed
+    # checkpoints/experiments/dagger2/base as BASE_D2). Not part of `all`.
+    BASE_D2=${BASE_D2:-$TRAIN/base_dagger2}
+    [[ -f $DATA/dagger_d2/meta/info.json ]] ||
+        python -m cueflow_rt.sim.dagger --base "$BASE_D2" --scenes-from "$DATA/finetune" \
+            -o "$DATA/dagger_d2" --rollouts 1 --beta 0.3
+    cueflow train adapter --base "$BASE_D2" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2" \
+        --out "$TRAIN/adapter_d2" --steps 5000 --modulation per_position \
+        --generic-prompt-prob 0.5 --swap-prob 0.2 --visual-mask-prob 0.1 \
+        --save-every 250 --threads "$THREADS" --seed 0
+fi
