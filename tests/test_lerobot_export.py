@@ -6,6 +6,7 @@ stand-in). Real ``LeRobotDataset`` is not installed here (see docs/policy.md).""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -158,6 +159,24 @@ def test_an_adapter_trains_on_the_export_through_a_lerobot_policy(
             "--out", str(out), "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]  # fmt: skip
     assert main(argv) == 0
     assert load_adapter(out).config.cue_grid == (16, 16)
+
+
+def test_adapter_training_reads_several_exports_as_one(exported: Path, tmp_path: Path) -> None:
+    """``--dataset lerobot:A,B`` (a fine-tuning set and its counterfactuals): every sample of
+    A, then every sample of B, each read with the policy's camera order."""
+    from cueflow_rt.steer.train import _lerobot_inputs
+
+    torch.manual_seed(0)
+    stand_in = StandinSmolVLAPolicy(StandinConfig(camera_keys=tuple(reversed(CAMERAS))))
+    base = stand_in.save_pretrained(tmp_path / "base")
+    one = LeRobotFormatDataset(exported, horizon=stand_in.config.chunk_size)
+    args = argparse.Namespace(dataset=f"lerobot:{exported},{exported}", dataset_arg=[])
+    joined = _lerobot_inputs(args, base, "cpu")[0]
+    assert len(joined) == 2 * len(one)  # type: ignore[arg-type]
+    for i in (0, len(one) - 1):
+        for sample in (joined[i], joined[len(one) + i]):
+            np.testing.assert_array_equal(sample["images"], one[i]["images"][::-1])
+            np.testing.assert_array_equal(sample["actions"], one[i]["actions"])
 
 
 LEROBOT_PYTHON = os.environ.get("CUEFLOW_LEROBOT_PYTHON")

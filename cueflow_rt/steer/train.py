@@ -18,7 +18,8 @@ measured in the ablation table:
 ``--base lerobot:DIR`` (alias ``--policy``) steers a LeRobot flow policy instead of the
 built-in base: ``DIR`` is a pretrained policy directory (SmolVLA, pi0, or the CPU stand-in,
 see ``policy/lerobot_flow.py``), and ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset
-(v3.0 / v2.1) with a cue per episode (``policy/lerobot_dataset.py``). Visual masking then drops
+(v3.0 / v2.1) with a cue per episode (``policy/lerobot_dataset.py``; ``lerobot:A,B`` reads
+several as one, e.g. a fine-tuning set and its counterfactuals). Visual masking then drops
 whole cameras, and the base's action space is the policy's normalized, padded one.
 
 Under ``torchrun --nproc_per_node=N`` it trains on N processes as one (``policy/distributed.py``);
@@ -36,7 +37,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import ConcatDataset, Dataset
 
 from cueflow_rt._rust import CueflowError
 from cueflow_rt.policy.augment import ImageAugmentConfig
@@ -378,7 +379,7 @@ def _lerobot_inputs(
     """(dataset, wrapped policy, its tokenizer, cameras, weights file) for ``--base lerobot:DIR``.
 
     ``--dataset lerobot:ROOT`` reads a LeRobot-format dataset with the policy's chunk size as
-    the horizon (``--dataset-arg cues=PATH`` / ``image_size=N`` pass through); any other spec
+    the horizon, ``lerobot:ROOT1,ROOT2`` several of them as one (``--dataset-arg cues=PATH`` / ``image_size=N`` pass through); any other spec
     resolves as usual (``module:factory``)."""
     # Only a LeRobot base needs them (the dataset reader needs pyarrow, the lerobot extra).
     from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset, camera_features, read_info
@@ -396,15 +397,23 @@ def _lerobot_inputs(
             "--base lerobot:DIR trains on a LeRobot-format dataset: --dataset lerobot:ROOT"
         )
     size = extra.get("image_size")
-    root = args.dataset[len(LEROBOT_PREFIX) :]
-    # The dataset's cameras are fed in the policy's image_features order, matched by key.
-    cameras = match_cameras(policy_camera_keys(config), camera_features(read_info(root)))
-    dataset = LeRobotFormatDataset(
-        root,
-        horizon=int(config["chunk_size"]),
-        cues=extra.get("cues") or None,
-        camera_keys=list(cameras),
-        image_size=int(size) if size else None,
-    )
-    loaded = load_lerobot_policy(base_dir, device, stats_from_json(dataset.stats()))
+    roots = [r for r in args.dataset[len(LEROBOT_PREFIX) :].split(",") if r]
+    if len(roots) > 1 and extra.get("cues"):
+        raise ValueError("--dataset-arg cues=PATH names one dataset's cues: give one root")
+    parts = []
+    for root in roots:
+        # Each dataset's cameras are fed in the policy's image_features order, matched by key.
+        cameras = match_cameras(policy_camera_keys(config), camera_features(read_info(root)))
+        parts.append(
+            LeRobotFormatDataset(
+                root,
+                horizon=int(config["chunk_size"]),
+                cues=extra.get("cues") or None,
+                camera_keys=list(cameras),
+                image_size=int(size) if size else None,
+            )
+        )
+    # The first dataset's statistics: used only where the policy saved no normalizer.
+    loaded = load_lerobot_policy(base_dir, device, stats_from_json(parts[0].stats()))
+    dataset: Dataset[FlowSample] = parts[0] if len(parts) == 1 else ConcatDataset(parts)
     return dataset, loaded.policy, loaded.tokenizer, loaded.num_cameras, loaded.weights
