@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot_real.export_corpus import demo
 from lerobot_standin import StandinConfig, StandinSmolVLAPolicy
 
 from cueflow_rt.cli import main
@@ -22,28 +23,11 @@ from cueflow_rt.policy.lerobot_dataset import LeRobotFormatDataset
 from cueflow_rt.sim.dataset import DatasetWriter
 from cueflow_rt.sim.lerobot_export import ExportError, export_lerobot, integer_fps
 from cueflow_rt.sim.record import Demonstration
-from cueflow_rt.sim.rules import Outcome
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 LENGTHS = (5, 3)
 CAMERAS = ["observation.images.third_person", "observation.images.wrist"]
-
-
-def demo(seed: int, n: int, instruction: str) -> Demonstration:
-    rng = np.random.default_rng(seed)
-    cue = np.zeros((16, 16), np.float32)
-    cue[seed, 3] = 1.0
-    return Demonstration(
-        images=rng.integers(0, 256, (n, 2, 3, 64, 64), dtype=np.uint8),
-        state=rng.normal(size=(n, 7)).astype(np.float32),
-        action=rng.normal(size=(n, 7)).astype(np.float32),
-        target_mask=rng.random((24, 40)) > 0.5,
-        cue=cue,
-        instruction=instruction,
-        deploy_instruction="give me the bag",
-        outcome=Outcome.SUCCESS,
-    )
 
 
 @pytest.fixture(scope="module")
