@@ -56,7 +56,7 @@ from cueflow_rt.runtime.scheduler import (
     SchedulerConfig,
     steady_spacing,
 )
-from cueflow_rt.sim.record import Recorder
+from cueflow_rt.sim.record import Recorder, record_config_for
 from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.sim.world import SimWorld
@@ -522,7 +522,6 @@ def main(argv: list[str] | None = None) -> int:
     from cueflow_rt.arm.kinematics import PiperKinematics
     from cueflow_rt.config import load_arm_profile
     from cueflow_rt.grounding import OfflineBackend
-    from cueflow_rt.sim.record import RecordConfig
     from cueflow_rt.steer.predictor import ChunkPredictor
 
     torch.set_num_threads(1)
@@ -532,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
     recorder = Recorder(
         PiperKinematics.from_profile("piper"),
         load_arm_profile("piper"),
-        RecordConfig(image_size=c.image_size, cue_patch=c.cue_patch),
+        record_config_for(c),  # the views the base was trained on
     )
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     try:
