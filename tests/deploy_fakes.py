@@ -184,11 +184,12 @@ class Harness:
 
 def harness(
     *,
-    rtc: bool = False,
+    chunking: str = "auto",
     time_limit: float = 60.0,
     backoff: Backoff | None = None,
     execution_horizon: int = 1,
     rtc_method: str | None = None,
+    rtc_modes: tuple[str, ...] = ("guided",),
 ) -> Harness:
     """A loop over the fakes; by default it asks every action step (``execution_horizon`` 1)."""
     clock = FakeClock()
@@ -196,11 +197,11 @@ def harness(
     link = FakeLink(arm, clock)
     cameras, states, judge = FakeCameras(), FakeStates(arm), FakeJudge()
     guard = StallGuard(arm, 0.2, clock())
-    contract = ServerContract(SIZE, HORIZON, "sim", execution_horizon)
+    contract = ServerContract(SIZE, HORIZON, "sim", execution_horizon, rtc_modes=rtc_modes)
     config = LoopConfig(
         "Give me the bag with order number 2",
         "t1",
-        rtc=rtc,
+        chunking=chunking,
         episode_time_limit_s=time_limit,
         rtc_method=rtc_method,
     )

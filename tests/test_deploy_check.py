@@ -19,11 +19,18 @@ from cueflow_rt.bridge.errors import (
     SimCheckpointRefusedError,
 )
 from cueflow_rt.bridge.policy_link import Backoff
-from cueflow_rt.bridge.server_check import RobotExpectation, check_server, is_real_arm
+from cueflow_rt.bridge.server_check import (
+    RobotExpectation,
+    check_server,
+    chunking_choice,
+    chunking_for,
+    is_real_arm,
+)
 from cueflow_rt.bridge.session import ServerChecker, connect_checked
 from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import load_arm_profile, load_camera_profile
 from cueflow_rt.runtime.action_check import ActionSpecMismatchError
+from cueflow_rt.runtime.scheduler import Mode
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerThread
 from cueflow_rt.runtime.spec import PIPER_JOINT_NAMES, ActionSpec, FieldSpec, ObservationSpec
 
@@ -63,6 +70,30 @@ def test_the_execution_horizon_is_the_servers_or_half_the_horizon() -> None:
     assert ActionSpec.from_dict(GOOD_ACTIONS.to_dict()).execution_horizon is None
     with pytest.raises(ServerSpecMismatchError, match="execution_horizon: server declares 17"):
         check_server(dataclasses.replace(GOOD_ACTIONS, execution_horizon=17), GOOD_OBS, EMULATED)
+
+
+def test_auto_chunking_is_training_time_rtc_where_the_server_offers_it_else_async() -> None:
+    trained = dataclasses.replace(
+        GOOD_ACTIONS, extras={"rtc_mode": "trained", "rtc_modes": ["guided", "trained"]}
+    )
+    offers = check_server(trained, GOOD_OBS, EMULATED)
+    plain = check_server(GOOD_ACTIONS, GOOD_OBS, EMULATED)  # declares nothing: guided only
+    assert offers.rtc_modes == ("guided", "trained") and plain.rtc_modes == ("guided",)
+    assert chunking_for("auto", None, offers) == (Mode.RTC, "trained")
+    assert chunking_for("auto", None, plain) == (Mode.ASYNC, None)
+    assert chunking_for("sync", None, offers) == (Mode.SYNC, None)
+    assert chunking_for("rtc", None, plain) == (Mode.RTC, None)  # the server's declared way
+    assert chunking_for("auto", "guided", offers) == (Mode.RTC, "guided")
+    with pytest.raises(ValueError, match="chunking"):
+        chunking_for("fast", None, plain)
+
+
+def test_rtc_flags_mean_rtc_chunking_and_contradict_sync() -> None:
+    assert chunking_choice("auto", False, None) == "auto"
+    assert chunking_choice("auto", True, None) == "rtc"
+    assert chunking_choice("auto", False, "trained") == "rtc"
+    with pytest.raises(ValueError, match="--chunking says sync"):
+        chunking_choice("sync", False, "guided")
 
 
 @pytest.mark.parametrize(

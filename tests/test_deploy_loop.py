@@ -103,7 +103,7 @@ def test_a_reply_late_past_the_planned_gap_is_a_stall() -> None:
 
 
 def test_rtc_inputs_are_the_leftover_and_the_recent_delay() -> None:
-    h = harness(rtc=True)
+    h = harness(chunking="rtc")
     h.link.during = lambda: h.arm.consume(2)
     h.loop.update()
     h.clock.t += 1 / 15
@@ -118,6 +118,36 @@ def test_rtc_inputs_are_the_leftover_and_the_recent_delay() -> None:
     # s: the steps the plan's chunk has run since its observation (3 = H - real_steps), so the
     # guidance ramp ends where the real leftover ends.
     assert int(obs["rtc/execution_horizon"]) == 3 == HORIZON - expected.real_steps
+
+
+@pytest.mark.parametrize(
+    ("offered", "carries_rtc"), [(("guided", "trained"), True), (("guided",), False)]
+)
+def test_auto_chunking_takes_training_time_rtc_only_where_the_server_offers_it(
+    offered: tuple[str, ...], carries_rtc: bool
+) -> None:
+    h = harness(rtc_modes=offered)
+    h.loop.update()
+    h.clock.t += 1 / 15
+    h.arm.consume(1)
+    h.loop.update()
+    obs = h.link.requests[-1]
+    assert ("rtc/leftover" in obs) is carries_rtc
+    assert obs.get("rtc/method") == ("trained" if carries_rtc else None)
+
+
+def test_sync_chunking_executes_s_rows_and_observes_when_they_run_out() -> None:
+    h = harness(chunking="sync", execution_horizon=4)
+    wake = h.loop.update()
+    assert h.arm.queue.buffered_steps == 4  # the first s rows of the chunk, not all H
+    assert wake == pytest.approx(100.0 + 4 / 15)
+    h.clock.t = wake
+    h.link.during = lambda: h.arm.consume(2)  # the arm used up the plan, then 2 steps pass
+    h.arm.consume(4)
+    again = h.loop.update()
+    assert h.loop.stats.exchanges[-1].delay_steps == 2
+    assert again == pytest.approx(wake + 4 / 15)  # s steps after this capture, never s - d
+    assert "rtc/leftover" not in h.link.requests[-1]
 
 
 def test_an_ungrounded_instruction_moves_nothing() -> None:
@@ -298,10 +328,14 @@ def test_loop_config_refuses_nonsense() -> None:
         LoopConfig("x", "t", action_hz=0.0)
     with pytest.raises(ValueError, match="task_id"):
         LoopConfig("x", "")
+    with pytest.raises(ValueError, match="chunking"):
+        LoopConfig("x", "t", chunking="fast")
+    with pytest.raises(ValueError, match="real-time"):
+        LoopConfig("x", "t", chunking="sync", rtc_method="trained")
 
 
 def test_staging_pause_drops_the_reply_in_flight_and_resume_regrounds() -> None:
-    h = harness(rtc=True)
+    h = harness(chunking="rtc")
     h.loop.update()
     h.link.during = h.loop.pause_inference  # the grasp is detected while a request is out
     h.clock.t += 1 / 15

@@ -184,11 +184,31 @@ def test_beta_one_is_the_labeller_alone(tmp_path: Path) -> None:
     assert report.outcomes == {"success": 1}
 
 
+def test_pretraining_scenes_roll_out_with_their_own_instruction_and_cue(tmp_path: Path) -> None:
+    from cueflow_rt.sim.corpora import SEED_BASE, episode_spec
+    from cueflow_rt.sim.setup import CameraSetup
+
+    seed = SEED_BASE["pretrain"] + 3
+    spec = episode_spec("pretrain", seed, CameraSetup.from_profiles())
+    policy = _StillPolicy()
+    config = DaggerConfig(beta=1.0, max_steps=300, corpus="pretrain")
+    report = write_dagger_corpus(tmp_path / "d", [seed], policy, config=config, progress=False)
+    assert report.rollouts == 1 and report.outcomes == {"success": 1}
+    demo = load_part(next((tmp_path / "d" / "parts").glob("*.npz")))
+    # The pretraining generator's scene: its colour command, the bag it names, its cue.
+    assert demo.instruction == spec.instruction and demo.meta["go_to"] == spec.go_to
+    assert demo.meta["scene_corpus"] == "pretrain"
+    finetune = episode_spec("finetune", seed, CameraSetup.from_profiles())
+    assert spec.instruction != finetune.instruction or spec.go_to != finetune.go_to
+
+
 def test_dagger_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError):
         DaggerConfig(beta=1.5)
     with pytest.raises(ValueError):
         DaggerConfig(execution_horizon=20)
+    with pytest.raises(ValueError, match="counterfactual"):
+        DaggerConfig(corpus="counterfactual")
 
 
 def test_a_shorter_horizon_reads_the_head_of_each_labelled_chunk(tmp_path: Path) -> None:

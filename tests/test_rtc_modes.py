@@ -196,7 +196,7 @@ def test_the_bridge_negotiates_the_method_from_the_servers_action_spec() -> None
 def test_the_bridge_loop_sends_its_method_on_a_fake_clock(method: str | None) -> None:
     from deploy_fakes import harness
 
-    h = harness(rtc=True, rtc_method=method)
+    h = harness(chunking="rtc", rtc_method=method)
     h.loop.update()  # the first chunk: nothing planned, a plain request
     h.clock.t += 1 / 15
     h.arm.consume(1)
@@ -205,4 +205,4 @@ def test_the_bridge_loop_sends_its_method_on_a_fake_clock(method: str | None) ->
     assert "rtc/leftover" not in first and "rtc/method" not in first
     assert "rtc/leftover" in second and second.get("rtc/method") == method
     with pytest.raises(ValueError, match="rtc_method"):
-        harness(rtc=True, rtc_method="fast")
+        harness(chunking="rtc", rtc_method="fast")

@@ -228,6 +228,17 @@ def test_sync_mode_asks_when_the_plan_ran_out_and_keeps_s_rows() -> None:
     assert sched.due(queue.next_step, queue.buffered_steps)
 
 
+def test_sync_mode_on_a_wall_clock_observes_when_the_kept_rows_run_out() -> None:
+    sched, queue, clock = setup(Mode.SYNC, s=4)
+    request = sched.capture(queue)
+    clock.advance(2)  # two steps of round trip: rows 0 and 1 are stale on arrival
+    assert reply(sched, queue, request, 0) == "accepted"
+    assert sched.steps_until_due(request.k_obs) == 4  # not s - d: sync waits for the plan's end
+    assert sched.next_capture_time(10.0, request.k_obs, 0.5) == 12.0
+    clock.advance(queue.buffered_steps)
+    assert queue.buffered_steps == 0 and queue.next_step == request.k_obs + 4
+
+
 def test_lockstep_cadence_and_rtc_s_match_the_rule_for_every_delay() -> None:
     """A constant delay d, one request in flight, replies d steps after their capture: captures
     are ``steady_spacing(s, d)`` apart, every step after the first chunk runs a planned action,

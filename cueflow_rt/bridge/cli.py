@@ -30,7 +30,12 @@ from cueflow_rt.bridge.errors import DeployError
 from cueflow_rt.bridge.observation_loop import LoopConfig, TaskJudge
 from cueflow_rt.bridge.policy_link import DEFAULT_STALL_TIMEOUT_S, Backoff
 from cueflow_rt.bridge.runner import StateBoard
-from cueflow_rt.bridge.server_check import RobotExpectation, is_real_arm
+from cueflow_rt.bridge.server_check import (
+    CHUNKING,
+    RobotExpectation,
+    chunking_choice,
+    is_real_arm,
+)
 from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checked
 from cueflow_rt.bridge.staging.ports import SimulatedBase
 from cueflow_rt.bridge.websocket_link import ClientLink
@@ -62,7 +67,10 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
     p.add_argument("--allow-sim-checkpoint", action="store_true",
                    help="accept a checkpoint trained in simulation on a real arm")  # fmt: skip
     p.add_argument("--horizon", type=int, help="refuse a server whose horizon differs")
-    p.add_argument("--rtc", action="store_true", help="send real-time chunking inputs")
+    p.add_argument("--chunking", choices=CHUNKING, default="auto",
+                   help="sync, async, rtc (real-time chunking), or auto: training-time RTC where "
+                        "the server offers it, else async (docs/bench.md)")  # fmt: skip
+    p.add_argument("--rtc", action="store_true", help="the same as --chunking rtc")
     p.add_argument("--rtc-method", choices=("guided", "trained"),
                    help="real-time chunking (implies --rtc) honoured this way (default: the server's "
                         "declared rtc_mode; refused where the server does not offer it)")  # fmt: skip
@@ -104,6 +112,11 @@ def bridge_main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     profile = profile_for(args)
+    try:
+        chunking = chunking_choice(args.chunking, args.rtc, args.rtc_method)
+    except ValueError as error:
+        print(f"cueflow bridge: {error}", file=sys.stderr)
+        return 2
     use_sim = args.cameras == "sim" or (args.cameras == "auto" and not is_real_arm(profile))
     if args.emulate and is_real_arm(profile):
         print("cueflow bridge: --emulate needs an emulated profile", file=sys.stderr)
@@ -164,7 +177,7 @@ def _run(args: argparse.Namespace) -> int:
             action_hz=profile.rates.action_hz,
             request_timeout_s=args.request_timeout,
             episode_time_limit_s=args.time_limit,
-            rtc=args.rtc or args.rtc_method is not None,  # a method asks for RTC
+            chunking=chunking,
             rtc_method=args.rtc_method,
             execution_horizon=args.execution_horizon,
         )

@@ -16,8 +16,10 @@ one or two of a fresh sample every step (which a chunked policy was never traine
 lets consecutive samples disagree). Until a chunk is accepted (and after a refused one) it asks
 every action step (the profile's 15 Hz). The first observation of a task carries the raw
 instruction and the third-person camera's full frame, as the server's protocol wants
-(docs/runtime.md); System 2 grounds it once. With ``rtc`` on, every observation also carries the
-scheduler's real-time-chunking fields once there is a plan.
+(docs/runtime.md); System 2 grounds it once. ``LoopConfig.chunking`` picks the scheduler's mode
+against the server's contract (``server_check.chunking_for``; ``auto`` takes training-time
+real-time chunking where the server offers it); with real-time chunking, every observation also
+carries the scheduler's real-time-chunking fields once there is a plan.
 
 Faults of the link: a reply later than ``request_timeout_s`` or a dropped connection makes the
 loop reconnect with bounded backoff (:class:`~cueflow_rt.bridge.policy_link.Backoff`);
@@ -64,12 +66,11 @@ from cueflow_rt.bridge.errors import (
     TaskRefusedError,
 )
 from cueflow_rt.bridge.policy_link import ArmPort, Backoff, PolicyLink, StallGuard
-from cueflow_rt.bridge.server_check import ServerContract
+from cueflow_rt.bridge.server_check import CHUNKING, ServerContract, chunking_for
 from cueflow_rt.runtime.client import LinkError, ServerError
 from cueflow_rt.runtime.scheduler import (
     Arrival,
     ChunkScheduler,
-    Mode,
     Request,
     SchedulerConfig,
 )
@@ -117,8 +118,8 @@ class LoopConfig:
     request_timeout_s: float = 0.5  # a later reply is a stall: reconnect
     first_request_timeout_s: float = 20.0  # grounding and a cold policy
     episode_time_limit_s: float = 60.0
-    rtc: bool = False
-    rtc_method: str | None = None  # "guided" or "trained" (with rtc); None: the server's
+    chunking: str = "auto"  # sync, async, rtc, or auto: server_check.chunking_for
+    rtc_method: str | None = None  # "guided" or "trained" (implies rtc); None: the server's
     execution_horizon: int | None = None  # s; None: the server's (its checkpoint's) value
     arrive_tolerance_rad: float = 0.03
     settle_timeout_s: float = 3.0  # after the return path ends
@@ -133,6 +134,11 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be positive and finite, got {value}")
         if not self.task_id:
             raise ValueError("LoopConfig.task_id must not be empty")
+        if self.chunking not in CHUNKING:
+            raise ValueError(f"LoopConfig.chunking is one of {CHUNKING}, got {self.chunking!r}")
+        if self.rtc_method is not None and self.chunking not in ("auto", "rtc"):
+            raise ValueError(f"LoopConfig.rtc_method {self.rtc_method!r} asks for real-time "
+                             f"chunking, but chunking is {self.chunking!r}")  # fmt: skip
         if self.rtc_method not in (None, "guided", "trained"):
             raise ValueError(f"LoopConfig.rtc_method is guided or trained, got {self.rtc_method!r}")
         if self.execution_horizon is not None and self.execution_horizon < 1:
@@ -258,8 +264,8 @@ class ObservationLoop:
         return execution_horizon(self.config, self.contract)
 
     def _scheduler_config(self) -> SchedulerConfig:
-        mode = Mode.RTC if self.config.rtc else Mode.ASYNC
-        method = self.config.rtc_method if self.config.rtc else None
+        # Resolved against the current contract: a reconnect may find another server.
+        mode, method = chunking_for(self.config.chunking, self.config.rtc_method, self.contract)
         return SchedulerConfig(
             self.contract.horizon, self.execution_horizon, mode, rtc_method=method
         )

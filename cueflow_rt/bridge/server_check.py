@@ -13,6 +13,12 @@ the prompt and the task id). Real-time chunking: a bridge that names a method (`
 prefixes offers both, any other ``guided`` only); one that names none gets the server's
 ``rtc_mode``.
 
+Chunking (:func:`chunking_for`): ``sync``, ``async`` or ``rtc`` as the operator names it, or
+``auto``, the default: training-time real-time chunking where the server offers it (a base
+trained with committed prefixes: a chunk costs what a plain one costs and continues the plan the
+arm has), else ``async``, because inference-time guidance roughly doubles a chunk's sampling and
+pushes it past the action period on one core (docs/bench.md, "The four chunking modes").
+
 A checkpoint trained in simulation is refused on a real arm unless the operator overrides it.
 A profile counts as emulated only when its name says so *and* its CAN interface reaches no
 hardware (python-can's in-process ``virtual`` bus, ``udp_multicast``); anything else is a real arm.
@@ -26,9 +32,20 @@ from cueflow_rt.bridge.cameras import PolicyViews
 from cueflow_rt.bridge.errors import ServerSpecMismatchError, SimCheckpointRefusedError
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.runtime.action_check import EMULATED_INTERFACES, expected_action_spec
+from cueflow_rt.runtime.scheduler import Mode
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
 
-__all__ = ["RobotExpectation", "ServerContract", "check_server", "is_real_arm"]
+__all__ = [
+    "CHUNKING",
+    "RobotExpectation",
+    "ServerContract",
+    "check_server",
+    "chunking_choice",
+    "chunking_for",
+    "is_real_arm",
+]
+
+CHUNKING = ("auto", "sync", "async", "rtc")  # what an operator may ask for
 
 IMAGES_KEY = "observation/images"
 STATE_KEY = "observation/state"
@@ -56,6 +73,30 @@ class ServerContract:
     execution_horizon: int = 1  # 1: a new observation every action step
     views: PolicyViews = field(default_factory=PolicyViews)  # how to cut the cameras' images
     rtc_mode: str = "guided"  # what a real-time-chunking request without a method gets
+    rtc_modes: tuple[str, ...] = ("guided",)  # every method the server honours
+
+
+def chunking_choice(chunking: str, rtc: bool, rtc_method: str | None) -> str:
+    """An operator's ``--chunking``, with ``--rtc`` and ``--rtc-method`` meaning ``rtc``."""
+    wants_rtc = rtc or rtc_method is not None
+    if wants_rtc and chunking not in ("auto", "rtc"):
+        raise ValueError(f"--rtc/--rtc-method ask for real-time chunking, --chunking says "
+                         f"{chunking}")  # fmt: skip
+    return "rtc" if wants_rtc else chunking
+
+
+def chunking_for(
+    choice: str, rtc_method: str | None, contract: ServerContract
+) -> tuple[Mode, str | None]:
+    """The scheduler's mode and real-time-chunking method for the operator's ``choice`` (one of
+    :data:`CHUNKING`) on this server. A named ``rtc_method`` means real-time chunking."""
+    if choice not in CHUNKING:
+        raise ValueError(f"chunking is one of {CHUNKING}, got {choice!r}")
+    if rtc_method is not None:
+        return Mode.RTC, rtc_method
+    if choice == "auto":
+        return (Mode.RTC, "trained") if "trained" in contract.rtc_modes else (Mode.ASYNC, None)
+    return Mode(choice), None
 
 
 def is_real_arm(profile: ArmProfile) -> bool:
@@ -109,8 +150,9 @@ def check_server(
         )
     chosen = want.rtc_method or rtc_mode
     return ServerContract(
-        image_size, action.horizon, action.trained_in, execution_horizon, views, chosen
-    )
+        image_size, action.horizon, action.trained_in, execution_horizon, views, chosen,
+        tuple(offered),
+    )  # fmt: skip
 
 
 def _check_observation(spec: ObservationSpec, want: RobotExpectation, problems: list[str]) -> int:

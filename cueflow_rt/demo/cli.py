@@ -43,7 +43,7 @@ from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.bridge.cameras import Capture
 from cueflow_rt.bridge.observation_loop import LoopConfig
 from cueflow_rt.bridge.policy_link import Backoff
-from cueflow_rt.bridge.server_check import RobotExpectation
+from cueflow_rt.bridge.server_check import CHUNKING, RobotExpectation, chunking_choice
 from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checked
 from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
@@ -80,7 +80,7 @@ class DemoOptions:
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
     request_timeout_s: float = 0.5  # a later reply is a stall: reconnect
     first_request_timeout_s: float = 20.0  # the first reply grounds the task
-    rtc: bool = False  # send real-time-chunking inputs, as `cueflow bridge --rtc`
+    chunking: str = "auto"  # as `cueflow bridge --chunking`: sync, async, rtc or auto
     rtc_method: str | None = None  # "guided" or "trained" (implies rtc); None: the server's
 
 
@@ -169,7 +169,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
                 request_timeout_s=options.request_timeout_s,
                 first_request_timeout_s=options.first_request_timeout_s,
                 episode_time_limit_s=options.time_limit_s,
-                rtc=options.rtc or options.rtc_method is not None,
+                chunking=options.chunking,
                 rtc_method=options.rtc_method,
             )
             try:
@@ -329,13 +329,20 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
-    p.add_argument("--rtc", action="store_true", help="send real-time chunking inputs")
+    p.add_argument("--chunking", choices=CHUNKING, default="auto",
+                   help="sync, async, rtc (real-time chunking), or auto: training-time RTC where "
+                        "the base offers it, else async (docs/bench.md)")  # fmt: skip
+    p.add_argument("--rtc", action="store_true", help="the same as --chunking rtc")
     p.add_argument("--rtc-method", choices=("guided", "trained"),
                    help="real-time chunking (implies --rtc) honoured this way (default: the "
                         "server's declared rtc_mode)")  # fmt: skip
     args = p.parse_args(argv)
     if not args.time_limit > 0:
         p.error("--time-limit must be positive")
+    try:
+        chunking = chunking_choice(args.chunking, args.rtc, args.rtc_method)
+    except ValueError as error:
+        p.error(str(error))
     options = DemoOptions(
         instruction=args.instruction,
         base=args.base,
@@ -346,7 +353,7 @@ def demo_main(argv: list[str] | None = None) -> int:
         time_limit_s=args.time_limit,
         threads=args.threads,
         video=not args.no_video,
-        rtc=args.rtc,
+        chunking=chunking,
         rtc_method=args.rtc_method,
     )
     try:

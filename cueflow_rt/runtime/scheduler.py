@@ -216,6 +216,10 @@ class ChunkScheduler:
             return  # refused (older than the plan, or expired): ask again next step
         self.accepted += 1
         s = self.config.execution_horizon
+        if self.config.mode is Mode.SYNC:
+            # The s rows kept run out at k_obs + s: observe then, as ``due`` does in lockstep.
+            self.next_capture_step = max(self.next_capture_step, request.k_obs + s)
+            return
         delay = min(queue.max_recent_delay or 0, s - 1)
         self.next_capture_step = max(self.next_capture_step, request.k_obs + s - delay)
 

@@ -1,4 +1,4 @@
-"""DAgger rounds (Ross et al. 2011) on the fine-tuning scenes: the policy drives, the
+"""DAgger rounds (Ross et al. 2011) on a corpus's scenes: the policy drives, the
 re-planning labeller (``replan.ReplanningExpert``) labels every visited state with the expert's
 next chunk from there.
 
@@ -18,6 +18,10 @@ also serves the adapter.
 Resumable: each finished rollout is kept under ``OUT/parts/``; a rerun loads those and runs only
 the missing ones, then writes the dataset (``docs/datasets.md``, ``action_chunk`` column).
 
+The scenes are the fine-tuning corpus's by default. ``--corpus pretrain --scenes N`` rolls out N
+scenes of the pretraining generator instead (many bag colours and proportions, two or three
+bags): rollouts whose close decision is labelled on bags the fine-tuning scenes never show.
+
     python -m cueflow_rt.sim.dagger --base checkpoints/base --scenes-from runs/data/finetune \\
         -o runs/data/dagger --rollouts 2 --beta 0.3
 """
@@ -35,7 +39,7 @@ import numpy.typing as npt
 from tqdm import tqdm
 
 from cueflow_rt.grounding.instruction import GENERIC_COMMAND
-from cueflow_rt.sim.corpora import episode_spec
+from cueflow_rt.sim.corpora import SEED_BASE, episode_spec
 from cueflow_rt.sim.dataset import DatasetWriter, read_episodes
 from cueflow_rt.sim.expert import PlanError
 from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder, record_config_for
@@ -74,8 +78,11 @@ class DaggerConfig:
     horizon: int = 16  # label length (the policy's chunk)
     max_steps: int = 300
     seed: int = 0
+    corpus: str = "finetune"  # whose scene generator a seed is drawn from (corpora.episode_spec)
 
     def __post_init__(self) -> None:
+        if self.corpus not in ("finetune", "pretrain"):
+            raise ValueError(f"DAgger rolls out finetune or pretrain scenes, not {self.corpus!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta {self.beta} is not a probability")
         if not 1 <= self.execution_horizon <= self.horizon:
@@ -91,10 +98,10 @@ def dagger_rollout(
     cameras: CameraSetup,
     config: DaggerConfig,
 ) -> Demonstration:
-    """One rollout of the fine-tuning scene ``corpus_seed`` (raises ``PlanError`` without a
+    """One rollout of ``config.corpus``'s scene ``corpus_seed`` (raises ``PlanError`` without a
     plan). Its outcome is the policy-and-expert mixture's, recorded whatever it is: a failed
     rollout's states are labelled as well as a successful one's."""
-    spec = episode_spec("finetune", corpus_seed, cameras)
+    spec = episode_spec(config.corpus, corpus_seed, cameras)
     scene = spec.scene
     mask, cue = recorder.ground_truth_cue(scene, spec.go_to)
     world = SimWorld(
@@ -127,6 +134,7 @@ def dagger_rollout(
     meta: dict[str, object] = {
         "seed": corpus_seed,
         "corpus": "dagger",
+        "scene_corpus": config.corpus,
         "rollout": rollout,
         "beta": config.beta,
         "expert_chunks": expert_chunks,
@@ -259,6 +267,7 @@ def write_dagger_corpus(
         "beta": cfg.beta,
         "execution_horizon": cfg.execution_horizon,
         "max_steps": cfg.max_steps,
+        "scene_corpus": cfg.corpus,
         "rollouts_per_scene": rollouts,
         "no_plan": report.no_plan,
         "outcomes": report.outcomes,
@@ -314,9 +323,15 @@ def dagger_main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--adapter", type=Path, help="steer the driving base with this adapter and the cue"
     )
-    parser.add_argument(
-        "--scenes-from", type=Path, required=True, help="a corpus whose scene seeds to roll out"
+    scenes = parser.add_mutually_exclusive_group(required=True)
+    scenes.add_argument("--scenes-from", type=Path, help="a corpus whose scene seeds to roll out")
+    scenes.add_argument(
+        "--scenes",
+        type=int,
+        help="roll out this many scenes of --corpus's generator, from its first training seed up",
     )
+    parser.add_argument("--corpus", choices=("finetune", "pretrain"), default="finetune",
+                        help="the scene generator the seeds are drawn from")  # fmt: skip
     parser.add_argument("-o", "--out", type=Path, required=True)
     parser.add_argument("--rollouts", type=int, default=1, help="rollouts per scene")
     parser.add_argument("--beta", type=float, default=DaggerConfig.beta)
@@ -326,10 +341,16 @@ def dagger_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if (args.out / "meta" / "info.json").exists():
         raise SystemExit(f"{args.out} already holds a dataset")
-    config = DaggerConfig(beta=args.beta, max_steps=args.max_steps, seed=args.seed)
+    config = DaggerConfig(
+        beta=args.beta, max_steps=args.max_steps, seed=args.seed, corpus=args.corpus
+    )
+    if args.scenes_from is not None:
+        seeds = scene_seeds(args.scenes_from)
+    else:
+        seeds = list(range(SEED_BASE[args.corpus], SEED_BASE[args.corpus] + args.scenes))
     report = write_dagger_corpus(
         args.out,
-        scene_seeds(args.scenes_from),
+        seeds,
         predictor_policy(args.base, args.seed, args.adapter),
         rollouts=args.rollouts,
         config=config,
