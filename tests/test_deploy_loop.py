@@ -142,11 +142,12 @@ def test_sync_chunking_executes_s_rows_and_observes_when_they_run_out() -> None:
     assert h.arm.queue.buffered_steps == 4  # the first s rows of the chunk, not all H
     assert wake == pytest.approx(100.0 + 4 / 15)
     h.clock.t = wake
-    h.link.during = lambda: h.arm.consume(2)  # the arm used up the plan, then 2 steps pass
-    h.arm.consume(4)
+    h.arm.consume(4)  # the plan ran out
+    h.link.during = lambda: h.arm.consume(2)  # the arm holds for 2 steps of round trip
     again = h.loop.update()
-    assert h.loop.stats.exchanges[-1].delay_steps == 2
-    assert again == pytest.approx(wake + 4 / 15)  # s steps after this capture, never s - d
+    # Stamped at arrival: the arm held still, so no row is stale and all s of them run.
+    assert h.loop.stats.exchanges[-1].delay_steps == 0 and h.arm.queue.buffered_steps == 4
+    assert again == pytest.approx(wake + (2 + 4) / 15)  # when those rows end, never s - d
     assert "rtc/leftover" not in h.link.requests[-1]
 
 

@@ -144,6 +144,30 @@ def test_the_delay_is_honoured_and_the_leftover_is_the_plan(recorder: Recorder, 
             np.testing.assert_array_equal(leftover, kept[n - 1][s:])
 
 
+def test_sync_holds_while_a_chunk_is_computed_then_runs_its_first_s_rows(
+    recorder: Recorder,
+) -> None:
+    method = Scripted()
+    settings = LatencySettings(80.0, infer_ms=25.0, rtc=False, sync=True, execution_horizon=4,
+                               max_steps=18)  # fmt: skip
+    d = settings.delay_steps
+    assert d == 2 and settings.launch_every(H) == 6  # hold d, then s rows
+    ep = run_latency_episode(
+        scene(), method, recorder, "give me the black bag", settings, horizon=H
+    )
+    assert ep.launches == [0, 6, 12] and ep.stale_dropped == 0
+    hold = [(k, -1, -1) for k in range(2)]
+    expected = []
+    for n in range(3):  # each chunk: d held steps, then its rows 0..s-1, none of them stale
+        expected += [(6 * n + k, -1, -1) for k, _ in enumerate(hold)]
+        expected += [(6 * n + d + i, n, i) for i in range(4)]
+    assert ep.executed == expected
+    # A delay past the horizon is no error for sync: nothing is ever stale.
+    assert LatencySettings(600.0, rtc=False, sync=True).launch_every(8) == 8 + 10
+    with pytest.raises(LatencyConfigError, match="sync"):
+        LatencySettings(0.0, rtc=True, sync=True)
+
+
 def test_without_a_delay_the_chunk_runs_from_its_first_row(recorder: Recorder) -> None:
     method = Scripted()
     settings = LatencySettings(0.0, infer_ms=0.0, rtc=False, execution_horizon=4, max_steps=8)

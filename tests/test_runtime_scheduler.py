@@ -54,8 +54,9 @@ def reply(sched: ChunkScheduler, queue: ChunkQueue, request: Request, tag: int) 
     """The reply to ``request`` arrives now: pushed unless the scheduler drops it."""
     if sched.arrived(request) is Arrival.DISCARDED_STALE:
         return "discarded_stale"
-    result = queue.push(sched.rows(chunk(tag)), request.k_obs)
-    sched.pushed(request, result, queue)
+    stamp = sched.stamp(request, queue)
+    result = queue.push(sched.rows(chunk(tag)), stamp)
+    sched.pushed(request, result, queue, stamp)
     return str(result.status)
 
 
@@ -222,7 +223,8 @@ def test_sync_mode_asks_when_the_plan_ran_out_and_keeps_s_rows() -> None:
     assert request.fields == {}
     clock.advance(1)
     assert reply(sched, queue, request, 0) == "accepted"
-    assert queue.buffered_steps == 3  # rows 1..3: the first s rows, the stale one dropped
+    # The first s rows, stamped at arrival: the arm held still meanwhile, none is stale.
+    assert queue.buffered_steps == 4 and queue.pop().action[0] == 0.0
     assert not sched.due(queue.next_step, queue.buffered_steps)
     clock.advance(3)
     assert sched.due(queue.next_step, queue.buffered_steps)
@@ -231,12 +233,15 @@ def test_sync_mode_asks_when_the_plan_ran_out_and_keeps_s_rows() -> None:
 def test_sync_mode_on_a_wall_clock_observes_when_the_kept_rows_run_out() -> None:
     sched, queue, clock = setup(Mode.SYNC, s=4)
     request = sched.capture(queue)
-    clock.advance(2)  # two steps of round trip: rows 0 and 1 are stale on arrival
+    clock.advance(2)  # two steps of round trip, held: nothing was planned
+    assert sched.stamp(request, queue) == request.k_obs + 2
     assert reply(sched, queue, request, 0) == "accepted"
-    assert sched.steps_until_due(request.k_obs) == 4  # not s - d: sync waits for the plan's end
-    assert sched.next_capture_time(10.0, request.k_obs, 0.5) == 12.0
+    assert queue.buffered_steps == 4  # row 0 runs next: the arm has not moved since the capture
+    # The next capture: when those s rows end, d + s steps after this one's.
+    assert sched.steps_until_due(request.k_obs) == 6
+    assert sched.next_capture_time(10.0, request.k_obs, 0.5) == 13.0
     clock.advance(queue.buffered_steps)
-    assert queue.buffered_steps == 0 and queue.next_step == request.k_obs + 4
+    assert queue.next_step == request.k_obs + 6 and sched.due(queue.next_step, 0)
 
 
 def test_lockstep_cadence_and_rtc_s_match_the_rule_for_every_delay() -> None:

@@ -422,18 +422,19 @@ class ObservationLoop:
         timing = reply.get("server_timing")
         infer_ms = float(timing["infer_ms"]) if isinstance(timing, dict) else None
         k_obs = request.k_obs
-        # The next chunk is due s steps after this observation (its request goes out d steps
-        # sooner): the stall guard and the arm's command timeout count from then.
-        next_due = t_capture + self.execution_horizon * self.period
+        queue = self.arm.queue
+        assert queue is not None
+        stamp = self.scheduler.stamp(request, queue)  # k_obs, or the arrival step in sync
+        # The next chunk is due s steps after the stamp (its request goes out d steps sooner
+        # unless in sync): the stall guard and the arm's command timeout count from then.
+        next_due = t_capture + (stamp - k_obs + self.execution_horizon) * self.period
         chunk = self.scheduler.rows(np.asarray(actions, dtype=np.float32))
         try:
-            result = self.arm.push_chunk(chunk, k_obs, next_due=next_due)
+            result = self.arm.push_chunk(chunk, stamp, next_due=next_due)
         except CueflowError:  # non-finite or malformed: refused by the queue, never executed
             self._record(k_obs, t_capture, t_reply, "rejected_invalid", 0, 0, infer_ms)
             return
-        queue = self.arm.queue
-        assert queue is not None
-        self.scheduler.pushed(request, result, queue)
+        self.scheduler.pushed(request, result, queue, stamp)
         if result.accepted:
             self.guard.fresh(t_reply, next_due=next_due)
             self.phase = Phase.RUNNING

@@ -25,6 +25,8 @@ code as on the robot.
   prefix (flow time 0 there) of a base trained with committed prefixes
   (``BaseConfig.rtc_prefix_delays``), no guidance; refused for a base trained without them.
 * ``naive``: the plain chunk replaces the plan; its first ``d`` actions are stale and dropped.
+* ``sync``: synchronous chunking (openpi's ActionChunkBroker): observe once the plan has run
+  out, hold while the chunk is computed, then execute its first ``s`` rows.
 
 The inference time is a parameter (``--infer-ms``, default 25 ms: ``cueflow bench policy``'s
 chunk p50 on one thread; ``--guided-infer-ms`` for the ``guided`` cells, whose guidance costs
@@ -61,7 +63,7 @@ from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.sim.world import SimWorld
 
-MODES = ("rtc", "naive", "guided", "trained")
+MODES = ("rtc", "naive", "guided", "trained", "sync")
 # Per mode: whether requests carry real-time chunking, and the method they name (None: the
 # base's own, what its server would declare).
 MODE_RTC: dict[str, tuple[bool, str | None]] = {
@@ -69,6 +71,7 @@ MODE_RTC: dict[str, tuple[bool, str | None]] = {
     "naive": (False, None),
     "guided": (True, "guided"),
     "trained": (True, "trained"),
+    "sync": (False, None),
 }
 
 
@@ -85,8 +88,11 @@ class LatencySettings:
     action_hz: float = 15.0
     max_steps: int = 400
     rtc_method: str | None = None  # "guided" or "trained" (rtc only); None: the base's
+    sync: bool = False  # synchronous chunking (no rtc): observe when the plan ran out
 
     def __post_init__(self) -> None:
+        if self.sync and self.rtc:
+            raise LatencyConfigError("sync chunking carries no real-time chunking")
         if self.rtc_method is not None and (not self.rtc or self.rtc_method not in RTC_METHODS):
             raise LatencyConfigError(f"rtc_method is one of {RTC_METHODS} with rtc on, "
                                      f"got {self.rtc_method!r}")  # fmt: skip
@@ -107,6 +113,8 @@ class LatencySettings:
         """Steps between observations under the scheduler's rule with this constant delay:
         ``s - d``, never below ``d`` (one inference in flight)."""
         d = self.delay_steps
+        if self.sync:
+            return self.execution_horizon + d  # hold d steps, then execute s rows
         if d >= horizon:
             raise LatencyConfigError(
                 f"a delay of {d} steps is the whole horizon ({horizon}): every chunk is stale"
@@ -267,7 +275,7 @@ def run_latency_episode(
         return LatencyEpisode(None, 0, 0, 0, d, s, 0, 0, 0, refusal)
     world = SimWorld(scene, recorder.kinematics, recorder.profile, rules=recorder.config.rules)
     queue = ChunkQueue(world.arm_position.astype(np.float32))
-    mode = Mode.RTC if settings.rtc else Mode.ASYNC
+    mode = Mode.SYNC if settings.sync else Mode.RTC if settings.rtc else Mode.ASYNC
     config = SchedulerConfig(
         horizon, settings.execution_horizon, mode, rtc_method=settings.rtc_method
     )
@@ -284,14 +292,15 @@ def run_latency_episode(
         if scheduler.arrived(request) is not Arrival.PUSH:
             return
         rows = scheduler.rows(chunk)
-        result = queue.push(rows, request.k_obs)
-        scheduler.pushed(request, result, queue)
+        stamp = scheduler.stamp(request, queue)
+        result = queue.push(rows, stamp)
+        scheduler.pushed(request, result, queue, stamp)
         if result.accepted:
-            start = request.k_obs + result.delay_steps
+            start = stamp + result.delay_steps
             for step in [k for k in source if k >= start]:
                 del source[step]  # replace: the old plan from here on is gone
             for row in range(result.delay_steps, rows.shape[0]):
-                source[request.k_obs + row] = (index, row)
+                source[stamp + row] = (index, row)
 
     while world.step_index < settings.max_steps:
         k = world.step_index
@@ -454,7 +463,7 @@ def settings_for(
     rtc, method = MODE_RTC[mode]
     infer = guided_infer_ms if mode == "guided" and guided_infer_ms is not None else infer_ms
     return LatencySettings(round_trip_ms, infer, rtc, execution_horizon, max_steps=max_steps,
-                           rtc_method=method)  # fmt: skip
+                           rtc_method=method, sync=mode == "sync")  # fmt: skip
 
 
 def markdown(report: dict[str, object]) -> str:

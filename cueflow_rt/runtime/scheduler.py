@@ -20,7 +20,9 @@ The rules, and why (docs/queue.md, "One scheduler"):
   (at most ``s - 1``), so the next chunk lands as the arm reaches row ``s`` of this one, the row
   where synchronous evaluation would have observed again. At most ``max_in_flight`` requests are
   out at once; with one, the spacing is never below the delay. ``sync`` asks only once the plan
-  has run out and keeps the first ``s`` rows of each chunk (openpi's ActionChunkBroker).
+  has run out, keeps the first ``s`` rows of each chunk and stamps them with the step they
+  arrive at (:meth:`ChunkScheduler.stamp`): the arm held still meanwhile, as openpi's
+  ActionChunkBroker's robot waits, so none of them is stale.
 * **Real-time chunking** (``rtc``, once something is planned): the leftover padded to the
   horizon with its last real action (a zero would decode to the dataset mean), ``real_steps``
   (how many rows are the plan; a server drops the rest), the delay ``d`` (the max of the queue's
@@ -204,21 +206,33 @@ class ChunkScheduler:
             return Arrival.DISCARDED_STALE
         return Arrival.PUSH
 
+    def stamp(self, request: Request, queue: ChunkQueue) -> int:
+        """The step an arrived chunk's row 0 is for, as the queue is to be told: the capture's
+        ``k_obs``, so the queue drops the rows for steps consumed meanwhile; in ``sync``, the
+        queue's ``next_step`` now: the plan had run out, the arm held still while the chunk was
+        computed, so its row 0 is still the next action (openpi's broker: the robot waits)."""
+        return int(queue.next_step) if self.config.mode is Mode.SYNC else request.k_obs
+
     def rows(self, chunk: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """What of an arrived chunk goes into the queue: all of it; in ``sync``, the first s."""
         if self.config.mode is Mode.SYNC:
             return chunk[: self.config.execution_horizon]
         return chunk
 
-    def pushed(self, request: Request, result: PushResult, queue: ChunkQueue) -> None:
-        """The queue took (or refused) the chunk: an accepted one sets the next capture."""
+    def pushed(
+        self, request: Request, result: PushResult, queue: ChunkQueue, stamp: int | None = None
+    ) -> None:
+        """The queue took (or refused) the chunk pushed at ``stamp`` (default ``k_obs``; what
+        :meth:`stamp` gave): an accepted one sets the next capture."""
         if not result.accepted:
             return  # refused (older than the plan, or expired): ask again next step
         self.accepted += 1
         s = self.config.execution_horizon
         if self.config.mode is Mode.SYNC:
-            # The s rows kept run out at k_obs + s: observe then, as ``due`` does in lockstep.
-            self.next_capture_step = max(self.next_capture_step, request.k_obs + s)
+            # The s rows kept run out s steps after their stamp: observe then, as ``due`` does
+            # in lockstep.
+            start = request.k_obs if stamp is None else stamp
+            self.next_capture_step = max(self.next_capture_step, start + s)
             return
         delay = min(queue.max_recent_delay or 0, s - 1)
         self.next_capture_step = max(self.next_capture_step, request.k_obs + s - delay)

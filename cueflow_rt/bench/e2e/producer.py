@@ -100,11 +100,12 @@ class InferenceLoop:
         if self.scheduler.arrived(request) is not Arrival.PUSH:
             return
         chunk = self.scheduler.rows(np.asarray(reply["actions"], dtype=np.float32))
-        result = self.bridge.push_chunk(chunk, request.k_obs)
+        stamp = self.scheduler.stamp(request, self.bridge.queue)
+        result = self.bridge.push_chunk(chunk, stamp)
         t1 = time.perf_counter()
-        self.scheduler.pushed(request, result, self.bridge.queue)
+        self.scheduler.pushed(request, result, self.bridge.queue, stamp)
         if result.accepted:
-            self.segment.plan.accept(request.k_obs, int(result.delay_steps), chunk)
+            self.segment.plan.accept(stamp, int(result.delay_steps), chunk)
         self.segment.chunks.append(
             ChunkRecord(
                 request.k_obs,
