@@ -75,6 +75,25 @@ if only dagger; then
         --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0
 fi
 
+if only dagger_pretrain; then
+    # DAgger on scenes of the pretraining generator (docs/results/steered_dagger.md): the
+    # DAgger-2 base steered by its adapter drives 120 of them (bag colours and proportions the
+    # fine-tuning scenes never show), the re-planning labeller labels every visited state, and
+    # the DAgger-2 base is fine-tuned 1,200 steps on the fine-tuning set, the third round's
+    # rollouts and these. BASE_AUG adds training augmentation (e.g. "--colour-jitter 0.6
+    # --random-shift 4"). Needs STAGE=dagger_adapter's corpora. Not part of `all`.
+    BASE_D2=${BASE_D2:-$TRAIN/base_dagger2}
+    ADAPTER_D2=${ADAPTER_D2:-$TRAIN/adapter_d2}
+    [[ -f $DATA/dagger_pre/meta/info.json ]] ||
+        python -m cueflow_rt.sim.dagger --base "$BASE_D2" --adapter "$ADAPTER_D2" \
+            --corpus pretrain --scenes 120 -o "$DATA/dagger_pre" --beta 0.3
+    # shellcheck disable=SC2086  # BASE_AUG is a list of flags
+    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" \
+        --out "$TRAIN/base_dpre${BASE_AUG:+_aug}" --steps 1200 --lr 1e-4 --warmup-steps 50 \
+        --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0 ${BASE_AUG:-}
+fi
+
 if only dagger_adapter; then
     # The adapter on the DAgger-2 base (docs/results/steered_dagger.md): one more round of
     # rollouts driven by that base, then the shipped adapter recipe on the fine-tuning set, its

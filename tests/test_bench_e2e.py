@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from cueflow_rt.bench import e2e
+from cueflow_rt.bench.e2e import processes as e2e_processes
 
 
 @pytest.mark.slow
@@ -18,6 +19,10 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
         sched="other", component_reps=1, warmup_chunks=1,
     )  # fmt: skip
     results = e2e.run(options)
+    split = e2e_processes.cpu_split()
+    assert results.info.cpus == ("shared" if split is None else
+                                 f"split: server on {sorted(split[0])}, robot side on "
+                                 f"{sorted(split[1])}")  # fmt: skip
     grounding = results.info.grounding
     assert grounding is not None and grounding["status"] == "ready"  # System 2 once, at start
     configs = results.configs
@@ -33,6 +38,8 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
         # synchronous one did.
         assert c.chunks_rtc <= c.chunks if c.mode == "rtc" else c.chunks_rtc == 0
         assert c.underruns >= 0 and c.tick_jitter_us["n"] > 0
+        if c.mode == "sync":  # stamped at arrival: the arm held, none of its rows is stale
+            assert c.queue.get("stale_steps_dropped", 0) == 0
         if c.chunks:
             lat = c.latency_ms
             assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
@@ -46,3 +53,18 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     assert (tmp_path / "results.json").exists() and "| component |" in table
     if configs:
         assert "| 0 | rtc |" in table
+
+
+def test_the_cpu_split_gives_the_server_one_cpu_and_the_robot_side_the_rest() -> None:
+    split = e2e_processes.cpu_split()
+    import os
+
+    cpus = os.sched_getaffinity(0)
+    if len(cpus) < 2:
+        assert split is None
+        return
+    assert split is not None
+    server, robot = split
+    assert len(server) == 1 and server | robot == cpus and not server & robot
+    with pytest.raises(e2e.BenchConfigError, match="--cpus"):
+        e2e.Options(cpus="half").check()

@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tiny", action="store_true", help="a tiny untrained model (tests)")
     parser.add_argument("--bus", choices=("udp_multicast", "virtual"), default="udp_multicast")
     parser.add_argument("--sched", choices=("fifo", "other"), default="fifo")
+    parser.add_argument("--cpus", choices=("split", "shared"), default="split",
+                        help="split: the server on the last CPU, the robot side on the others "
+                             "(two machines in deployment); shared: the kernel places them")  # fmt: skip
     parser.add_argument("--component-reps", type=int, default=50)
     parser.add_argument("--component-budget-s", type=float, default=180.0)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_e2e"))
@@ -46,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     options = Options(
         cycles=args.cycles, rtt_ms=tuple(args.rtt_ms), modes=tuple(args.modes),
         execution_horizon=args.execution_horizon, base=args.base, adapter=args.adapter,
-        tiny=args.tiny, bus=args.bus, sched=args.sched, component_reps=args.component_reps,
+        tiny=args.tiny, bus=args.bus, sched=args.sched, cpus=args.cpus, component_reps=args.component_reps,
         component_budget_s=args.component_budget_s,
     )  # fmt: skip
     try:

@@ -40,6 +40,9 @@ class Options:
     tiny: bool = False  # a tiny untrained model (tests)
     bus: str = "udp_multicast"  # or "virtual"
     sched: str = "fifo"  # or "other"
+    # "split": the policy server on the last CPU, the robot side (tick, producer, emulated arm)
+    # on the others, as a workstation and a robot computer are two machines; "shared": anywhere.
+    cpus: str = "split"
     component_reps: int = 50
     component_budget_s: float = 180.0  # the policy-side timings stop after this (>= 1 round)
     warmup_chunks: int = 10
@@ -58,6 +61,8 @@ class Options:
             raise BenchConfigError("--bus is udp_multicast or virtual")
         if self.sched not in ("fifo", "other"):
             raise BenchConfigError("--sched is fifo or other")
+        if self.cpus not in ("split", "shared"):
+            raise BenchConfigError("--cpus is split or shared")
         if self.component_reps < 1:
             raise BenchConfigError("--component-reps must be at least 1")
         if not self.component_budget_s > 0:

@@ -18,8 +18,28 @@ from cueflow_rt.bench.e2e.options import Options
 NETNS_ENV = "CUEFLOW_BENCH_E2E_NETNS"
 
 
-def start_server(options: Options) -> tuple[subprocess.Popen[str], int]:
+def cpu_split() -> tuple[set[int], set[int]] | None:
+    """(the server's CPUs, the robot side's) for ``--cpus split``: the last CPU this process
+    may use for the server, the others for the tick, the producer and the emulated arm. None
+    with fewer than two CPUs, or where affinity cannot be set."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None
+    return {cpus[-1]}, set(cpus[:-1])
+
+
+def start_server(
+    options: Options, cpus: set[int] | None = None
+) -> tuple[subprocess.Popen[str], int]:
+    """The policy server in its own process (on ``cpus`` where given), and its port."""
     from cueflow_rt.bench.tick import _default_scheduling
+
+    def child_setup() -> None:
+        _default_scheduling()
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
 
     cmd = [sys.executable, "-m", "cueflow_rt.bench.e2e_server"]
     if options.base is not None:
@@ -31,7 +51,7 @@ def start_server(options: Options) -> tuple[subprocess.Popen[str], int]:
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(
         cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
-        preexec_fn=_default_scheduling,
+        preexec_fn=child_setup,
     )  # fmt: skip
     assert proc.stdout is not None
     line = proc.stdout.readline()

@@ -24,6 +24,7 @@ from cueflow_rt.bench.e2e.options import PERIOD_S, SCHEDULER_MODES, BenchConfigE
 from cueflow_rt.bench.e2e.probes import ArmProbes
 from cueflow_rt.bench.e2e.processes import (
     Arm,
+    cpu_split,
     open_arm,
     producer_scheduling,
     start_server,
@@ -45,6 +46,7 @@ class _InfoSoFar:
     horizon: int | None = None
     execution_horizon: int | None = None
     rtc_mode: str | None = None
+    cpus: str | None = None
     estops: list[str] = field(default_factory=list)
     aborted: str | None = None
 
@@ -224,7 +226,12 @@ def run(options: Options) -> E2EResult:
     load_before = os.getloadavg()
     seconds = options.cycles * PERIOD_S
     total = len(options.rtt_ms) * len(options.modes) * (seconds + 5.0) + 120.0
-    server, port = start_server(options)
+    split = cpu_split() if options.cpus == "split" else None
+    own_cpus = os.sched_getaffinity(0) if split is not None else None
+    server, port = start_server(options, None if split is None else split[0])
+    if split is not None:
+        # This process and what it starts from here on (the emulated arm): the other CPUs.
+        os.sched_setaffinity(0, split[1])
     arm: Arm | None = None
     # Rendered before the arm is active: the renderer's numpy calls keep the GIL for up to
     # 55 ms, which would stall the tick (it is set-up, not a part of the loop).
@@ -235,6 +242,7 @@ def run(options: Options) -> E2EResult:
         arm.bridge.configure()
         arm.bridge.activate()
         state = _Run(options, port, arm.bridge, frame, instruction)
+        state.info.cpus = _cpus_note(split)
         _drive(state)
     finally:
         if state is not None:
@@ -242,7 +250,15 @@ def run(options: Options) -> E2EResult:
         if arm is not None:
             arm.close()
         stop_server(server)
+        if own_cpus is not None:
+            os.sched_setaffinity(0, own_cpus)  # the caller's CPUs again
     return _results(options, state, load_before, policy_components(options))
+
+
+def _cpus_note(split: tuple[set[int], set[int]] | None) -> str:
+    if split is None:
+        return "shared"
+    return f"split: server on {sorted(split[0])}, robot side on {sorted(split[1])}"
 
 
 def _results(options: Options, state: _Run, load_before: tuple[float, ...],
