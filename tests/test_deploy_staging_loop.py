@@ -119,7 +119,7 @@ def start(profile: ArmProfile, *, rtc: bool = True) -> Iterator[Run]:
         session = TaskSession(
             rig.bridge, server, ServerChecker(profile), ServerContract(16, HORIZON, "sim"),
             FakeCameras(), LoopConfig("give me the bag", "staging", episode_time_limit_s=60.0,
-                                      rtc=rtc),
+                                      chunking="rtc" if rtc else "async"),
             judge, stall_timeout_s=0.3, base=base,
         )  # fmt: skip
         loop = session.start()

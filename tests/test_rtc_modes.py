@@ -143,7 +143,9 @@ def test_the_server_declares_its_methods_and_refuses_one_it_cannot_honour() -> N
 
 
 def test_the_latency_modes_map_onto_the_scheduler_and_their_inference_time() -> None:
-    assert set(MODES) == {"rtc", "naive", "guided", "trained"}
+    assert set(MODES) == {"rtc", "naive", "guided", "trained", "sync"}
+    sync = settings_for("sync", 80.0, 25.0, 60.0, 8, 50)
+    assert sync.sync and not sync.rtc and sync.infer_ms == 25.0
     naive = settings_for("naive", 80.0, 25.0, 60.0, 8, 50)
     assert not naive.rtc and naive.rtc_method is None and naive.delay_steps == 2
     guided = settings_for("guided", 80.0, 25.0, 60.0, 8, 50)
