@@ -23,6 +23,7 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     assert results.info.cpus == ("shared" if split is None else
                                  f"split: server on {sorted(split[0])}, robot side on "
                                  f"{sorted(split[1])}")  # fmt: skip
+    assert results.to_json()["info"]["cpus"] == results.info.cpus  # saved in results.json
     grounding = results.info.grounding
     assert grounding is not None and grounding["status"] == "ready"  # System 2 once, at start
     configs = results.configs

@@ -31,8 +31,8 @@ from cueflow_rt.bridge.observation_loop import LoopConfig, TaskJudge
 from cueflow_rt.bridge.policy_link import DEFAULT_STALL_TIMEOUT_S, Backoff
 from cueflow_rt.bridge.runner import StateBoard
 from cueflow_rt.bridge.server_check import (
-    CHUNKING,
     RobotExpectation,
+    add_chunking_arguments,
     chunking_choice,
     is_real_arm,
 )
@@ -67,13 +67,7 @@ def build_parser(prog: str = "cueflow bridge") -> argparse.ArgumentParser:
     p.add_argument("--allow-sim-checkpoint", action="store_true",
                    help="accept a checkpoint trained in simulation on a real arm")  # fmt: skip
     p.add_argument("--horizon", type=int, help="refuse a server whose horizon differs")
-    p.add_argument("--chunking", choices=CHUNKING, default="auto",
-                   help="sync, async, rtc (real-time chunking), or auto: training-time RTC where "
-                        "the server offers it, else async (docs/bench.md)")  # fmt: skip
-    p.add_argument("--rtc", action="store_true", help="the same as --chunking rtc")
-    p.add_argument("--rtc-method", choices=("guided", "trained"),
-                   help="real-time chunking (implies --rtc) honoured this way (default: the server's "
-                        "declared rtc_mode; refused where the server does not offer it)")  # fmt: skip
+    add_chunking_arguments(p)
     p.add_argument("--execution-horizon", type=int,
                    help="actions executed from each chunk before the next observation "
                         "(default: the server's, its checkpoint's)")  # fmt: skip

@@ -26,19 +26,21 @@ hardware (python-can's in-process ``virtual`` bus, ``udp_multicast``); anything 
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field
 
 from cueflow_rt.bridge.cameras import PolicyViews
 from cueflow_rt.bridge.errors import ServerSpecMismatchError, SimCheckpointRefusedError
 from cueflow_rt.config import ArmProfile
 from cueflow_rt.runtime.action_check import EMULATED_INTERFACES, expected_action_spec
-from cueflow_rt.runtime.scheduler import Mode
+from cueflow_rt.runtime.scheduler import RTC_METHODS, Mode
 from cueflow_rt.runtime.spec import ActionSpec, ObservationSpec
 
 __all__ = [
     "CHUNKING",
     "RobotExpectation",
     "ServerContract",
+    "add_chunking_arguments",
     "check_server",
     "chunking_choice",
     "chunking_for",
@@ -74,6 +76,19 @@ class ServerContract:
     views: PolicyViews = field(default_factory=PolicyViews)  # how to cut the cameras' images
     rtc_mode: str = "guided"  # what a real-time-chunking request without a method gets
     rtc_modes: tuple[str, ...] = ("guided",)  # every method the server honours
+
+
+def add_chunking_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--chunking``, ``--rtc`` and ``--rtc-method``, as `cueflow bridge` and `cueflow demo`
+    take them (read back with :func:`chunking_choice`)."""
+    parser.add_argument("--chunking", choices=CHUNKING, default="auto",
+                        help="sync, async, rtc (real-time chunking), or auto: training-time RTC "
+                             "where the server offers it, else async (docs/bench.md)")  # fmt: skip
+    parser.add_argument("--rtc", action="store_true", help="the same as --chunking rtc")
+    parser.add_argument("--rtc-method", choices=RTC_METHODS,
+                        help="real-time chunking (implies --rtc) honoured this way (default: the "
+                             "server's declared rtc_mode; refused where the server does not "
+                             "offer it)")  # fmt: skip
 
 
 def chunking_choice(chunking: str, rtc: bool, rtc_method: str | None) -> str:

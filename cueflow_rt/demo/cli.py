@@ -43,7 +43,11 @@ from cueflow_rt.arm.bridge import ArmBridge
 from cueflow_rt.bridge.cameras import Capture
 from cueflow_rt.bridge.observation_loop import LoopConfig
 from cueflow_rt.bridge.policy_link import Backoff
-from cueflow_rt.bridge.server_check import CHUNKING, RobotExpectation, chunking_choice
+from cueflow_rt.bridge.server_check import (
+    RobotExpectation,
+    add_chunking_arguments,
+    chunking_choice,
+)
 from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checked
 from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
@@ -329,13 +333,7 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
-    p.add_argument("--chunking", choices=CHUNKING, default="auto",
-                   help="sync, async, rtc (real-time chunking), or auto: training-time RTC where "
-                        "the base offers it, else async (docs/bench.md)")  # fmt: skip
-    p.add_argument("--rtc", action="store_true", help="the same as --chunking rtc")
-    p.add_argument("--rtc-method", choices=("guided", "trained"),
-                   help="real-time chunking (implies --rtc) honoured this way (default: the "
-                        "server's declared rtc_mode)")  # fmt: skip
+    add_chunking_arguments(p)
     args = p.parse_args(argv)
     if not args.time_limit > 0:
         p.error("--time-limit must be positive")

@@ -222,8 +222,8 @@ class ChunkScheduler:
     def pushed(
         self, request: Request, result: PushResult, queue: ChunkQueue, stamp: int | None = None
     ) -> None:
-        """The queue took (or refused) the chunk pushed at ``stamp`` (default ``k_obs``; what
-        :meth:`stamp` gave): an accepted one sets the next capture."""
+        """The queue took (or refused) the chunk pushed at ``stamp`` (what :meth:`stamp` gave;
+        by default what it gives now): an accepted one sets the next capture."""
         if not result.accepted:
             return  # refused (older than the plan, or expired): ask again next step
         self.accepted += 1
@@ -231,7 +231,7 @@ class ChunkScheduler:
         if self.config.mode is Mode.SYNC:
             # The s rows kept run out s steps after their stamp: observe then, as ``due`` does
             # in lockstep.
-            start = request.k_obs if stamp is None else stamp
+            start = self.stamp(request, queue) if stamp is None else stamp
             self.next_capture_step = max(self.next_capture_step, start + s)
             return
         delay = min(queue.max_recent_delay or 0, s - 1)

@@ -69,6 +69,7 @@ class ChunkPolicy(Protocol):
 
 
 PARTS = "parts"
+SCENE_CORPORA = ("finetune", "pretrain")  # the scene generators a rollout may draw from
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ class DaggerConfig:
     corpus: str = "finetune"  # whose scene generator a seed is drawn from (corpora.episode_spec)
 
     def __post_init__(self) -> None:
-        if self.corpus not in ("finetune", "pretrain"):
+        if self.corpus not in SCENE_CORPORA:
             raise ValueError(f"DAgger rolls out finetune or pretrain scenes, not {self.corpus!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta {self.beta} is not a probability")
@@ -330,7 +331,7 @@ def dagger_main(argv: list[str] | None = None) -> int:
         type=int,
         help="roll out this many scenes of --corpus's generator, from its first training seed up",
     )
-    parser.add_argument("--corpus", choices=("finetune", "pretrain"), default="finetune",
+    parser.add_argument("--corpus", choices=SCENE_CORPORA, default="finetune",
                         help="the scene generator the seeds are drawn from")  # fmt: skip
     parser.add_argument("-o", "--out", type=Path, required=True)
     parser.add_argument("--rollouts", type=int, default=1, help="rollouts per scene")

@@ -32,17 +32,8 @@ class RunInfo:
 
     def to_json(self) -> dict[str, object]:
         """The ``info`` object: the keys that were recorded, none for what was not reached."""
-        values: dict[str, object] = {
-            "scheduling": self.scheduling,
-            "producer_scheduling": self.producer_scheduling,
-            "first_request_ms": self.first_request_ms,
-            "grounding": self.grounding,
-            "horizon": self.horizon,
-            "execution_horizon": self.execution_horizon,
-            "rtc_mode": self.rtc_mode,
-            "estops": list(self.estops) or None,
-            "aborted": self.aborted,
-        }
+        values: dict[str, object] = {k: getattr(self, k) for k in _INFO_KEYS}
+        values["estops"] = list(self.estops) or None
         return {k: v for k, v in values.items() if v is not None} | self.recorded_elsewhere
 
     @classmethod
@@ -54,7 +45,8 @@ class RunInfo:
         return cls(**known, recorded_elsewhere=other)
 
 
-_INFO_KEYS = frozenset(RunInfo.__dataclass_fields__) - {"recorded_elsewhere"}
+# In field order, so that results.json lists them as the dataclass declares them.
+_INFO_KEYS = tuple(k for k in RunInfo.__dataclass_fields__ if k != "recorded_elsewhere")
 
 
 @dataclass(frozen=True)
