@@ -10,6 +10,17 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 step() { printf '\n==> %s\n' "$*"; }
 
+# A fresh LeRobot venv needs about 9 GB, and pip unpacks the wheels beside it: check the disk
+# first, so a full disk reads as that and not as an OSError from the middle of pip.
+NEED_GB=${LEROBOT_NEED_GB:-12}
+if [ ! -x .venv-lerobot/bin/python ]; then
+    free_gb=$(df -P -BG . | awk 'NR == 2 { sub("G", "", $4); print $4 }')
+    if [ "$free_gb" -lt "$NEED_GB" ]; then
+        echo "error: $free_gb GB free here; a fresh .venv-lerobot needs about $NEED_GB GB" >&2
+        exit 1
+    fi
+fi
+
 step "LeRobot 0.4.4 venv (requirements/lerobot.lock)"
 bash scripts/setup_lerobot.sh
 step "tests against the real package (tests/lerobot_real, in .venv-lerobot)"
