@@ -16,7 +16,7 @@ from cueflow_rt.bench.e2e import processes as e2e_processes
 def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     options = e2e.Options(
         cycles=8, rtt_ms=(0.0, 40.0), modes=("rtc", "sync"), tiny=True, bus="virtual",
-        sched="other", component_reps=1, warmup_chunks=1,
+        sched="other", component_reps=1, warmup_chunks=1, flow_steps=3,
     )  # fmt: skip
     results = e2e.run(options)
     split = e2e_processes.cpu_split()
@@ -24,6 +24,7 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
                                  f"split: server on {sorted(split[0])}, robot side on "
                                  f"{sorted(split[1])}")  # fmt: skip
     assert results.to_json()["info"]["cpus"] == results.info.cpus  # saved in results.json
+    assert results.info.flow_steps == 3  # as the server declares it
     grounding = results.info.grounding
     assert grounding is not None and grounding["status"] == "ready"  # System 2 once, at start
     configs = results.configs
@@ -54,6 +55,7 @@ def test_e2e_benchmark_runs_every_configuration(tmp_path: Path) -> None:
     assert (tmp_path / "results.json").exists() and "| component |" in table
     if configs:
         assert "| 0 | rtc |" in table
+    assert "3 flow steps" in table
 
 
 def test_the_cpu_split_gives_the_server_one_cpu_and_the_robot_side_the_rest() -> None:
@@ -69,3 +71,5 @@ def test_the_cpu_split_gives_the_server_one_cpu_and_the_robot_side_the_rest() ->
     assert len(server) == 1 and server | robot == cpus and not server & robot
     with pytest.raises(e2e.BenchConfigError, match="--cpus"):
         e2e.Options(cpus="half").check()
+    with pytest.raises(e2e.BenchConfigError, match="--flow-steps"):
+        e2e.Options(flow_steps=0).check()

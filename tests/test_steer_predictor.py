@@ -54,3 +54,31 @@ def test_predictor_from_checkpoints(tmp_path: Path) -> None:
         steered.predict(*args)
     with pytest.raises(ValueError, match="images"):
         frozen.predict(sample["images"][:1], *args[1:])
+
+
+def test_the_flow_step_count_is_the_one_served_and_declared() -> None:
+    from cueflow_rt.grounding import OfflineBackend
+    from cueflow_rt.runtime.service import CueSteeredPolicy
+
+    torch.manual_seed(0)
+    cfg = tiny_base_config()
+    base = CueflowVLA(cfg)
+    steps = {"n": 0}
+    original = base.step
+
+    def counted(*args: object, **kwargs: object) -> torch.Tensor:
+        steps["n"] += 1
+        return original(*args, **kwargs)  # type: ignore[arg-type]
+
+    base.step = counted  # type: ignore[method-assign]
+    sample = SyntheticFlowDataset(cfg, episodes=1, frames_per_episode=1)[0]
+    args = (sample["images"], sample["state"], sample["instruction"])
+    for asked, expected in ((None, cfg.num_steps), (3, 3), (1, 1)):
+        predictor = ChunkPredictor(base, num_steps=asked)
+        steps["n"] = 0
+        assert predictor.predict(*args).shape == (cfg.horizon, 7)
+        assert steps["n"] == expected
+        declared = CueSteeredPolicy(predictor, OfflineBackend()).action_spec.extras
+        assert declared["flow_steps"] == expected
+    with pytest.raises(ValueError, match="at least 1"):
+        ChunkPredictor(base, num_steps=0)

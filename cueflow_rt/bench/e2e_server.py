@@ -34,7 +34,12 @@ SAFE_SPREAD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.002)
 
 
 def build_predictor(
-    base: Path | None = None, adapter: Path | None = None, *, tiny: bool = False, seed: int = 0
+    base: Path | None = None,
+    adapter: Path | None = None,
+    *,
+    tiny: bool = False,
+    num_steps: int | None = None,
+    seed: int = 0,
 ) -> ChunkPredictor:
     """The served predictor: checkpoints, or untrained models centred on a safe pose."""
     # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
@@ -45,7 +50,7 @@ def build_predictor(
     from cueflow_rt.steer import AdapterConfig, CueAdapter
 
     if base is not None:
-        return ChunkPredictor.from_checkpoints(base, adapter)
+        return ChunkPredictor.from_checkpoints(base, adapter, num_steps=num_steps)
     torch.manual_seed(seed)
     model = CueflowVLA(tiny_base_config() if tiny else BaseConfig())
     centre = torch.tensor(SAFE_CENTRE)
@@ -53,7 +58,7 @@ def build_predictor(
     steer = CueAdapter(AdapterConfig.for_policy(model.spec, model.config.cue_grid, "per_dim"))
     with torch.no_grad():  # a non-zero head, so steering does real work (bench policy does too)
         steer.film.out.weight.normal_(0.0, 0.05)
-    return ChunkPredictor(model, steer)
+    return ChunkPredictor(model, steer, num_steps=num_steps)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,9 +72,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base", type=Path)
     parser.add_argument("--adapter", type=Path)
     parser.add_argument("--tiny", action="store_true", help="a tiny untrained model (tests)")
+    parser.add_argument(
+        "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # the policy on one core, as the budget says
-    predictor = build_predictor(args.base, args.adapter, tiny=args.tiny)
+    predictor = build_predictor(args.base, args.adapter, tiny=args.tiny, num_steps=args.flow_steps)
     policy = CueSteeredPolicy(predictor, OfflineBackend())
     stop = threading.Event()
 

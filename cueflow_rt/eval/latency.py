@@ -473,7 +473,7 @@ def markdown(report: dict[str, object]) -> str:
         f"Delivery success vs injected round trip, setting {report['setting']}, "
         f"{report['episodes']} episodes per cell, inference {report['infer_ms']} ms assumed "
         f"({report.get('guided_infer_ms', report['infer_ms'])} ms for guided), "
-        f"H = {report['horizon']}.",
+        f"H = {report['horizon']}, {report.get('flow_steps', 'default')} flow steps.",
         "",
         "| mode | round trip ms | delay steps | launch every | success | Wilson 95 % "
         "| underruns / episode | stale dropped / episode |",
@@ -516,6 +516,9 @@ def main(argv: list[str] | None = None) -> int:
         "--guided-infer-ms", type=float, help="the guided cells' (default: --infer-ms)"
     )
     parser.add_argument("--execution-horizon", type=int, help="default: the base's")
+    parser.add_argument(
+        "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
+    )
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("runs/latency_success"))
     args = parser.parse_args(argv)
@@ -534,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     from cueflow_rt.steer.predictor import ChunkPredictor
 
     torch.set_num_threads(1)
-    predictor = ChunkPredictor.from_checkpoints(args.base, args.adapter)
+    predictor = ChunkPredictor.from_checkpoints(args.base, args.adapter, num_steps=args.flow_steps)
     c = predictor.base.config
     method = PredictorMethod(predictor, OfflineBackend() if args.adapter else None)
     recorder = Recorder(
@@ -563,6 +566,7 @@ def main(argv: list[str] | None = None) -> int:
     except LatencyConfigError as error:
         parser.error(str(error))
     report["base"], report["adapter"] = str(args.base), str(args.adapter) if args.adapter else None
+    report["flow_steps"] = predictor.num_steps
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
     table = markdown(report)

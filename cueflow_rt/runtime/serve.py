@@ -43,6 +43,9 @@ def serve_main(argv: list[str] | None = None) -> int:
         help="close a connection that sends no request for S seconds",
     )  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument(
+        "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -50,6 +53,8 @@ def serve_main(argv: list[str] | None = None) -> int:
     try:  # refused before anything loads: a one-line reason, no traceback
         config = _server_config(args)
         config.check()
+        if args.flow_steps is not None and args.flow_steps < 1:
+            raise ServerConfigError(f"--flow-steps must be at least 1, got {args.flow_steps}")
         config.ssl_context()
     except ServerConfigError as error:
         print(f"cueflow serve: {error}", file=sys.stderr)
@@ -98,7 +103,7 @@ def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
 
     torch.set_num_threads(args.threads)
     predictor = ChunkPredictor.from_checkpoints(
-        args.base, args.adapter, device=args.device, seed=args.seed
+        args.base, args.adapter, device=args.device, num_steps=args.flow_steps, seed=args.seed
     )
     server = PolicyServer(CueSteeredPolicy(predictor, OfflineBackend()), config)
     scheme = "wss" if config.tls else "ws"

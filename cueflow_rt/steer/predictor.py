@@ -77,7 +77,9 @@ class ChunkPredictor:
         chosen: Integrator = integrator or ("rust" if self.device.type == "cpu" else "torch")
         self.sampler = SteeredSampler(base, self.adapter, chosen)
         self.tokenizer = _tokenizer_for(base)
-        self.num_steps = num_steps or base.config.num_steps
+        if num_steps is not None and num_steps < 1:
+            raise ValueError(f"num_steps must be at least 1, got {num_steps}")
+        self.num_steps = base.config.num_steps if num_steps is None else num_steps
         self.seed = seed
         self.reset()
 
@@ -89,12 +91,15 @@ class ChunkPredictor:
         *,
         device: str = "cpu",
         integrator: Integrator | None = None,
+        num_steps: int | None = None,
         seed: int = 0,
     ) -> ChunkPredictor:
+        """``num_steps``: Euler steps per chunk (default: the base's); fewer make a chunk
+        cheaper at some cost in accuracy, which only a closed-loop evaluation can tell."""
         adapter = None if adapter_dir is None else load_adapter(adapter_dir, device)
         cue_grid = None if adapter is None else adapter.config.cue_grid
         base = load_served_base(base_dir, device, cue_grid)
-        return cls(base, adapter, integrator=integrator, seed=seed)
+        return cls(base, adapter, integrator=integrator, num_steps=num_steps, seed=seed)
 
     def reset(self) -> None:
         """Re-seed the noise: the next chunks repeat those after construction."""

@@ -29,6 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base", type=Path)
     parser.add_argument("--adapter", type=Path)
     parser.add_argument("--tiny", action="store_true", help="a tiny untrained model (tests)")
+    parser.add_argument(
+        "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
+    )
     parser.add_argument("--bus", choices=("udp_multicast", "virtual"), default="udp_multicast")
     parser.add_argument("--sched", choices=("fifo", "other"), default="fifo")
     parser.add_argument("--cpus", choices=("split", "shared"), default="split",
@@ -49,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     options = Options(
         cycles=args.cycles, rtt_ms=tuple(args.rtt_ms), modes=tuple(args.modes),
         execution_horizon=args.execution_horizon, base=args.base, adapter=args.adapter,
-        tiny=args.tiny, bus=args.bus, sched=args.sched, cpus=args.cpus, component_reps=args.component_reps,
+        tiny=args.tiny, flow_steps=args.flow_steps, bus=args.bus, sched=args.sched, cpus=args.cpus, component_reps=args.component_reps,
         component_budget_s=args.component_budget_s,
     )  # fmt: skip
     try:

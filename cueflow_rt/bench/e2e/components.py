@@ -27,7 +27,9 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     from cueflow_rt.steer.sampling import SteeredSampler
 
     torch.set_num_threads(1)
-    predictor = build_predictor(options.base, options.adapter, tiny=options.tiny)
+    predictor = build_predictor(
+        options.base, options.adapter, tiny=options.tiny, num_steps=options.flow_steps
+    )
     c = predictor.base.config
     frame, instruction = scene_first_frame()
     view = policy_view(frame, c.image_size)

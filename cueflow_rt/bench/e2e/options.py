@@ -38,6 +38,7 @@ class Options:
     base: Path | None = None
     adapter: Path | None = None
     tiny: bool = False  # a tiny untrained model (tests)
+    flow_steps: int | None = None  # Euler steps per chunk; None: the base's
     bus: str = "udp_multicast"  # or "virtual"
     sched: str = "fifo"  # or "other"
     # "split": the policy server on the last CPU, the robot side (tick, producer, emulated arm)
@@ -57,6 +58,8 @@ class Options:
             raise BenchConfigError(f"modes must be among {MODES}, got {list(self.modes)}")
         if self.execution_horizon is not None and self.execution_horizon < 1:
             raise BenchConfigError("--execution-horizon must be at least 1")
+        if self.flow_steps is not None and self.flow_steps < 1:
+            raise BenchConfigError("--flow-steps must be at least 1")
         if self.bus not in ("udp_multicast", "virtual"):
             raise BenchConfigError("--bus is udp_multicast or virtual")
         if self.sched not in ("fifo", "other"):

@@ -22,6 +22,7 @@ def markdown(results: E2EResult) -> str:
         f"{results.machine.cpus} CPUs (load before {results.machine.load_before[0]:.1f}), "
         f"bus {o['bus']}, tick under {_known(info.scheduling)}, producer threads "
         f"under {_known(info.producer_scheduling)}, H = {_known(info.horizon)}, "
+        f"{_known(info.flow_steps)} flow steps, "
         f"CPUs {_known(info.cpus)}.",
         "",
         "| RTT ms | mode | chunks (RTC, expired) | obs→chunk p50 / p99 / max ms | server infer p50 / p99 ms "

@@ -46,6 +46,7 @@ class _InfoSoFar:
     horizon: int | None = None
     execution_horizon: int | None = None
     rtc_mode: str | None = None
+    flow_steps: int | None = None
     cpus: str | None = None
     estops: list[str] = field(default_factory=list)
     aborted: str | None = None
@@ -104,6 +105,8 @@ class _Run:
         self._ground(client, obs)
         self.info.horizon, self.info.execution_horizon = horizon, s
         self.info.rtc_mode = str(client.action_spec.extras.get("rtc_mode", "guided"))
+        steps = client.action_spec.extras.get("flow_steps")
+        self.info.flow_steps = None if steps is None else int(steps)
         check_modes(self.options.modes, client.action_spec.extras)
 
         def infer(o: dict[str, Any]) -> dict[str, Any]:
