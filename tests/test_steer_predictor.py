@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -66,9 +67,9 @@ def test_the_flow_step_count_is_the_one_served_and_declared() -> None:
     steps = {"n": 0}
     original = base.step
 
-    def counted(*args: object, **kwargs: object) -> torch.Tensor:
+    def counted(*args: Any, **kwargs: Any) -> Any:
         steps["n"] += 1
-        return original(*args, **kwargs)  # type: ignore[arg-type]
+        return original(*args, **kwargs)
 
     base.step = counted  # type: ignore[method-assign]
     sample = SyntheticFlowDataset(cfg, episodes=1, frames_per_episode=1)[0]
