@@ -16,6 +16,7 @@ from cueflow_rt.grounding.transform import ImageGeometryError, PolicyImageTransf
 from cueflow_rt.policy.augment import (
     ImageAugmentConfig,
     augment_images,
+    channel_swap,
     colour_jitter,
     random_shift,
     shift_grid,
@@ -234,6 +235,23 @@ def test_colour_jitter_is_mild_seeded_and_uint8() -> None:
     assert float(ratio.min()) > 0.74 and float(ratio.max()) < 1.3
 
 
+def test_channel_swap_permutes_whole_samples_alike_in_every_camera() -> None:
+    images = torch.zeros((64, 2, 3, 4, 4), dtype=torch.uint8)
+    images[:, :, 0], images[:, :, 1], images[:, :, 2] = 10, 20, 30
+    swapped = channel_swap(images, 0.5, _generator(2))
+    assert torch.equal(swapped, channel_swap(images, 0.5, _generator(2)))  # seeded
+    colours = swapped[:, :, :, 0, 0]  # (B, cameras, 3)
+    assert torch.equal(colours[:, 0], colours[:, 1])  # both cameras, one permutation
+    assert all(sorted(c.tolist()) == [10, 20, 30] for c in colours[:, 0])  # a permutation
+    kept = (colours[:, 0] == torch.tensor([10, 20, 30], dtype=torch.uint8)).all(dim=1)
+    assert 16 <= int(kept.sum()) <= 48  # about half are kept as they are
+    seen = {tuple(c.tolist()) for c in colours[:, 0]}
+    assert len(seen) == 6  # every order turns up among 64 samples
+    assert torch.equal(channel_swap(images, 0.0, _generator()), images)
+    assert not (channel_swap(images, 1.0, _generator())[:, 0, :, 0, 0] == colours.new_tensor(
+        [10, 20, 30])).all(dim=1).any()  # fmt: skip
+
+
 def test_augmentation_off_leaves_the_batch_and_the_generator_alone() -> None:
     batch = Batch(
         images=torch.randint(0, 256, (2, 2, 3, 32, 32), dtype=torch.uint8),
@@ -256,7 +274,8 @@ def test_augmentation_off_leaves_the_batch_and_the_generator_alone() -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"shift_px": -1}, {"colour_jitter": 1.0}, {"colour_jitter": -0.1}]
+    "kwargs",
+    [{"shift_px": -1}, {"colour_jitter": 1.0}, {"colour_jitter": -0.1}, {"channel_swap": 1.5}],
 )
 def test_bad_augmentation_settings_are_typed_errors(kwargs: dict[str, float]) -> None:
     with pytest.raises(AugmentConfigError):
@@ -291,7 +310,7 @@ def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
     argv = [
         "train", "base", "--tiny", "--model-config", str(config), "--dataset", "synthetic:2",
         "--steps", "2", "--batch-size", "4", "--warmup-steps", "1", "--save-every", "2",
-        "--threads", "1", "--random-shift", "2", "--colour-jitter", "0.1",
+        "--threads", "1", "--random-shift", "2", "--colour-jitter", "0.1", "--channel-swap", "0.5",
     ]  # fmt: skip
     assert cli.main([*argv, "--out", str(tmp_path / "run")]) == 0
     saved = load_base(tmp_path / "run").config
@@ -302,6 +321,7 @@ def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
     "flags",
     [
         ["--colour-jitter", "1.5"],
+        ["--channel-swap", "-0.5"],
         ["--random-shift", "-1"],
         ["--visual-prompt", "--random-shift", "2"],
     ],

@@ -1,4 +1,5 @@
-"""Training-time image augmentation of the base: random shift and mild colour jitter.
+"""Training-time image augmentation of the base: random shift, mild colour jitter and channel
+swaps.
 
 Random shift (DrQ, Kostrikov et al. 2020; RAD, Laskin et al. 2020): each image is padded by
 ``shift_px`` with its edge pixels and cut back to its size at a random offset, so the content
@@ -8,6 +9,12 @@ jitter scales brightness and contrast and each channel's gain by a small random 
 (lighting and white balance of another camera). Both act per sample and per camera, only in
 training (the loss applies them to the batch; serving never sees them), drawn from the training
 loop's generator so a resumed run draws the same.
+
+Channel swap permutes the RGB channels of a sample (both cameras alike, so the scene stays one
+scene), with a given probability: a red bag turns green or blue, a light-blue one tan. It
+teaches that where to close the gripper does not depend on a bag's hue, for bags of colours no
+corpus holds. It breaks the link between the colour words of a prompt and the pixels for those
+samples, so it is for a base that a cue steers, not one that must pick a bag by its colour.
 
 The cue heatmap lives on the third-person image's patch grid: :func:`random_shift` moves it with
 camera 0 when one is passed (bilinear, by the shift in patches, zero outside), so a consumer
@@ -28,16 +35,19 @@ from cueflow_rt.policy.errors import AugmentConfigError
 class ImageAugmentConfig:
     shift_px: int = 0  # 0: no random shift; DrQ uses 4 at 84 px
     colour_jitter: float = 0.0  # 0: none; 0.1 scales brightness and contrast by up to +-10 %
+    channel_swap: float = 0.0  # the probability that a sample's RGB channels are permuted
 
     def __post_init__(self) -> None:
         if not isinstance(self.shift_px, int) or self.shift_px < 0:
             raise AugmentConfigError(f"shift_px {self.shift_px!r}: a whole number >= 0")
         if not 0.0 <= self.colour_jitter < 1.0:
             raise AugmentConfigError(f"colour_jitter {self.colour_jitter}: in [0, 1)")
+        if not 0.0 <= self.channel_swap <= 1.0:
+            raise AugmentConfigError(f"channel_swap {self.channel_swap}: in [0, 1]")
 
     @property
     def active(self) -> bool:
-        return self.shift_px > 0 or self.colour_jitter > 0
+        return self.shift_px > 0 or self.colour_jitter > 0 or self.channel_swap > 0
 
 
 def augment_images(
@@ -53,6 +63,8 @@ def augment_images(
         images, cue = random_shift(images, config.shift_px, generator, cue, cue_patch)
     if config.colour_jitter > 0:
         images = colour_jitter(images, config.colour_jitter, generator)
+    if config.channel_swap > 0:
+        images = channel_swap(images, config.channel_swap, generator)
     return images, cue
 
 
@@ -119,3 +131,20 @@ def colour_jitter(
     gain = factor((b, cams, ch, 1, 1), strength / 2)
     x = ((x - mean) * contrast + mean) * brightness * gain
     return x.clamp(0, 255).round().to(torch.uint8)
+
+
+# The five orders of (R, G, B) other than the identity.
+_SWAPS = torch.tensor([[0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
+
+
+def channel_swap(images: torch.Tensor, prob: float, generator: torch.Generator) -> torch.Tensor:
+    """(B, cameras, 3, S, S): each sample's channels, in every camera, put in one of the five
+    other orders with probability ``prob``."""
+    b = images.shape[0]
+    draw = torch.rand(b, generator=generator, device=generator.device).to(images.device)
+    which = torch.randint(0, len(_SWAPS), (b,), generator=generator, device=generator.device)
+    order = _SWAPS.to(images.device)[which.to(images.device)]  # (B, 3)
+    identity = torch.arange(3, device=images.device).expand(b, 3)
+    order = torch.where((draw < prob)[:, None], order, identity)
+    index = order[:, None, :, None, None].expand_as(images)
+    return torch.gather(images, 2, index)

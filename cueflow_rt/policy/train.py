@@ -191,6 +191,14 @@ def add_augment_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="training augmentation: scale brightness and contrast by up to this fraction",
     )
+    parser.add_argument(
+        "--channel-swap",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="training augmentation: permute a sample's RGB channels with probability P "
+        "(hue-independent grasping, for a cue-steered base)",
+    )
 
 
 def check_dataset_views(dataset: Dataset[FlowSample], config: BaseConfig) -> None:
@@ -302,11 +310,11 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         model_config = load_base(args.init).config
     dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
     try:
-        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter)
+        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter, args.channel_swap)
         if augment.active and not isinstance(objective, FlowObjective):
             # Another objective builds its own batches (the VP-VLA baseline draws on them).
-            raise AugmentConfigError("--random-shift and --colour-jitter apply to the flow "
-                                     "objective only")  # fmt: skip
+            raise AugmentConfigError("--random-shift, --colour-jitter and --channel-swap apply "
+                                     "to the flow objective only")  # fmt: skip
         check_dataset_views(dataset, model_config)
     except (AugmentConfigError, ViewConfigError) as error:
         if main_rank:

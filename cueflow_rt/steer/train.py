@@ -291,7 +291,7 @@ def _train_adapter_command(
     ranks = current_ranks()
     modulation: ModulationForm = args.modulation
     try:
-        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter)
+        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter, args.channel_swap)
     except AugmentConfigError as error:
         if ranks.is_main:
             print(f"cueflow train adapter: {error}", file=sys.stderr)
