@@ -132,6 +132,9 @@ def test_the_demo_names_a_missing_checkpoint(
     assert demo_main(["--base", str(missing), "--adapter", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "no base checkpoint" in err and str(missing) in err
+    with pytest.raises(SystemExit):
+        demo_main(["--flow-steps", "0"])
+    assert "--flow-steps must be at least 1" in capsys.readouterr().err
 
 
 def test_the_emulated_arm_starts_as_every_demonstration_does() -> None:

@@ -79,6 +79,7 @@ class DemoOptions:
     time_limit_s: float = 60.0
     channel: str | None = None  # the virtual bus's channel (default: a fresh one)
     threads: int = 1
+    flow_steps: int | None = None  # Euler steps per chunk; None: the base's
     video: bool = True
     snapshot_every: int = 5  # observations between the frames kept for the strip and video
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
@@ -139,7 +140,9 @@ def run_demo(options: DemoOptions) -> DemoResult:
     profile = demo_profile(channel, options.feedback_timeout_s)
     setting = options.setting or setting_for(options.instruction).value
 
-    predictor = ChunkPredictor.from_checkpoints(options.base, options.adapter, seed=options.seed)
+    predictor = ChunkPredictor.from_checkpoints(
+        options.base, options.adapter, num_steps=options.flow_steps, seed=options.seed
+    )
     policy = CueSteeredPolicy(predictor, OfflineBackend(), action_rate_hz=profile.rates.action_hz)
     error: BaseException | None = None
     frames: list[tuple[float, npt.NDArray[np.uint8], npt.NDArray[np.uint8]]] = []
@@ -332,11 +335,14 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="run folder (default runs/demo/<UTC time>)")
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--flow-steps", type=int, help="Euler steps per chunk (default: the base's)")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
     add_chunking_arguments(p)
     args = p.parse_args(argv)
     if not args.time_limit > 0:
         p.error("--time-limit must be positive")
+    if args.flow_steps is not None and args.flow_steps < 1:
+        p.error("--flow-steps must be at least 1")
     try:
         chunking = chunking_choice(args.chunking, args.rtc, args.rtc_method)
     except ValueError as error:
@@ -350,6 +356,7 @@ def demo_main(argv: list[str] | None = None) -> int:
         out=args.out,
         time_limit_s=args.time_limit,
         threads=args.threads,
+        flow_steps=args.flow_steps,
         video=not args.no_video,
         chunking=chunking,
         rtc_method=args.rtc_method,
