@@ -81,7 +81,8 @@ if only dagger_pretrain; then
     # fine-tuning scenes never show), the re-planning labeller labels every visited state, and
     # the DAgger-2 base is fine-tuned 1,200 steps on the fine-tuning set, the third round's
     # rollouts and these. BASE_AUG adds training augmentation (e.g. "--colour-jitter 0.6
-    # --random-shift 4"). Needs STAGE=dagger_adapter's corpora. Not part of `all`.
+    # --random-shift 4", or "--channel-swap 0.5"), BASE_OUT names the output folder. Needs
+    # STAGE=dagger_adapter's corpora. Not part of `all`.
     BASE_D2=${BASE_D2:-$TRAIN/base_dagger2}
     ADAPTER_D2=${ADAPTER_D2:-$TRAIN/adapter_d2}
     [[ -f $DATA/dagger_pre/meta/info.json ]] ||
@@ -90,7 +91,7 @@ if only dagger_pretrain; then
     # shellcheck disable=SC2086  # BASE_AUG is a list of flags
     cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
         --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" \
-        --out "$TRAIN/base_dpre${BASE_AUG:+_aug}" --steps 1200 --lr 1e-4 --warmup-steps 50 \
+        --out "${BASE_OUT:-$TRAIN/base_dpre${BASE_AUG:+_aug}}" --steps 1200 --lr 1e-4 --warmup-steps 50 \
         --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0 ${BASE_AUG:-}
 fi
 
