@@ -140,6 +140,30 @@ def test_pretraining_bags_are_never_the_fine_tuning_ones(demos: dict[str, Demons
         assert spec.instruction.split()[3] in words
 
 
+def test_tagged_pretraining_scenes_tag_every_bag_and_show_the_tags() -> None:
+    from dataclasses import replace
+
+    from cueflow_rt.sim.pretrain_objects import PRETRAIN_COLOURS
+    from cueflow_rt.sim.render import Renderer
+
+    cameras = CameraSetup.from_profiles()
+    renderer = Renderer(PiperKinematics.from_profile("piper"))
+    for seed in range(1_500_000, 1_500_006):
+        spec = episode_spec("pretrain_tagged", seed, cameras)
+        bags = spec.scene.world.bags
+        values = [b.spec.tag_value for b in bags]
+        assert sorted(v for v in values if v is not None) == sorted(set(values)) and all(values)
+        assert set(values) <= {1, 2, 3}
+        words = [b.spec.colour_word for b in bags]  # type: ignore[attr-defined]
+        assert set(words) <= set(PRETRAIN_COLOURS)  # never setting III's light blue
+        camera = spec.scene.third_person.camera(0)
+        tagged = renderer.render(spec.scene.world, camera).rgb
+        for bag in bags:
+            bag.spec = replace(bag.spec, tag_value=None)
+        plain = renderer.render(spec.scene.world, camera).rgb
+        assert int((tagged != plain).any(axis=-1).sum()) > 50, seed  # the tags are drawn
+
+
 def test_joined_corpora_keep_their_episodes_apart(root: Path) -> None:
     joined = resolve_dataset(
         "cueflow_rt.sim.dataset:load_demo_datasets", CONFIG, {"roots": f"{root},{root}"}

@@ -40,9 +40,17 @@ from cueflow_rt.sim.scene import Scene, SceneConfig, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.workspace import WORKSPACE_ROI
 
-CORPORA = ("pretrain", "finetune", "counterfactual")
-DEFAULT_EPISODES = {"pretrain": 2000, "finetune": 80, "counterfactual": 80}
-SEED_BASE = {"pretrain": 1_000_000, "finetune": 2_000_000, "counterfactual": 2_000_000}
+CORPORA = ("pretrain", "finetune", "counterfactual")  # what `gen-data all` writes
+# The pretraining generator's scenes with every bag tagged (order numbers 1-3, setting III's
+# tags on the pretraining colours, never setting III's light blue); an experiment, not in `all`.
+EXTRA_CORPORA = ("pretrain_tagged",)
+DEFAULT_EPISODES = {"pretrain": 2000, "finetune": 80, "counterfactual": 80, "pretrain_tagged": 500}
+SEED_BASE = {
+    "pretrain": 1_000_000,
+    "finetune": 2_000_000,
+    "counterfactual": 2_000_000,
+    "pretrain_tagged": 1_500_000,  # inside the pretraining span, away from its first seeds
+}
 # Every corpus draws its scene seeds from its base upward, far fewer than this many: an
 # evaluation seed outside these spans is a scene no corpus (DAgger rollouts included, which reuse
 # the fine-tuning seeds) was trained on.
@@ -81,10 +89,10 @@ class EpisodeSpec:
 
 
 def episode_spec(corpus: str, seed: int, cameras: CameraSetup) -> EpisodeSpec:
-    if corpus == "pretrain":
+    if corpus in ("pretrain", "pretrain_tagged"):
         scene = build_scene(Setting.II, seed, Viewpoint.TRAINING, cameras, PRETRAIN_SCENES)
         rng = np.random.default_rng([seed, 4242])
-        words = recolour_scene(scene, rng)
+        words = recolour_scene(scene, rng, tags=corpus == "pretrain_tagged")
         k = int(rng.integers(0, len(words)))
         scene.target = scene.world.bags[k].name
         return EpisodeSpec(scene, command(words[k]), scene.target)
@@ -95,7 +103,7 @@ def episode_spec(corpus: str, seed: int, cameras: CameraSetup) -> EpisodeSpec:
     if corpus == "counterfactual":
         other = next(b.name for b in scene.world.bags if b.name != scene.target)
         return EpisodeSpec(scene, command(named), other, prompts_for(named))
-    raise ValueError(f"unknown corpus {corpus!r}; expected one of {CORPORA}")
+    raise ValueError(f"unknown corpus {corpus!r}; expected one of {(*CORPORA, *EXTRA_CORPORA)}")
 
 
 @dataclass
@@ -259,7 +267,7 @@ def corpora_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="cueflow gen-data", description="Generate demonstration corpora with the expert."
     )
-    parser.add_argument("corpus", choices=(*CORPORA, "all"))
+    parser.add_argument("corpus", choices=(*CORPORA, *EXTRA_CORPORA, "all"))
     parser.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     parser.add_argument("--episodes", type=int, default=None, help="default: the issue's sizes")
     parser.add_argument("--first-seed", type=int, default=None)

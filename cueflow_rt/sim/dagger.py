@@ -69,7 +69,11 @@ class ChunkPolicy(Protocol):
 
 
 PARTS = "parts"
-SCENE_CORPORA = ("finetune", "pretrain")  # the scene generators a rollout may draw from
+SCENE_CORPORA = (
+    "finetune",
+    "pretrain",
+    "pretrain_tagged",
+)  # the scene generators a rollout may draw from
 
 
 @dataclass(frozen=True)
@@ -83,7 +87,7 @@ class DaggerConfig:
 
     def __post_init__(self) -> None:
         if self.corpus not in SCENE_CORPORA:
-            raise ValueError(f"DAgger rolls out finetune or pretrain scenes, not {self.corpus!r}")
+            raise ValueError(f"DAgger rolls out {SCENE_CORPORA} scenes, not {self.corpus!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta {self.beta} is not a probability")
         if not 1 <= self.execution_horizon <= self.horizon:
