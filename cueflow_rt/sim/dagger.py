@@ -21,6 +21,7 @@ the missing ones, then writes the dataset (``docs/datasets.md``, ``action_chunk`
 The scenes are the fine-tuning corpus's by default. ``--corpus pretrain --scenes N`` rolls out N
 scenes of the pretraining generator instead (many bag colours and proportions, two or three
 bags): rollouts whose close decision is labelled on bags the fine-tuning scenes never show.
+``--corpus pretrain_tagged`` does the same with every bag tagged with an order number.
 
     python -m cueflow_rt.sim.dagger --base checkpoints/base --scenes-from runs/data/finetune \\
         -o runs/data/dagger --rollouts 2 --beta 0.3
