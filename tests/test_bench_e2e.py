@@ -4,6 +4,7 @@ virtual bus, tiny model) and reports every configuration (no timing is asserted)
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -73,3 +74,24 @@ def test_the_cpu_split_gives_the_server_one_cpu_and_the_robot_side_the_rest() ->
         e2e.Options(cpus="half").check()
     with pytest.raises(e2e.BenchConfigError, match="--flow-steps"):
         e2e.Options(flow_steps=0).check()
+
+
+def test_the_component_timings_sample_with_the_served_flow_steps(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from cueflow_rt.bench.e2e.components import policy_components
+    from cueflow_rt.steer.sampling import SteeredSampler
+
+    asked: list[int | None] = []
+    original = SteeredSampler.sample
+
+    def recorded(self: SteeredSampler, obs: Any, cue: Any, noise: Any, n: Any = None, *a: Any,
+                 **k: Any) -> Any:  # fmt: skip
+        asked.append(n)
+        return original(self, obs, cue, noise, n, *a, **k)
+
+    monkeypatch.setattr(SteeredSampler, "sample", recorded)
+    options = e2e.Options(tiny=True, flow_steps=3, component_reps=1)
+    timings = policy_components(options)
+    assert timings["sampling_steered_committed"]["n"] == 1
+    assert asked and set(asked) == {3}

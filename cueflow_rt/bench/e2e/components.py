@@ -52,6 +52,7 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     committed = CommittedPrefix(leftover, d)  # training-time RTC: what any base's step costs
     zeros = np.zeros((1, c.horizon, c.action_dim), np.float32)
     steered_rtc_unsteered = SteeredSampler(predictor.base, None, "rust")
+    n = predictor.num_steps  # the served count (--flow-steps), not only the base's
 
     def prefix() -> None:
         with torch.no_grad():
@@ -62,12 +63,16 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
             frame, instruction, backend, transform, cue_config
         ),
         "prefix_encoding": prefix,
-        "sampling_unsteered": lambda: unsteered.sample(obs, None, noise),
-        "sampling_steered": lambda: steered.sample(obs, cue, noise),
-        "sampling_unsteered_rtc": lambda: steered_rtc_unsteered.sample(obs, None, noise, rtc=rtc),
-        "sampling_steered_rtc": lambda: steered.sample(obs, cue, noise, rtc=rtc),
-        "sampling_steered_committed": lambda: steered.sample(obs, cue, noise, committed=committed),
-        "rust_integrator": lambda: sample_chunk(zeros, c.num_steps, lambda x, tau: zeros),
+        "sampling_unsteered": lambda: unsteered.sample(obs, None, noise, n),
+        "sampling_steered": lambda: steered.sample(obs, cue, noise, n),
+        "sampling_unsteered_rtc": lambda: steered_rtc_unsteered.sample(
+            obs, None, noise, n, rtc=rtc
+        ),
+        "sampling_steered_rtc": lambda: steered.sample(obs, cue, noise, n, rtc=rtc),
+        "sampling_steered_committed": lambda: steered.sample(
+            obs, cue, noise, n, committed=committed
+        ),
+        "rust_integrator": lambda: sample_chunk(zeros, n, lambda x, tau: zeros),
     }
     samples: dict[str, list[float]] = {k: [] for k in tasks}
     for fn in tasks.values():  # warm-up
