@@ -95,6 +95,33 @@ if only dagger_pretrain; then
         --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0 ${BASE_AUG:-}
 fi
 
+if only dagger_tagged; then
+    # Setting III's close (docs/results/steered_dagger.md, "Channel swaps, and tagged bags"):
+    # the pretraining-scene base with channel swaps, a DAgger round on tagged pretraining
+    # scenes driven by it and adapter d2, the fine-tuning with that round added, then a last
+    # 300-step pass on the setting-I corpora alone, which gives back setting I. The last base
+    # is checkpoints/experiments/tagged/base. Needs STAGE=dagger_adapter's corpora and
+    # STAGE=dagger_pretrain's rollouts (runs/data/dagger_pre). Not part of `all`.
+    BASE_D2=${BASE_D2:-$TRAIN/base_dagger2}
+    ADAPTER_D2=${ADAPTER_D2:-$TRAIN/adapter_d2}
+    SWAP=(--channel-swap 0.5)
+    TUNE=(--generic-prompt-prob 0.3 --threads "$THREADS" --seed 0)
+    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" \
+        --out "$TRAIN/base_dpre_swap" --steps 1200 --lr 1e-4 --warmup-steps 50 \
+        --save-every 200 "${TUNE[@]}" "${SWAP[@]}"
+    [[ -f $DATA/dagger_pre_tagged/meta/info.json ]] ||
+        python -m cueflow_rt.sim.dagger --base "$TRAIN/base_dpre_swap" --adapter "$ADAPTER_D2" \
+            --corpus pretrain_tagged --scenes 120 -o "$DATA/dagger_pre_tagged" --beta 0.3
+    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre,$DATA/dagger_pre_tagged" \
+        --out "$TRAIN/base_dpre_tag" --steps 1200 --lr 1e-4 --warmup-steps 50 \
+        --save-every 200 "${TUNE[@]}" "${SWAP[@]}"
+    cueflow train base --init "$TRAIN/base_dpre_tag" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2" --out "$TRAIN/base_tagged" \
+        --steps 300 --lr 5e-5 --warmup-steps 20 --save-every 100 "${TUNE[@]}"
+fi
+
 if only dagger_adapter; then
     # The adapter on the DAgger-2 base (docs/results/steered_dagger.md): one more round of
     # rollouts driven by that base, then the shipped adapter recipe on the fine-tuning set, its
