@@ -75,6 +75,16 @@ if only dagger; then
         --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0
 fi
 
+# The DAgger-2 base ($BASE_D2) fine-tuned 1,200 steps into $1 on the corpora $2 (comma-separated),
+# with any further flags (augmentation): the recipe of every pretraining-scene base below.
+tune_dagger2() {
+    local out=$1 roots=$2
+    shift 2
+    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$roots" --out "$out" --steps 1200 --lr 1e-4 --warmup-steps 50 \
+        --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0 "$@"
+}
+
 if only dagger_pretrain; then
     # DAgger on scenes of the pretraining generator (docs/results/steered_dagger.md): the
     # DAgger-2 base steered by its adapter drives 120 of them (bag colours and proportions the
@@ -89,10 +99,8 @@ if only dagger_pretrain; then
         python -m cueflow_rt.sim.dagger --base "$BASE_D2" --adapter "$ADAPTER_D2" \
             --corpus pretrain --scenes 120 -o "$DATA/dagger_pre" --beta 0.3
     # shellcheck disable=SC2086  # BASE_AUG is a list of flags
-    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" \
-        --out "${BASE_OUT:-$TRAIN/base_dpre${BASE_AUG:+_aug}}" --steps 1200 --lr 1e-4 --warmup-steps 50 \
-        --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0 ${BASE_AUG:-}
+    tune_dagger2 "${BASE_OUT:-$TRAIN/base_dpre${BASE_AUG:+_aug}}" \
+        "$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" ${BASE_AUG:-}
 fi
 
 if only dagger_tagged; then
@@ -104,22 +112,17 @@ if only dagger_tagged; then
     # STAGE=dagger_pretrain's rollouts (runs/data/dagger_pre). Not part of `all`.
     BASE_D2=${BASE_D2:-$TRAIN/base_dagger2}
     ADAPTER_D2=${ADAPTER_D2:-$TRAIN/adapter_d2}
-    SWAP=(--channel-swap 0.5)
-    TUNE=(--generic-prompt-prob 0.3 --threads "$THREADS" --seed 0)
-    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" \
-        --out "$TRAIN/base_dpre_swap" --steps 1200 --lr 1e-4 --warmup-steps 50 \
-        --save-every 200 "${TUNE[@]}" "${SWAP[@]}"
+    tune_dagger2 "$TRAIN/base_dpre_swap" "$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre" \
+        --channel-swap 0.5
     [[ -f $DATA/dagger_pre_tagged/meta/info.json ]] ||
         python -m cueflow_rt.sim.dagger --base "$TRAIN/base_dpre_swap" --adapter "$ADAPTER_D2" \
             --corpus pretrain_tagged --scenes 120 -o "$DATA/dagger_pre_tagged" --beta 0.3
-    cueflow train base --init "$BASE_D2" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre,$DATA/dagger_pre_tagged" \
-        --out "$TRAIN/base_dpre_tag" --steps 1200 --lr 1e-4 --warmup-steps 50 \
-        --save-every 200 "${TUNE[@]}" "${SWAP[@]}"
+    tune_dagger2 "$TRAIN/base_dpre_tag" \
+        "$DATA/finetune,$DATA/dagger_d2,$DATA/dagger_pre,$DATA/dagger_pre_tagged" --channel-swap 0.5
     cueflow train base --init "$TRAIN/base_dpre_tag" --dataset $DS:load_demo_datasets \
         --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2" --out "$TRAIN/base_tagged" \
-        --steps 300 --lr 5e-5 --warmup-steps 20 --save-every 100 "${TUNE[@]}"
+        --steps 300 --lr 5e-5 --warmup-steps 20 --generic-prompt-prob 0.3 --save-every 100 \
+        --threads "$THREADS" --seed 0
 fi
 
 if only dagger_adapter; then

@@ -70,11 +70,8 @@ class ChunkPolicy(Protocol):
 
 
 PARTS = "parts"
-SCENE_CORPORA = (
-    "finetune",
-    "pretrain",
-    "pretrain_tagged",
-)  # the scene generators a rollout may draw from
+# The scene generators a rollout may draw from (corpora.episode_spec).
+SCENE_CORPORA = ("finetune", "pretrain", "pretrain_tagged")
 
 
 @dataclass(frozen=True)
