@@ -125,6 +125,23 @@ if only dagger_tagged; then
         --threads "$THREADS" --seed 0
 fi
 
+if only views; then
+    # The mobile base's viewpoint (docs/results/steered_dagger.md, "Many viewpoints"): 400
+    # expert demonstrations of fine-tuning scenes, each seen from a third-person camera placed
+    # anew (corpora.VIEWS), and an 800-step pass of the tagged base on them with the setting-I
+    # corpora. Needs STAGE=dagger_tagged's base (or the committed
+    # checkpoints/experiments/tagged/base as BASE_TAGGED) and STAGE=dagger_adapter's corpora.
+    # Not part of `all`.
+    BASE_TAGGED=${BASE_TAGGED:-$TRAIN/base_tagged}
+    [[ -f $DATA/finetune_views/meta/info.json ]] ||
+        cueflow gen-data finetune_views -o "$DATA/finetune_views" --episodes 400 \
+            --action-noise 0.04 --workers "$THREADS"
+    cueflow train base --init "$BASE_TAGGED" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views" \
+        --out "$TRAIN/base_views" --steps 800 --lr 5e-5 --warmup-steps 20 \
+        --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" --seed 0
+fi
+
 if only dagger_adapter; then
     # The adapter on the DAgger-2 base (docs/results/steered_dagger.md): one more round of
     # rollouts driven by that base, then the shipped adapter recipe on the fine-tuning set, its

@@ -176,3 +176,52 @@ def test_joined_corpora_keep_their_episodes_apart(root: Path) -> None:
     assert second["episode"] == len(single.episodes)  # offset: a different episode id
     with pytest.raises(IndexError):
         joined[2 * len(single)]
+
+
+def test_viewpoint_draws_stay_in_their_range_and_hold_the_mobile_base() -> None:
+    from cueflow_rt.sim.scene import VIEWPOINTS, Viewpoint, ViewpointRange
+
+    views = ViewpointRange()
+    rng = np.random.default_rng(0)
+    draws = [views.draw(rng) for _ in range(500)]
+    shifts = np.array([d.shift_xyz_m for d in draws])
+    assert (np.abs(shifts) <= np.asarray(views.shift_xyz_m)).all()
+    assert (shifts.min(axis=0) < 0).all() and (shifts.max(axis=0) > 0).all()  # both signs
+    assert max(abs(d.shift_yaw_rad) for d in draws) <= views.shift_yaw_rad
+    assert max(abs(d.shift_pitch_rad) for d in draws) <= views.shift_pitch_rad
+    mobile = VIEWPOINTS[Viewpoint.MOBILE_BASE]
+    assert (np.abs(mobile.shift_xyz_m) < np.asarray(views.shift_xyz_m)).all()
+    assert abs(mobile.shift_yaw_rad) < views.shift_yaw_rad
+    assert abs(mobile.shift_pitch_rad) < views.shift_pitch_rad
+
+
+def test_viewpoint_corpus_moves_only_the_third_person_camera() -> None:
+    from cueflow_rt.sim.corpora import SEED_BASE, is_training_seed
+
+    cameras = CameraSetup.from_profiles()
+    first = SEED_BASE["finetune_views"]
+    assert is_training_seed(first)
+    moved = []
+    for seed in range(first, first + 8):
+        views = episode_spec("finetune_views", seed, cameras)
+        plain = episode_spec("finetune", seed, cameras)
+        again = episode_spec("finetune_views", seed, cameras)
+        assert views.scene.target == plain.scene.target and views.go_to == plain.go_to
+        assert views.instruction == plain.instruction and views.paraphrases == plain.paraphrases
+        for a, b in zip(views.scene.world.bags, plain.scene.world.bags, strict=True):
+            np.testing.assert_array_equal(a.pose.matrix(), b.pose.matrix())
+        np.testing.assert_array_equal(views.scene.world.arm.q, plain.scene.world.arm.q)
+        pose, plain_pose = views.scene.third_person.pose, plain.scene.third_person.pose
+        np.testing.assert_array_equal(pose.position, again.scene.third_person.pose.position)
+        moved.append(float(np.linalg.norm(pose.position - plain_pose.position)))
+        camera = views.scene.third_person.camera(0)
+        uv, _ = camera.project(np.stack([b.grasp_point for b in views.scene.world.bags]))
+        size = (camera.intrinsics.width, camera.intrinsics.height)
+        assert ((uv >= 0) & (uv < np.asarray(size))).all(), seed  # every handle in view
+    assert min(moved) > 0 and max(moved) > 0.04  # placed anew, by centimetres
+
+
+def test_dagger_rolls_out_the_viewpoint_corpus() -> None:
+    from cueflow_rt.sim.dagger import DaggerConfig
+
+    assert DaggerConfig(corpus="finetune_views").corpus == "finetune_views"

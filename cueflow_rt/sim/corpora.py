@@ -36,21 +36,38 @@ from cueflow_rt.sim.expert import PlanError
 from cueflow_rt.sim.pretrain_objects import recolour_scene
 from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder
 from cueflow_rt.sim.rules import Outcome
-from cueflow_rt.sim.scene import Scene, SceneConfig, Setting, Viewpoint
+from cueflow_rt.sim.scene import (
+    Scene,
+    SceneConfig,
+    Setting,
+    Viewpoint,
+    ViewpointRange,
+    moved_third_person,
+)
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.workspace import WORKSPACE_ROI
 
 CORPORA = ("pretrain", "finetune", "counterfactual")  # what `gen-data all` writes
 # The pretraining generator's scenes with every bag tagged (order numbers 1-3, setting III's
 # tags on the pretraining colours, never setting III's light blue); an experiment, not in `all`.
-EXTRA_CORPORA = ("pretrain_tagged",)
-DEFAULT_EPISODES = {"pretrain": 2000, "finetune": 80, "counterfactual": 80, "pretrain_tagged": 500}
+# ``finetune_views``: setting-I fine-tuning scenes with the third-person camera placed anew in
+# every scene (``VIEWS``, for the mobile base's viewpoint); an experiment, not in `all`.
+EXTRA_CORPORA = ("pretrain_tagged", "finetune_views")
+DEFAULT_EPISODES = {
+    "pretrain": 2000,
+    "finetune": 80,
+    "counterfactual": 80,
+    "pretrain_tagged": 500,
+    "finetune_views": 120,
+}
 SEED_BASE = {
     "pretrain": 1_000_000,
     "finetune": 2_000_000,
     "counterfactual": 2_000_000,
     "pretrain_tagged": 1_500_000,  # inside the pretraining span, away from its first seeds
+    "finetune_views": 2_500_000,  # inside the fine-tuning span, away from its 80 seeds
 }
+VIEWS = ViewpointRange()
 # Every corpus draws its scene seeds from its base upward, far fewer than this many: an
 # evaluation seed outside these spans is a scene no corpus (DAgger rollouts included, which reuse
 # the fine-tuning seeds) was trained on.
@@ -98,6 +115,11 @@ def episode_spec(corpus: str, seed: int, cameras: CameraSetup) -> EpisodeSpec:
         return EpisodeSpec(scene, command(words[k]), scene.target)
     scene = build_scene(Setting.I, seed, Viewpoint.TRAINING, cameras, FINETUNE_SCENES)
     named = scene.target_bag.spec.descriptor.value
+    if corpus == "finetune_views":
+        # Its own stream, so the bags, arm and target are the plain fine-tuning scene's.
+        rng = np.random.default_rng([seed, 5151])
+        scene = moved_third_person(scene, cameras.third_person_mount, VIEWS, rng)
+        return EpisodeSpec(scene, command(named), scene.target, prompts_for(named))
     if corpus == "finetune":
         return EpisodeSpec(scene, command(named), scene.target, prompts_for(named))
     if corpus == "counterfactual":

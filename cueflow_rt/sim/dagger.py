@@ -21,7 +21,9 @@ the missing ones, then writes the dataset (``docs/datasets.md``, ``action_chunk`
 The scenes are the fine-tuning corpus's by default. ``--corpus pretrain --scenes N`` rolls out N
 scenes of the pretraining generator instead (many bag colours and proportions, two or three
 bags): rollouts whose close decision is labelled on bags the fine-tuning scenes never show.
-``--corpus pretrain_tagged`` does the same with every bag tagged with an order number.
+``--corpus pretrain_tagged`` does the same with every bag tagged with an order number, and
+``--corpus finetune_views`` rolls out fine-tuning scenes seen from a third-person camera placed
+anew in each scene (``corpora.VIEWS``).
 
     python -m cueflow_rt.sim.dagger --base checkpoints/base --scenes-from runs/data/finetune \\
         -o runs/data/dagger --rollouts 2 --beta 0.3
@@ -71,7 +73,7 @@ class ChunkPolicy(Protocol):
 
 PARTS = "parts"
 # The scene generators a rollout may draw from (corpora.episode_spec).
-SCENE_CORPORA = ("finetune", "pretrain", "pretrain_tagged")
+SCENE_CORPORA = ("finetune", "pretrain", "pretrain_tagged", "finetune_views")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ III unseen objects with novel language (two or three bags tagged with distinct o
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -69,6 +69,34 @@ VIEWPOINTS: dict[Viewpoint, ViewpointSpec] = {
         vibration_rot_rad=np.deg2rad(0.4),
     ),
 }
+
+
+@dataclass(frozen=True)
+class ViewpointRange:
+    """Per-scene draws of the third-person camera's placement, for corpora recorded from many
+    viewpoints: each shift uniform in +-its bound, vibration uniform up to its bound. The
+    defaults hold the mobile base's shift (5, -9, -6 cm, 9 deg yaw, -4 deg pitch) well inside,
+    so no evaluation condition lies at an edge of what the corpus saw."""
+
+    shift_xyz_m: tuple[float, float, float] = (0.08, 0.12, 0.08)
+    shift_yaw_rad: float = float(np.deg2rad(12.0))
+    shift_pitch_rad: float = float(np.deg2rad(6.0))
+    jitter_xyz_m: float = 0.015
+    jitter_rot_rad: float = 0.02
+    vibration_xyz_m: float = 0.003
+    vibration_rot_rad: float = float(np.deg2rad(0.4))
+
+    def draw(self, rng: np.random.Generator) -> ViewpointSpec:
+        xyz = rng.uniform(-1.0, 1.0, 3) * np.asarray(self.shift_xyz_m)
+        return ViewpointSpec(
+            shift_xyz_m=(float(xyz[0]), float(xyz[1]), float(xyz[2])),
+            shift_yaw_rad=float(rng.uniform(-1.0, 1.0) * self.shift_yaw_rad),
+            shift_pitch_rad=float(rng.uniform(-1.0, 1.0) * self.shift_pitch_rad),
+            jitter_xyz_m=self.jitter_xyz_m,
+            jitter_rot_rad=self.jitter_rot_rad,
+            vibration_xyz_m=float(rng.uniform(0.0, self.vibration_xyz_m)),
+            vibration_rot_rad=float(rng.uniform(0.0, self.vibration_rot_rad)),
+        )
 
 
 @dataclass(frozen=True)
@@ -291,6 +319,20 @@ def make_scene(
     view = VIEWPOINTS[viewpoint]
     rig = CameraRig(third_person, rig_pose, view.vibration_xyz_m, view.vibration_rot_rad, seed)
     return Scene(seed, setting, viewpoint, world, target, rig, wrist, wrist_mount)
+
+
+def moved_third_person(
+    scene: Scene, mount: Pose, views: ViewpointRange, rng: np.random.Generator
+) -> Scene:
+    """``scene`` with its third-person camera placed by a draw from ``views`` around ``mount``
+    (the profile's mounted pose) instead of its condition's; bags, arm and target unchanged."""
+    view = views.draw(rng)
+    pose = shifted_camera_pose(mount, view, rng)
+    rig = CameraRig(
+        scene.third_person.intrinsics, pose, view.vibration_xyz_m, view.vibration_rot_rad,
+        scene.seed,
+    )  # fmt: skip
+    return replace(scene, third_person=rig)
 
 
 def wrist_camera(scene: Scene, flange_pose: Array) -> Camera:
