@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cueflow_rt import CueflowError
-from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec, RecordFormatError
+from cueflow_rt.eval.episode import CloseEvent, EpisodeRecord, EpisodeSpec, RecordFormatError
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
@@ -83,3 +83,35 @@ def test_the_runner_skips_lines_that_are_not_records(tmp_path: Path) -> None:
     records = read_records(path)
     assert list(records) == [good["key"]]
     assert records[str(good["key"])].to_json() == good
+
+
+def test_a_first_close_reads_back_and_a_broken_one_is_refused() -> None:
+    close = {"step": 120, "distance_m": 0.034, "jaw_deg": 21.0, "height_m": -0.02}
+    data = _one() | {"first_close": close}
+    record = EpisodeRecord.from_json(data)
+    assert record.first_close == CloseEvent(120, 0.034, 21.0, -0.02)
+    assert record.to_json() == data
+    assert "first_close" not in EpisodeRecord.from_json(_one()).to_json()  # none: left out
+    for broken in ({**close, "step": 1.5}, {**close, "jaw_deg": "wide"}, [1, 2]):
+        with pytest.raises(RecordFormatError, match="first_close"):
+            EpisodeRecord.from_json(data | {"first_close": broken})
+    partial = dict(close)
+    del partial["height_m"]
+    with pytest.raises(RecordFormatError, match="height_m"):
+        EpisodeRecord.from_json(data | {"first_close": partial})
+
+
+def test_the_close_table_counts_closes_inside_both_grasp_limits() -> None:
+    from dataclasses import replace
+
+    from cueflow_rt.eval.report import close_table
+
+    base = EpisodeRecord.from_json(_one())
+    records = [
+        replace(base, first_close=CloseEvent(10, 0.02, 10.0, 0.0)),  # inside both
+        replace(base, first_close=CloseEvent(10, 0.02, 40.0, 0.0)),  # the jaws misaligned
+        replace(base, first_close=CloseEvent(10, 0.05, 10.0, -0.04)),  # beside the handle
+        replace(base, first_close=None),  # never closed
+    ]
+    row = close_table(records).splitlines()[-1]
+    assert row == f"| {base.method} | {base.episode.cell} | 4 | 3 | 2.0 | 10 | 0.0 | 1 |"

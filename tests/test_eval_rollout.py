@@ -35,6 +35,10 @@ def test_the_expert_succeeds_through_the_harness(recorder: Recorder) -> None:
         assert result.success, result
         assert 0 < result.steps < 400 and result.chunks == result.steps
         assert result.closest_approach_m < 0.03  # within the rules' grasp radius
+        close = result.first_close  # the expert's one close is the grasp, inside both limits
+        assert close is not None and 0 < close.step < result.steps
+        assert close.distance_m < 0.03 and close.jaw_deg < 35.0
+        assert abs(close.height_m) <= close.distance_m
 
 
 def test_an_untrained_policy_runs_to_a_decided_outcome(recorder: Recorder) -> None:

@@ -4,8 +4,8 @@ and the reports count it).
 
 Plain data only, no scene or model: the report reads records without loading the simulator.
 ``EpisodeRecord.to_json`` gives the results file's keys in the file's order, and ``from_json``
-reads a line back, a missing ``closest_other_m`` as null (some results files in ``docs/results``
-do not record that figure).
+reads a line back, a missing ``closest_other_m`` or ``first_close`` as null (some results files
+in ``docs/results`` do not record those figures).
 """
 
 from __future__ import annotations
@@ -82,6 +82,35 @@ class EpisodeSpec:
 
 
 @dataclass(frozen=True)
+class CloseEvent:
+    """The gripper's first close with nothing held, against the instructed bag's handle (the
+    grasp rule asks for the TCP within 3 cm of it and the jaws within 35 deg of its thin side):
+    tells a close beside the handle from one never made."""
+
+    step: int  # the action step it closed in
+    distance_m: float  # TCP to the handle's centre
+    jaw_deg: float  # jaws against the handle's thin side (0: straddling it)
+    height_m: float  # TCP above (+) or below (-) the handle's centre
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: object) -> CloseEvent:
+        if not isinstance(data, Mapping):
+            raise RecordFormatError(f"first_close: expected an object, got {data!r}")
+        try:
+            return cls(
+                step=_check("first_close.step", data["step"], int),
+                distance_m=_number("first_close.distance_m", data["distance_m"]),
+                jaw_deg=_number("first_close.jaw_deg", data["jaw_deg"]),
+                height_m=_number("first_close.height_m", data["height_m"]),
+            )
+        except KeyError as exc:
+            raise RecordFormatError(f"first_close without the field {exc}") from exc
+
+
+@dataclass(frozen=True)
 class EpisodeRecord:
     """One (method, episode) pair, evaluated."""
 
@@ -98,10 +127,13 @@ class EpisodeRecord:
     first_grasp: str | None  # the first bag grasped
     delivered: tuple[str, ...]  # the bags delivered, in order
     moved: bool  # the reactivity test moved the instructed bag
+    # None where the gripper never closed empty (or in files that predate the field).
+    first_close: CloseEvent | None = None
 
     def to_json(self) -> dict[str, object]:
-        """The results line's object (JSON has no infinity: a never-reached bag is null)."""
-        return {
+        """The results line's object (JSON has no infinity: a never-reached bag is null; with no
+        close, ``first_close`` is left out, as files that predate it read)."""
+        line: dict[str, object] = {
             "key": self.key,
             "method": self.method,
             "episode": self.episode.to_dict(),
@@ -116,6 +148,9 @@ class EpisodeRecord:
             "delivered": list(self.delivered),
             "moved": self.moved,
         }
+        if self.first_close is not None:
+            line["first_close"] = self.first_close.to_dict()
+        return line
 
     @classmethod
     def from_json(cls, data: object) -> EpisodeRecord:
@@ -139,6 +174,7 @@ class EpisodeRecord:
                 first_grasp=_optional("first_grasp", data["first_grasp"], str),
                 delivered=tuple(_check("delivered", bag, str) for bag in delivered),
                 moved=_check("moved", data["moved"], bool),
+                first_close=_first_close(data.get("first_close")),
             )
         except KeyError as exc:
             raise RecordFormatError(f"a record without the field {exc}") from exc
@@ -149,6 +185,16 @@ def _check(name: str, value: object, kind: type[T]) -> T:
     if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
         raise RecordFormatError(f"{name}: expected {kind.__name__}, got {value!r}")
     return value
+
+
+def _number(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise RecordFormatError(f"{name}: expected a number, got {value!r}")
+    return float(value)
+
+
+def _first_close(value: object) -> CloseEvent | None:
+    return None if value is None else CloseEvent.from_dict(value)
 
 
 def _optional(name: str, value: object, kind: type[T]) -> T | None:

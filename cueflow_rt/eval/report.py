@@ -21,6 +21,7 @@ import numpy as np
 
 from cueflow_rt.eval.episode import EpisodeRecord, EvalTest
 from cueflow_rt.eval.stats import Rate, wilson
+from cueflow_rt.sim.rules import GraspRules
 
 VIEWPOINT_TITLES = {"training": "Tabletop (training viewpoint)", "mobile_base": "Mobile base"}
 AVERAGE = "Average"
@@ -181,13 +182,17 @@ def outcome_counts(records: Sequence[EpisodeRecord]) -> OutcomeCounts:
     return out
 
 
-def _median_cm(values: list[float | None]) -> str:
+def _median(values: Sequence[float | None]) -> float | None:
     finite = sorted(v for v in values if v is not None)
     if not finite:
-        return "-"
+        return None
     mid = len(finite) // 2
-    median = finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
-    return f"{100 * median:.1f}"
+    return finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
+
+
+def _median_cm(values: Sequence[float | None]) -> str:
+    median = _median(values)
+    return "-" if median is None else f"{100 * median:.1f}"
 
 
 def reach_table(records: Sequence[EpisodeRecord]) -> str:
@@ -207,6 +212,36 @@ def reach_table(records: Sequence[EpisodeRecord]) -> str:
         named = _median_cm([r.closest_approach_m for r in rs])
         other = _median_cm([r.closest_other_m for r in rs])
         lines.append(f"| {method} | {cell} | {len(rs)} | {named} | {other} |")
+    return "\n".join(lines)
+
+
+def close_table(records: Sequence[EpisodeRecord]) -> str:
+    """Where the gripper first closed with nothing held, against the instructed handle, per
+    method and cell: medians of the distance, the jaws' angle to the handle's thin side and the
+    height above it, and how many of those closes were inside both grasp limits (3 cm, 35 deg;
+    such a close grasps the instructed bag). A near miss at the close reads here."""
+    cells: dict[tuple[str, str], list[EpisodeRecord]] = {}
+    for r in records:
+        cells.setdefault((r.method, r.episode.cell), []).append(r)
+    rules = GraspRules()
+    lines = [
+        "first close with nothing held, against the instructed handle (medians)",
+        "",
+        "| method | cell | episodes | closed | distance cm | jaw deg | height cm | inside 3 cm and 35 deg |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]  # fmt: skip
+    for (method, cell), rs in cells.items():
+        closes = [r.first_close for r in rs if r.first_close is not None]
+        inside = sum(
+            c.distance_m <= rules.grasp_radius_m and c.jaw_deg <= rules.jaw_alignment_deg
+            for c in closes
+        )
+        jaw = _median([c.jaw_deg for c in closes])
+        lines.append(
+            f"| {method} | {cell} | {len(rs)} | {len(closes)} "
+            f"| {_median_cm([c.distance_m for c in closes])} | {'-' if jaw is None else f'{jaw:.0f}'} "
+            f"| {_median_cm([c.height_m for c in closes])} | {inside} |"
+        )  # fmt: skip
     return "\n".join(lines)
 
 
@@ -236,6 +271,8 @@ class EvalReport:
         parts = [markdown(t.table, t.title) for t in self.tables]
         if self.test is not EvalTest.CUE_SWAP:
             parts.append(reach_table(self.episodes))
+            if any(r.first_close is not None for r in self.episodes):
+                parts.append(close_table(self.episodes))
         return "\n\n".join(parts)
 
     def to_json(self) -> dict[str, object]:

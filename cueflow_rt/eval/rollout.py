@@ -16,8 +16,10 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from cueflow_rt.eval.episode import CloseEvent
+from cueflow_rt.sim.geometry import Pose
 from cueflow_rt.sim.record import Recorder
-from cueflow_rt.sim.rules import Outcome
+from cueflow_rt.sim.rules import Outcome, jaw_misalignment_deg
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.sim.world import SimWorld
 
@@ -61,6 +63,7 @@ class EpisodeResult:
     # Target selection (diagnostics): the closest the TCP came to any other bag's grasp point.
     # A policy that heads between two bags has both distances alike.
     closest_other_m: float = float("inf")
+    first_close: CloseEvent | None = None  # the gripper's first close with nothing held
 
     @property
     def success(self) -> bool:
@@ -98,6 +101,7 @@ def run_episode(
     )
     chunks, closest, closest_other = 0, float("inf"), float("inf")
     first_grasp: str | None = None
+    first_close: CloseEvent | None = None
     moved = False
 
     def result(outcome: Outcome) -> EpisodeResult:
@@ -112,6 +116,7 @@ def run_episode(
             delivered,
             moved,
             closest_other,
+            first_close,
         )
 
     # Scripted methods that never look at the views (``uses_images = False``) get a blank array
@@ -125,7 +130,10 @@ def run_episode(
             raise ValueError(f"method returned an invalid chunk of shape {actions.shape}")
         chunks += 1
         for action in actions[:execution_horizon]:
+            was_open = _open_and_empty(world, recorder)
             done = world.step(action).done
+            if first_close is None and was_open and _closed(world, recorder):
+                first_close = _close_event(scene, target, recorder, world)
             if first_grasp is None and world.world.attached_bag is not None:
                 first_grasp = world.world.attached_bag
             closest = min(closest, _distance_to_target(scene, target, recorder, world))
@@ -143,6 +151,26 @@ def run_episode(
 def _blank_views(recorder: Recorder) -> npt.NDArray[np.uint8]:
     size = recorder.config.policy_config().image_size
     return np.zeros((2, 3, size, size), dtype=np.uint8)
+
+
+def _closed(world: SimWorld, recorder: Recorder) -> bool:
+    return world.world.arm.gripper_opening < recorder.config.rules.closed_below_m
+
+
+def _open_and_empty(world: SimWorld, recorder: Recorder) -> bool:
+    return world.world.attached_bag is None and not _closed(world, recorder)
+
+
+def _close_event(scene: Scene, target: str, recorder: Recorder, world: SimWorld) -> CloseEvent:
+    tcp = Pose.from_matrix(recorder.kinematics.tcp_pose(world.world.arm.q))
+    bag = scene.world.bag(target)
+    offset = tcp.position - bag.grasp_point
+    return CloseEvent(
+        step=world.step_index,
+        distance_m=float(np.linalg.norm(offset)),
+        jaw_deg=jaw_misalignment_deg(tcp, bag),
+        height_m=float(offset[2]),
+    )
 
 
 def _distance_to_others(scene: Scene, target: str, recorder: Recorder, world: SimWorld) -> float:

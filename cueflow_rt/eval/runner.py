@@ -184,6 +184,7 @@ def make_record(method: MethodSpec, episode: EpisodeSpec, result: EpisodeResult)
         first_grasp=result.first_grasp,
         delivered=tuple(result.delivered),
         moved=result.moved,
+        first_close=result.first_close,
     )
 
 

@@ -36,6 +36,14 @@ class GraspRules:
     time_limit_s: float = 60.0
 
 
+def jaw_misalignment_deg(tcp: Pose, bag: Bag) -> float:
+    """The angle between the jaws' closing axis and the bag's thin side (0-90 deg): 0 when the
+    jaws straddle the handle as they must."""
+    jaw_axis = tcp.rotation[:, 1]
+    thin_axis = bag.pose.rotation[:, 0]
+    return float(np.degrees(np.arccos(min(1.0, abs(float(jaw_axis @ thin_axis))))))
+
+
 class Outcome(enum.Enum):
     RUNNING = "running"
     SUCCESS = "success"
@@ -80,10 +88,7 @@ class EpisodeJudge:
             distance = float(np.linalg.norm(grasp - tcp.position))
             if distance > self.rules.grasp_radius_m:
                 continue
-            jaw_axis = tcp.rotation[:, 1]
-            thin_axis = bag.pose.rotation[:, 0]
-            angle = np.degrees(np.arccos(min(1.0, abs(float(jaw_axis @ thin_axis)))))
-            if angle > self.rules.jaw_alignment_deg:
+            if jaw_misalignment_deg(tcp, bag) > self.rules.jaw_alignment_deg:
                 continue
             if best is None or distance < best[0]:
                 best = (distance, bag)
