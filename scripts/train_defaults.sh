@@ -128,10 +128,10 @@ fi
 if only views; then
     # The mobile base's viewpoint (docs/results/steered_dagger.md, "Many viewpoints"): 400
     # expert demonstrations of fine-tuning scenes, each seen from a third-person camera placed
-    # anew (corpora.VIEWS), and an 800-step pass of the tagged base on them with the setting-I
-    # corpora. Needs STAGE=dagger_tagged's base (or the committed
-    # checkpoints/experiments/tagged/base as BASE_TAGGED) and STAGE=dagger_adapter's corpora.
-    # Not part of `all`.
+    # anew (corpora.VIEWS), an 800-step pass of the tagged base on them with the setting-I
+    # corpora, and the adapter recipe on that base with them added: checkpoints/experiments/views.
+    # Needs STAGE=dagger_tagged's base (or the committed checkpoints/experiments/tagged/base as
+    # BASE_TAGGED) and STAGE=dagger_adapter's corpora. Not part of `all`.
     BASE_TAGGED=${BASE_TAGGED:-$TRAIN/base_tagged}
     [[ -f $DATA/finetune_views/meta/info.json ]] ||
         cueflow gen-data finetune_views -o "$DATA/finetune_views" --episodes 400 \
@@ -140,6 +140,11 @@ if only views; then
         --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views" \
         --out "$TRAIN/base_views" --steps 800 --lr 5e-5 --warmup-steps 20 \
         --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" --seed 0
+    cueflow train adapter --base "$TRAIN/base_views" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views" \
+        --out "$TRAIN/adapter_views" --steps 5000 --modulation per_position \
+        --generic-prompt-prob 0.5 --swap-prob 0.2 --visual-mask-prob 0.1 \
+        --save-every 250 --threads "$THREADS" --seed 0
 fi
 
 if only dagger_adapter; then
