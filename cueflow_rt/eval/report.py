@@ -195,20 +195,25 @@ def _median_cm(values: Sequence[float | None]) -> str:
     return "-" if median is None else f"{100 * median:.1f}"
 
 
+def _by_cell(records: Sequence[EpisodeRecord]) -> dict[tuple[str, str], list[EpisodeRecord]]:
+    """Records grouped by (method, "viewpoint/setting"), in first-seen order."""
+    cells: dict[tuple[str, str], list[EpisodeRecord]] = {}
+    for r in records:
+        cells.setdefault((r.method, r.episode.cell), []).append(r)
+    return cells
+
+
 def reach_table(records: Sequence[EpisodeRecord]) -> str:
     """Median closest approach of the TCP to the instructed bag's grasp point and to the
     nearest other bag's, per method and cell (cm): success alone cannot tell a near miss from
     a reach to the wrong bag or to the space between two bags."""
-    cells: dict[tuple[str, str], list[EpisodeRecord]] = {}
-    for r in records:
-        cells.setdefault((r.method, r.episode.cell), []).append(r)
     lines = [
         "median closest approach (cm): instructed bag / nearest other bag",
         "",
         "| method | cell | episodes | instructed bag | other bag |",
         "|---|---|---:|---:|---:|",
     ]
-    for (method, cell), rs in cells.items():
+    for (method, cell), rs in _by_cell(records).items():
         named = _median_cm([r.closest_approach_m for r in rs])
         other = _median_cm([r.closest_other_m for r in rs])
         lines.append(f"| {method} | {cell} | {len(rs)} | {named} | {other} |")
@@ -220,9 +225,6 @@ def close_table(records: Sequence[EpisodeRecord]) -> str:
     method and cell: medians of the distance, the jaws' angle to the handle's thin side and the
     height above it, and how many of those closes were inside both grasp limits (3 cm, 35 deg;
     such a close grasps the instructed bag). A near miss at the close reads here."""
-    cells: dict[tuple[str, str], list[EpisodeRecord]] = {}
-    for r in records:
-        cells.setdefault((r.method, r.episode.cell), []).append(r)
     rules = GraspRules()
     lines = [
         "first close with nothing held, against the instructed handle (medians)",
@@ -230,7 +232,7 @@ def close_table(records: Sequence[EpisodeRecord]) -> str:
         "| method | cell | episodes | closed | distance cm | jaw deg | height cm | inside 3 cm and 35 deg |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]  # fmt: skip
-    for (method, cell), rs in cells.items():
+    for (method, cell), rs in _by_cell(records).items():
         closes = [r.first_close for r in rs if r.first_close is not None]
         inside = sum(
             c.distance_m <= rules.grasp_radius_m and c.jaw_deg <= rules.jaw_alignment_deg

@@ -154,7 +154,7 @@ def _blank_views(recorder: Recorder) -> npt.NDArray[np.uint8]:
 
 
 def _closed(world: SimWorld, recorder: Recorder) -> bool:
-    return world.world.arm.gripper_opening < recorder.config.rules.closed_below_m
+    return recorder.config.rules.is_closed(world.world.arm.gripper_opening)
 
 
 def _open_and_empty(world: SimWorld, recorder: Recorder) -> bool:

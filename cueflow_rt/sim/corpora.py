@@ -119,8 +119,7 @@ def episode_spec(corpus: str, seed: int, cameras: CameraSetup) -> EpisodeSpec:
         # Its own stream, so the bags, arm and target are the plain fine-tuning scene's.
         rng = np.random.default_rng([seed, 5151])
         scene = moved_third_person(scene, cameras.third_person_mount, VIEWS, rng)
-        return EpisodeSpec(scene, command(named), scene.target, prompts_for(named))
-    if corpus == "finetune":
+    if corpus in ("finetune", "finetune_views"):
         return EpisodeSpec(scene, command(named), scene.target, prompts_for(named))
     if corpus == "counterfactual":
         other = next(b.name for b in scene.world.bags if b.name != scene.target)

@@ -117,7 +117,7 @@ class ReplanningExpert(ScriptedExpert):
         offset = self.kinematics.tcp_pose(q)[:3, 3] - grasp
         distance = float(np.linalg.norm(offset))
         if width < cfg.open_width_m - rp.open_tolerance_m:
-            missed = width < self.rules.closed_below_m
+            missed = self.rules.is_closed(width)
             if distance <= rp.keep_closing_within_m and not missed:
                 return [np.array([*q, cfg.closed_width_m])]
             reopen = [np.array([*q, cfg.open_width_m]) for _ in range(rp.reopen_steps)]

@@ -35,6 +35,10 @@ class GraspRules:
     released_above_m: float = 0.04  # a held bag drops once the opening exceeds this
     time_limit_s: float = 60.0
 
+    def is_closed(self, opening_m: float) -> bool:
+        """Whether a gripper this far open counts as closed (holds a bag if one is in its jaws)."""
+        return opening_m < self.closed_below_m
+
 
 def jaw_misalignment_deg(tcp: Pose, bag: Bag) -> float:
     """The angle between the jaws' closing axis and the bag's thin side (0-90 deg): 0 when the
@@ -64,7 +68,7 @@ class EpisodeJudge:
 
     def step(self, world: WorldState, arm: TcpModel) -> Outcome:
         tcp = Pose.from_matrix(arm.tcp_pose(world.arm.q))
-        closed = world.arm.gripper_opening < self.rules.closed_below_m
+        closed = self.rules.is_closed(world.arm.gripper_opening)
         if world.attached_bag is None:
             if closed and not self._was_closed:
                 bag = self._bag_in_jaws(world, tcp)
