@@ -85,6 +85,14 @@ tune_dagger2() {
         --generic-prompt-prob 0.3 --save-every 200 --threads "$THREADS" --seed 0 "$@"
 }
 
+# The shipped adapter's recipe (the `adapter` stage's defaults) on the frozen base $1, the
+# corpora $2 (comma-separated), into $3: the adapters of the experiment stages below.
+adapter_recipe() {
+    cueflow train adapter --base "$1" --dataset $DS:load_demo_datasets --dataset-arg roots="$2" \
+        --out "$3" --steps 5000 --modulation per_position --generic-prompt-prob 0.5 \
+        --swap-prob 0.2 --visual-mask-prob 0.1 --save-every 250 --threads "$THREADS" --seed 0
+}
+
 if only dagger_pretrain; then
     # DAgger on scenes of the pretraining generator (docs/results/steered_dagger.md): the
     # DAgger-2 base steered by its adapter drives 120 of them (bag colours and proportions the
@@ -140,11 +148,9 @@ if only views; then
         --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views" \
         --out "$TRAIN/base_views" --steps 800 --lr 5e-5 --warmup-steps 20 \
         --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" --seed 0
-    cueflow train adapter --base "$TRAIN/base_views" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views" \
-        --out "$TRAIN/adapter_views" --steps 5000 --modulation per_position \
-        --generic-prompt-prob 0.5 --swap-prob 0.2 --visual-mask-prob 0.1 \
-        --save-every 250 --threads "$THREADS" --seed 0
+    adapter_recipe "$TRAIN/base_views" \
+        "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views" \
+        "$TRAIN/adapter_views"
 fi
 
 if only dagger_adapter; then
@@ -156,9 +162,6 @@ if only dagger_adapter; then
     [[ -f $DATA/dagger_d2/meta/info.json ]] ||
         python -m cueflow_rt.sim.dagger --base "$BASE_D2" --scenes-from "$DATA/finetune" \
             -o "$DATA/dagger_d2" --rollouts 1 --beta 0.3
-    cueflow train adapter --base "$BASE_D2" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2" \
-        --out "$TRAIN/adapter_d2" --steps 5000 --modulation per_position \
-        --generic-prompt-prob 0.5 --swap-prob 0.2 --visual-mask-prob 0.1 \
-        --save-every 250 --threads "$THREADS" --seed 0
+    adapter_recipe "$BASE_D2" "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2" \
+        "$TRAIN/adapter_d2"
 fi
