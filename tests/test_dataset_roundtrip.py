@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -225,3 +227,31 @@ def test_dagger_rolls_out_the_viewpoint_corpus() -> None:
     from cueflow_rt.sim.dagger import DaggerConfig
 
     assert DaggerConfig(corpus="finetune_views").corpus == "finetune_views"
+
+
+def test_two_builders_of_one_image_cache_both_finish(
+    root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two trainings opening a fresh corpus at once each build the image cache: the second,
+    started while the first is still writing, must not take the first one's file away."""
+    import cueflow_rt.sim.dataset as dataset
+
+    fresh = tmp_path / "corpus"
+    shutil.copytree(root, fresh, ignore=shutil.ignore_patterns("cache"))
+    info = read_info(fresh)
+    episodes = int(info["total_episodes"])
+    real_load = np.load
+    started = []
+
+    def load_and_race(file: Any, *args: Any, **kwargs: Any) -> Any:
+        if not started and str(file).endswith(".npz"):
+            started.append(file)  # the other builder runs whole inside this one's first read
+            dataset._image_cache(fresh, info, episodes)
+        return real_load(file, *args, **kwargs)
+
+    monkeypatch.setattr(dataset.np, "load", load_and_race)
+    cache = dataset._image_cache(fresh, info, episodes)
+    assert started, "the race was not staged"
+    frames = [load_episode(root, e)["observation.images"] for e in range(episodes)]
+    assert np.array_equal(cache, np.concatenate(frames))
+    assert not list((fresh / "cache").glob("*.partial"))

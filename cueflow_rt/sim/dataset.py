@@ -20,6 +20,8 @@ video encoder are not dependencies of this project; numpy can write and read thi
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 from typing import Any, cast, get_args
 
@@ -208,7 +210,12 @@ def _image_cache(root: Path, info: dict[str, Any], episodes: int) -> npt.NDArray
     path = root / IMAGE_CACHE
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(".partial")
+        # A partial file of its own for every build: two trainings opening a fresh corpus at once
+        # each write theirs and the second rename replaces an identical file, instead of one
+        # renaming away the file the other is still writing.
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".partial")
+        os.close(fd)
+        partial = Path(name)
         out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.uint8, shape=shape)
         start = 0
         for e in range(episodes):
@@ -219,7 +226,7 @@ def _image_cache(root: Path, info: dict[str, Any], episodes: int) -> npt.NDArray
             start += len(frames)
         out.flush()
         del out
-        partial.rename(path)  # only a complete cache gets the name
+        partial.replace(path)  # only a complete cache gets the name
     cache: npt.NDArray[np.uint8] = np.load(path, mmap_mode="r")
     if cache.shape != shape:
         raise ValueError(f"{path} is stale ({cache.shape}, expected {shape}); delete it")
