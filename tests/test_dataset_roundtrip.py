@@ -241,15 +241,15 @@ def test_two_builders_of_one_image_cache_both_finish(
     info = read_info(fresh)
     episodes = int(info["total_episodes"])
     real_load = np.load
-    started = []
+    started: list[str] = []
 
     def load_and_race(file: Any, *args: Any, **kwargs: Any) -> Any:
         if not started and str(file).endswith(".npz"):
-            started.append(file)  # the other builder runs whole inside this one's first read
+            started.append(str(file))  # the other builder runs whole inside this one's first read
             dataset._image_cache(fresh, info, episodes)
         return real_load(file, *args, **kwargs)
 
-    monkeypatch.setattr(dataset.np, "load", load_and_race)
+    monkeypatch.setattr(np, "load", load_and_race)
     cache = dataset._image_cache(fresh, info, episodes)
     assert started, "the race was not staged"
     frames = [load_episode(root, e)["observation.images"] for e in range(episodes)]
