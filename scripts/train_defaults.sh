@@ -153,6 +153,34 @@ if only views; then
         "$TRAIN/adapter_views"
 fi
 
+if only views_dagger; then
+    # A DAgger round of the views pair (docs/results/steered_dagger.md, "DAgger on the views
+    # pair"): it drives 120 viewpoint scenes and 120 tagged pretraining-generator scenes, the
+    # re-planning labeller labels what it visits; then the views stage's pass from the tagged
+    # base with both rollouts added, and the adapter recipe on that base. VIEWS_AUG adds base
+    # augmentation (--channel-swap 0.5 was measured). Needs STAGE=views first (or the committed
+    # checkpoints/experiments/views/{base,adapter} as VIEWS_BASE and VIEWS_ADAPTER).
+    BASE_TAGGED=${BASE_TAGGED:-$TRAIN/base_tagged}
+    VIEWS_BASE=${VIEWS_BASE:-$TRAIN/base_views}
+    VIEWS_ADAPTER=${VIEWS_ADAPTER:-$TRAIN/adapter_views}
+    views_round() {  # corpus, output folder
+        [[ -f $2/meta/info.json ]] ||
+            python -m cueflow_rt.sim.dagger --base "$VIEWS_BASE" --adapter "$VIEWS_ADAPTER" \
+                --corpus "$1" --scenes 120 -o "$2" --beta 0.3
+    }
+    views_round finetune_views "$DATA/dagger_views"
+    views_round pretrain_tagged "$DATA/dagger_views_tagged"
+    ROLLOUTS=$DATA/dagger_views,$DATA/dagger_views_tagged
+    NAME=base_vdag${VIEWS_AUG:+_aug}
+    cueflow train base --init "$BASE_TAGGED" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views,$ROLLOUTS" \
+        --out "$TRAIN/$NAME" --steps 800 --lr 5e-5 --warmup-steps 20 \
+        --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" --seed 0 ${VIEWS_AUG:-}
+    adapter_recipe "$TRAIN/$NAME" \
+        "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views,$ROLLOUTS" \
+        "$TRAIN/adapter_${NAME#base_}"
+fi
+
 if only dagger_adapter; then
     # The adapter on the DAgger-2 base (docs/results/steered_dagger.md): one more round of
     # rollouts driven by that base, then the shipped adapter recipe on the fine-tuning set, its

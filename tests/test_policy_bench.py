@@ -13,7 +13,10 @@ def test_policy_benchmark_smoke(capsys: object) -> None:
     latency, ratios, params = result.latency, result.ratios, result.parameters
     assert len(latency) == 8
     assert all(0 < s.min_ms <= s.p50_ms <= s.p99_ms for s in latency.values())
-    assert all(getattr(ratios, f.name) > 0 for f in fields(ratios))
+    compiled = {"compiled_over_eager_steered_p50", "compiled_over_eager_unsteered_p50"}
+    assert all(getattr(ratios, f.name) > 0 for f in fields(ratios) if f.name not in compiled)
+    assert all(getattr(ratios, name) is None for name in compiled)  # not asked for
+    assert "compiled_over" not in bench.format_report(result)
     assert params.adapter_deployed < params.adapter < params.base
     assert "steered_over_unsteered_rust_p50" in bench.format_report(result)
     figures = json.loads(json.dumps(result.to_json()))
@@ -24,3 +27,12 @@ def test_policy_benchmark_smoke(capsys: object) -> None:
     )
     assert figures["ratios"]["torch_over_rust_steered_p50"] == ratios.torch_over_rust_steered_p50
     assert figures["parameters"]["base"] == params.base
+
+
+def test_policy_benchmark_times_a_compiled_expert_beside_the_eager_one() -> None:
+    result = bench.run(rounds=2, warmup=1, num_steps=2, compiled=True)
+    assert len(result.latency) == 10
+    assert "chunk steered, compiled expert (rust)" in result.latency
+    assert result.ratios.compiled_over_eager_steered_p50 is not None
+    assert result.ratios.compiled_over_eager_steered_p50 > 0
+    assert "compiled_over_eager_unsteered_p50" in bench.format_report(result)

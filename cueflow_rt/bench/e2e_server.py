@@ -75,9 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
     )
+    parser.add_argument("--compile", action="store_true", help="compile the action expert")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # the policy on one core, as the budget says
     predictor = build_predictor(args.base, args.adapter, tiny=args.tiny, num_steps=args.flow_steps)
+    if args.compile:
+        predictor.compile_expert()  # before the port is printed: no request waits for it
     policy = CueSteeredPolicy(predictor, OfflineBackend())
     stop = threading.Event()
 

@@ -18,6 +18,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -64,6 +65,9 @@ class Ratios:
     steered_over_unsteered_loop_p50: float
     torch_over_rust_steered_p50: float
     torch_over_rust_unsteered_p50: float
+    # With --compile: the action expert through torch.compile against the eager one.
+    compiled_over_eager_steered_p50: float | None = None
+    compiled_over_eager_unsteered_p50: float | None = None
 
 
 @dataclass(frozen=True)
@@ -94,7 +98,11 @@ def _percentiles(samples_ms: list[float]) -> Percentiles:
 
 
 def run(
-    rounds: int = 300, warmup: int = 20, num_steps: int = 10, seed: int = 0
+    rounds: int = 300,
+    warmup: int = 20,
+    num_steps: int = 10,
+    seed: int = 0,
+    compiled: bool = False,
 ) -> PolicyBenchResult:
     # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
@@ -168,6 +176,8 @@ def run(
         "loop unsteered (torch, prefix cached)": loop_only(False),
         "loop steered (torch, prefix+cue cached)": loop_only(True),
     }
+    if compiled:
+        variants |= _compiled_variants(base, adapter, obs, cue, noise, num_steps)
     names = list(variants)
     times: dict[str, list[float]] = {n: [] for n in names}
     for r in range(warmup + rounds):
@@ -185,6 +195,10 @@ def run(
         if best:
             return stats[a].min_ms / stats[b].min_ms
         return stats[a].p50_ms / stats[b].p50_ms
+
+    def compiled_ratio(kind: str) -> float | None:
+        name = f"chunk {kind}, compiled expert (rust)"
+        return ratio(name, f"chunk {kind} (rust)") if name in stats else None
 
     steered_chunk = np.asarray(times["chunk steered (rust)"])
     plain_chunk = np.asarray(times["chunk unsteered (rust)"])
@@ -225,8 +239,33 @@ def run(
             torch_over_rust_unsteered_p50=ratio(
                 "chunk unsteered (torch)", "chunk unsteered (rust)"
             ),
+            compiled_over_eager_steered_p50=compiled_ratio("steered"),
+            compiled_over_eager_unsteered_p50=compiled_ratio("unsteered"),
         ),
     )
+
+
+def _compiled_variants(
+    base: Any, adapter: Any, obs: Any, cue: Any, noise: Any, num_steps: int
+) -> dict[str, Callable[[], object]]:
+    """The plain and steered chunk on a copy of the base whose action expert is compiled
+    (``policy.compiled``), its graphs made before timing starts."""
+    import copy
+
+    from cueflow_rt.policy.compiled import compile_expert, warm_up_expert
+    from cueflow_rt.steer import SteeredSampler
+
+    twin = copy.deepcopy(base)
+    compile_expert(twin)
+    warm_up_expert(twin, twin.encode_prefix(obs))
+    plain = SteeredSampler(twin, None, "rust")
+    steered = SteeredSampler(twin, adapter, "rust")
+    return {
+        "chunk unsteered, compiled expert (rust)": lambda: plain.sample(
+            obs, None, noise, num_steps
+        ),
+        "chunk steered, compiled expert (rust)": lambda: steered.sample(obs, cue, noise, num_steps),
+    }
 
 
 def format_report(result: PolicyBenchResult) -> str:
@@ -244,7 +283,7 @@ def format_report(result: PolicyBenchResult) -> str:
             f"| {name} | {s.min_ms:.2f} | {s.p50_ms:.2f} | {s.p99_ms:.2f} | {s.mean_ms:.2f} |"
         )
     lines.append("")
-    lines += [f"- {k}: {v:.3f}" for k, v in asdict(result.ratios).items()]
+    lines += [f"- {k}: {v:.3f}" for k, v in asdict(result.ratios).items() if v is not None]
     lines.append(
         f"- parameters: base {params.base:,}, expert {params.expert:,}, adapter "
         f"{params.adapter:,} ({100 * params.adapter / params.base:.1f} % of the base; "
@@ -258,9 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=300, help="timed chunks per variant")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--steps", type=int, default=10, help="flow steps per chunk")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time chunks with a compiled action expert"
+    )
     parser.add_argument("--json", help="also write the figures to this file")
     args = parser.parse_args(argv)
-    result = run(args.rounds, args.warmup, args.steps)
+    result = run(args.rounds, args.warmup, args.steps, compiled=args.compile)
     print(format_report(result))
     if args.json:
         with open(args.json, "w") as f:

@@ -40,3 +40,8 @@ class ViewConfigError(PolicyInputError):
 class AugmentConfigError(PolicyInputError):
     """Training-time image augmentation out of range: a negative shift or one of half the image
     or more, a colour jitter outside [0, 1)."""
+
+
+class ExpertCompileError(PolicyInputError):
+    """A compiled action expert asked of a base that is not the built-in one (a LeRobot policy's
+    model is not ours to compile)."""

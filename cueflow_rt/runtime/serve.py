@@ -46,6 +46,10 @@ def serve_main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
     )
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="compile the built-in base's action expert (torch.compile) before serving",
+    )  # fmt: skip
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -98,6 +102,7 @@ def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
     import torch
 
     from cueflow_rt.grounding import OfflineBackend
+    from cueflow_rt.policy.errors import ExpertCompileError
     from cueflow_rt.runtime.service import CueSteeredPolicy
     from cueflow_rt.steer.predictor import ChunkPredictor
 
@@ -105,6 +110,12 @@ def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
     predictor = ChunkPredictor.from_checkpoints(
         args.base, args.adapter, device=args.device, num_steps=args.flow_steps, seed=args.seed
     )
+    if args.compile:
+        try:
+            log.info("action expert compiled in %.1f s", predictor.compile_expert())
+        except ExpertCompileError as error:
+            print(f"cueflow serve: {error}", file=sys.stderr)
+            return 2
     server = PolicyServer(CueSteeredPolicy(predictor, OfflineBackend()), config)
     scheme = "wss" if config.tls else "ws"
     if config.api_key and not config.tls and not is_loopback(config.host):

@@ -25,7 +25,9 @@ import numpy.typing as npt
 import torch
 
 from cueflow_rt.policy.checkpoint import BASE_KIND, base_checkpoint_kind, load_base
+from cueflow_rt.policy.compiled import compile_expert, is_compiled, warm_up_expert
 from cueflow_rt.policy.config import BaseConfig
+from cueflow_rt.policy.errors import ExpertCompileError
 from cueflow_rt.policy.lerobot_base import LeRobotBase, LeRobotView, load_lerobot_base
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.model import CueflowVLA
@@ -100,6 +102,23 @@ class ChunkPredictor:
         cue_grid = None if adapter is None else adapter.config.cue_grid
         base = load_served_base(base_dir, device, cue_grid)
         return cls(base, adapter, integrator=integrator, num_steps=num_steps, seed=seed)
+
+    @property
+    def expert_is_compiled(self) -> bool:
+        return isinstance(self.base, CueflowVLA) and is_compiled(self.base)
+
+    def compile_expert(self) -> float:
+        """Compile the built-in base's action expert (:mod:`cueflow_rt.policy.compiled`) and make
+        its graphs now, on an all-zero observation, so that no request pays for them; returns
+        the seconds that took. ``ExpertCompileError`` for a LeRobot base."""
+        if not isinstance(self.base, CueflowVLA):
+            raise ExpertCompileError("only the built-in base's expert compiles, not a LeRobot one")
+        compile_expert(self.base)
+        c = self.base.config
+        images = np.zeros((c.num_cameras, 3, c.image_size, c.image_size), np.uint8)
+        cue = None if self.adapter is None else np.zeros(self.adapter.config.cue_grid, np.float32)
+        obs, _ = self.model_inputs(images, np.zeros(c.state_dim, np.float32), "", cue)
+        return warm_up_expert(self.base, self.base.encode_prefix(obs))
 
     def reset(self) -> None:
         """Re-seed the noise: the next chunks repeat those after construction."""

@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
     )
+    parser.add_argument(
+        "--compile", action="store_true", help="the server compiles its action expert first"
+    )
     parser.add_argument("--bus", choices=("udp_multicast", "virtual"), default="udp_multicast")
     parser.add_argument("--sched", choices=("fifo", "other"), default="fifo")
     parser.add_argument("--cpus", choices=("split", "shared"), default="split",
@@ -52,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     options = Options(
         cycles=args.cycles, rtt_ms=tuple(args.rtt_ms), modes=tuple(args.modes),
         execution_horizon=args.execution_horizon, base=args.base, adapter=args.adapter,
-        tiny=args.tiny, flow_steps=args.flow_steps, bus=args.bus, sched=args.sched, cpus=args.cpus, component_reps=args.component_reps,
+        tiny=args.tiny, flow_steps=args.flow_steps, compile_expert=args.compile, bus=args.bus, sched=args.sched, cpus=args.cpus, component_reps=args.component_reps,
         component_budget_s=args.component_budget_s,
     )  # fmt: skip
     try:

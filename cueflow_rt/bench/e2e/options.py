@@ -39,6 +39,7 @@ class Options:
     adapter: Path | None = None
     tiny: bool = False  # a tiny untrained model (tests)
     flow_steps: int | None = None  # Euler steps per chunk; None: the base's
+    compile_expert: bool = False  # the server compiles its action expert before serving
     bus: str = "udp_multicast"  # or "virtual"
     sched: str = "fifo"  # or "other"
     # "split": the policy server on the last CPU, the robot side (tick, producer, emulated arm)

@@ -50,6 +50,8 @@ def start_server(
         cmd.append("--tiny")
     if options.flow_steps is not None:
         cmd += ["--flow-steps", str(options.flow_steps)]
+    if options.compile_expert:
+        cmd.append("--compile")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(
         cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,

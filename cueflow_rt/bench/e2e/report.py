@@ -15,6 +15,10 @@ def _f(x: float, digits: int = 1) -> str:
     return "-" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
+def _compiled(compiled: bool | None) -> str:
+    return {True: " (compiled expert)", False: " (eager expert)", None: ""}[compiled]
+
+
 def markdown(results: E2EResult) -> str:
     o, info = results.options, results.info
     lines = [
@@ -22,7 +26,7 @@ def markdown(results: E2EResult) -> str:
         f"{results.machine.cpus} CPUs (load before {results.machine.load_before[0]:.1f}), "
         f"bus {o['bus']}, tick under {_known(info.scheduling)}, producer threads "
         f"under {_known(info.producer_scheduling)}, H = {_known(info.horizon)}, "
-        f"{_known(info.flow_steps)} flow steps, "
+        f"{_known(info.flow_steps)} flow steps{_compiled(info.compiled_expert)}, "
         f"CPUs {_known(info.cpus)}.",
         "",
         "| RTT ms | mode | chunks (RTC, expired) | obs→chunk p50 / p99 / max ms | server infer p50 / p99 ms "

@@ -24,6 +24,7 @@ class RunInfo:
     execution_horizon: int | None = None
     rtc_mode: str | None = None  # the server's declared real-time chunking method
     flow_steps: int | None = None  # the server's declared Euler steps per chunk
+    compiled_expert: bool | None = None  # the server's action expert through torch.compile
     cpus: str | None = None  # "shared", or how the server and the robot side were split
     estops: tuple[str, ...] = ()
     aborted: str | None = None  # an e-stop the arm could not be recovered from

@@ -47,6 +47,7 @@ class _InfoSoFar:
     execution_horizon: int | None = None
     rtc_mode: str | None = None
     flow_steps: int | None = None
+    compiled_expert: bool | None = None
     cpus: str | None = None
     estops: list[str] = field(default_factory=list)
     aborted: str | None = None
@@ -107,6 +108,8 @@ class _Run:
         self.info.rtc_mode = str(client.action_spec.extras.get("rtc_mode", "guided"))
         steps = client.action_spec.extras.get("flow_steps")
         self.info.flow_steps = None if steps is None else int(steps)
+        compiled = client.action_spec.extras.get("compiled_expert")
+        self.info.compiled_expert = None if compiled is None else bool(compiled)
         check_modes(self.options.modes, client.action_spec.extras)
 
         def infer(o: dict[str, Any]) -> dict[str, Any]:
