@@ -95,3 +95,15 @@ def test_the_component_timings_sample_with_the_served_flow_steps(
     timings = policy_components(options)
     assert timings["sampling_steered_committed"]["n"] == 1
     assert asked and set(asked) == {3}
+
+
+def test_the_server_compiles_its_expert_when_asked(capsys: pytest.CaptureFixture[str]) -> None:
+    from cueflow_rt.bench.e2e.report import _compiled
+    from cueflow_rt.bench.e2e_server import main as server_main
+
+    assert "--compile" in e2e_processes.server_command(e2e.Options(tiny=True, compile_expert=True))
+    assert "--compile" not in e2e_processes.server_command(e2e.Options(tiny=True))
+    with pytest.raises(SystemExit):  # the server's parser knows the flag the command passes
+        server_main(["--help"])
+    assert "--compile" in capsys.readouterr().out
+    assert _compiled(True) == " (compiled expert)" and _compiled(None) == ""

@@ -30,6 +30,8 @@ def policy_components(options: Options) -> dict[str, dict[str, float]]:
     predictor = build_predictor(
         options.base, options.adapter, tiny=options.tiny, num_steps=options.flow_steps
     )
+    if options.compile_expert:  # the components the server ran, compiled as it was
+        predictor.compile_expert()
     c = predictor.base.config
     frame, instruction = scene_first_frame()
     view = policy_view(frame, c.image_size)

@@ -30,17 +30,8 @@ def cpu_split() -> tuple[set[int], set[int]] | None:
     return {cpus[-1]}, set(cpus[:-1])
 
 
-def start_server(
-    options: Options, cpus: set[int] | None = None
-) -> tuple[subprocess.Popen[str], int]:
-    """The policy server in its own process (on ``cpus`` where given), and its port."""
-    from cueflow_rt.bench.tick import _default_scheduling
-
-    def child_setup() -> None:
-        _default_scheduling()
-        if cpus is not None:
-            os.sched_setaffinity(0, cpus)
-
+def server_command(options: Options) -> list[str]:
+    """The policy server's command line for these options."""
     cmd = [sys.executable, "-m", "cueflow_rt.bench.e2e_server"]
     if options.base is not None:
         cmd += ["--base", str(options.base)]
@@ -52,6 +43,21 @@ def start_server(
         cmd += ["--flow-steps", str(options.flow_steps)]
     if options.compile_expert:
         cmd.append("--compile")
+    return cmd
+
+
+def start_server(
+    options: Options, cpus: set[int] | None = None
+) -> tuple[subprocess.Popen[str], int]:
+    """The policy server in its own process (on ``cpus`` where given), and its port."""
+    from cueflow_rt.bench.tick import _default_scheduling
+
+    def child_setup() -> None:
+        _default_scheduling()
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
+
+    cmd = server_command(options)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(
         cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
