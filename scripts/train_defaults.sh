@@ -154,8 +154,8 @@ if only views; then
 fi
 
 if only views_dagger; then
-    # A DAgger round of the views pair (docs/results/steered_dagger.md, "DAgger on the views
-    # pair"): it drives 120 viewpoint scenes and 120 tagged pretraining-generator scenes, the
+    # A DAgger round of the views pair (docs/results/steered_dagger.md, "A DAgger round of the
+    # views pair", measured as a loss): it drives 120 viewpoint scenes and 120 tagged pretraining-generator scenes, the
     # re-planning labeller labels what it visits; then the views stage's pass from the tagged
     # base with both rollouts added, and the adapter recipe on that base. VIEWS_AUG adds base
     # augmentation (--channel-swap 0.5 was measured). Needs STAGE=views first (or the committed
