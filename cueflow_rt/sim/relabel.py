@@ -1,0 +1,198 @@
+"""Target-relabelled states: a corpus's frames on the way to one bag, labelled for another.
+
+Why: in every demonstration the arm leaves its rest pose towards the named bag, so after the
+first few frames the joint state alone says which bag is the target, and a base can fit every
+label but the first few without reading the instruction. Measured on held-out setting-I scenes,
+a base given the exact training command delivers some bag in about 70 % of episodes and the
+wrong one in 43 % (``docs/results/relabel.md``): it does not listen. A relabelled frame keeps
+the images and the joint state of a frame that heads for bag A, names bag B in the instruction,
+and takes the re-planning labeller's next chunk towards B from that state. Now the state does
+not predict the target; only the words do.
+
+Only frames before the gripper first closes are relabelled (afterwards the arm carries A, and
+"let go of the bag you hold" is not a task). The labeller reads the scene's ground truth, as it
+does for DAgger; it plans kinematics only and renders one full-resolution frame per episode (the
+cue of bag B, so the corpus also serves the adapter). The images are the source corpus's own.
+
+Every relabelled episode keeps the named command as its deployment prompt: the generic prompt
+("pick up the bag") says nothing that a label towards B could follow from a state heading for
+A, so language dropout must never hand it to these frames.
+
+    python -m cueflow_rt.sim.relabel --source runs/data/finetune -o runs/data/relabel_finetune
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from tqdm import tqdm
+
+from cueflow_rt.sim.corpora import command, episode_spec, prompts_for
+from cueflow_rt.sim.dataset import DatasetWriter, load_episode, read_episodes, read_info
+from cueflow_rt.sim.expert import PlanError
+from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder
+from cueflow_rt.sim.replan import ReplanningExpert
+from cueflow_rt.sim.rules import Outcome
+from cueflow_rt.sim.scene import Scene
+from cueflow_rt.sim.setup import CameraSetup
+
+# The corpora whose scenes are setting I's (the two training bags): their seeds name a scene of
+# ``corpora.episode_spec``; a DAgger corpus names its scene generator in ``scene_corpus``.
+SETTING_I_SOURCES = ("finetune", "finetune_views")
+
+
+class RelabelError(ValueError):
+    """A source corpus that cannot be relabelled (unknown scenes, other views, no frames)."""
+
+
+@dataclass(frozen=True)
+class RelabelConfig:
+    horizon: int = 16  # label length (the policy's chunk)
+    min_frames: int = 4  # an episode with fewer frames before its first close is left out
+
+
+@dataclass
+class RelabelReport:
+    episodes: int = 0
+    frames: int = 0
+    skipped: int = 0  # episodes with too few open-gripper frames, or no plan to the other bag
+
+
+def scene_corpus(episode: dict[str, object], source_corpus: str) -> str:
+    """The scene generator an episode's seed belongs to."""
+    corpus = str(episode.get("scene_corpus") or source_corpus)
+    if source_corpus == "dagger" and "scene_corpus" not in episode:
+        corpus = "finetune"  # DAgger corpora that predate the field rolled out these scenes
+    if corpus not in SETTING_I_SOURCES:
+        raise RelabelError(f"scenes of {corpus!r} are not relabelled; only {SETTING_I_SOURCES}")
+    return corpus
+
+
+def open_frames(state: npt.NDArray[np.float32], open_width_m: float, tolerance_m: float) -> int:
+    """How many leading frames have the gripper fully open (before the first close)."""
+    closing = np.flatnonzero(state[:, 6] < open_width_m - tolerance_m)
+    return int(closing[0]) if closing.size else int(state.shape[0])
+
+
+def other_bag(scene: Scene) -> str:
+    """The scene's other training bag: setting-I scenes hold exactly two bags."""
+    others = [b.name for b in scene.world.bags if b.name != scene.target]
+    if len(others) != 1:
+        raise RelabelError(f"a setting-I scene holds two bags, this one {len(others) + 1}")
+    return others[0]
+
+
+def relabel_episode(
+    source: Path,
+    index: int,
+    meta: dict[str, object],
+    source_corpus: str,
+    recorder: Recorder,
+    labeller: ReplanningExpert,
+    cameras: CameraSetup,
+    config: RelabelConfig,
+) -> Demonstration | None:
+    """One source episode's open-gripper frames, named and labelled for the other bag; None
+    where too few frames are open or the labeller has no plan to the other bag."""
+    spec = episode_spec(scene_corpus(meta, source_corpus), int(str(meta["seed"])), cameras)
+    scene = spec.scene
+    episode = load_episode(source, index)
+    state = episode["observation.state"]
+    expert = recorder.config.expert
+    n = open_frames(state, expert.open_width_m, labeller.replan.open_tolerance_m)
+    if n < config.min_frames:
+        return None
+    target = other_bag(scene)
+    try:
+        labeller.reset(scene.world, target)
+        mask, cue = recorder.ground_truth_cue(scene, target)
+    except PlanError:
+        return None
+    arm = scene.world.arm
+    labels = []
+    for frame in range(n):
+        arm.q = state[frame, :6].astype(np.float64)
+        arm.gripper_opening = float(state[frame, 6])
+        labels.append(labeller.label(scene.world, config.horizon))
+    chunks = np.asarray(labels, dtype=np.float32)
+    word = scene.world.bag(target).spec.descriptor.value
+    return Demonstration(
+        images=episode["observation.images"][:n],
+        state=state[:n].copy(),
+        action=chunks[:, 0].copy(),
+        target_mask=mask,
+        cue=cue,
+        instruction=command(word),
+        deploy_instruction=command(word),  # never the generic prompt (module docstring)
+        outcome=Outcome.RUNNING,  # a prefix of an episode: it ends before any grasp
+        meta={
+            "seed": int(str(meta["seed"])),
+            "corpus": "relabel",
+            "source_corpus": source_corpus,
+            "source_episode": index,
+            "scene_corpus": scene_corpus(meta, source_corpus),
+            "go_to": target,
+            "source_target": scene.target,
+        },
+        paraphrases=prompts_for(word),
+        action_chunk=chunks,
+    )
+
+
+def write_relabel_corpus(
+    source: Path, out: Path, config: RelabelConfig | None = None, progress: bool = True
+) -> RelabelReport:
+    """Every episode of ``source`` relabelled into the dataset at ``out``."""
+    from cueflow_rt.arm.kinematics import PiperKinematics
+    from cueflow_rt.config import load_arm_profile
+
+    cfg = config or RelabelConfig()
+    info = read_info(source)
+    views = info.get("views", {"third_person_roi": None, "wrist_fit": "letterbox"})
+    if views.get("third_person_roi") is not None or views.get("wrist_fit") != "letterbox":
+        raise RelabelError(f"{source} was recorded with views {views}; only the letterbox views")
+    record = RecordConfig(image_size=int(info["image_size"]))
+    profile = load_arm_profile("piper")
+    kinematics = PiperKinematics(profile)
+    recorder = Recorder(kinematics, profile, record)
+    labeller = ReplanningExpert(kinematics, record.expert, rules=record.rules)
+    cameras = CameraSetup.from_profiles()
+    corpus = str(info["corpus"])
+    writer = DatasetWriter(out, fps=float(info["fps"]), corpus="relabel", extra={"views": views})
+    report = RelabelReport()
+    episodes = read_episodes(source)
+    for index, meta in enumerate(tqdm(episodes, desc="relabel", disable=not progress)):
+        demo = relabel_episode(source, index, meta, corpus, recorder, labeller, cameras, cfg)
+        if demo is None:
+            report.skipped += 1
+            continue
+        writer.add(demo)
+        report.episodes += 1
+        report.frames += demo.length
+    if report.episodes == 0:
+        raise RelabelError(f"no episode of {source} has {cfg.min_frames} open-gripper frames")
+    writer.extra["relabel"] = {"source": str(source), "source_corpus": corpus,
+                               "skipped": report.skipped}  # fmt: skip
+    writer.close()
+    return report
+
+
+def relabel_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m cueflow_rt.sim.relabel", description=__doc__)
+    parser.add_argument("--source", type=Path, required=True, help="a setting-I corpus")
+    parser.add_argument("-o", "--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    try:
+        report = write_relabel_corpus(args.source, args.out)
+    except (RelabelError, FileExistsError) as error:
+        parser.exit(2, f"error: {error}\n")
+    print(f"{report.episodes} episodes, {report.frames} frames, {report.skipped} skipped")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(relabel_main())
