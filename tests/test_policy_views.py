@@ -311,6 +311,7 @@ def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
         "train", "base", "--tiny", "--model-config", str(config), "--dataset", "synthetic:2",
         "--steps", "2", "--batch-size", "4", "--warmup-steps", "1", "--save-every", "2",
         "--threads", "1", "--random-shift", "2", "--colour-jitter", "0.1", "--channel-swap", "0.5",
+        "--prompt-noise", "0.5",
     ]  # fmt: skip
     assert cli.main([*argv, "--out", str(tmp_path / "run")]) == 0
     saved = load_base(tmp_path / "run").config
@@ -323,6 +324,7 @@ def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
         ["--colour-jitter", "1.5"],
         ["--channel-swap", "-0.5"],
         ["--random-shift", "-1"],
+        ["--prompt-noise", "1.5"],
         ["--visual-prompt", "--random-shift", "2"],
     ],
 )

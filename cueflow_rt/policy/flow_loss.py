@@ -1,5 +1,5 @@
-"""The base's flow-matching loss on one batch, with language dropout to the deployment prompt
-and, for a base trained with committed prefixes, the prefix's positions left out of the loss.
+"""The base's flow-matching loss on one batch, with language dropout to the deployment prompt,
+phrasing noise on the instruction (``policy/prompt_noise.py``) and, for a base trained with committed prefixes, the prefix's positions left out of the loss.
 
 The plain base trainer (``policy/train.py``) minimizes it as it is; the VP-VLA-style baseline
 (``baselines/visual_prompt.py``) minimizes it on prompted images plus its grounding loss.
@@ -20,6 +20,7 @@ from cueflow_rt.policy.flow import (
     velocity_target,
 )
 from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.policy.prompt_noise import with_prompt_noise
 from cueflow_rt.policy.tokenizer import WordTokenizer
 
 
@@ -56,8 +57,10 @@ def base_flow_loss(
     generator: torch.Generator,
     generic_prompt_prob: float = 0.0,
     generic_prompt: str | None = None,
+    prompt_noise: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     instructions = choose_instructions(batch, generic_prompt_prob, generator, generic_prompt)
+    instructions = with_prompt_noise(instructions, prompt_noise, generator)
     prefix = model.prefix(batch.observation(tokenizer, instructions))
     actions = model.normalize_actions(batch.actions)
     noise = torch.randn(actions.shape, generator=generator, device=actions.device)

@@ -42,6 +42,7 @@ from cueflow_rt.policy.errors import (
 from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
+from cueflow_rt.policy.prompt_noise import check_prompt_noise
 from cueflow_rt.policy.tokenizer import WordTokenizer
 
 
@@ -85,7 +86,13 @@ class FlowObjective:
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
             batch = augmented(batch, config.augment, g)
             return base_flow_loss(
-                model, tokenizer, batch, g, config.generic_prompt_prob, config.generic_prompt
+                model,
+                tokenizer,
+                batch,
+                g,
+                config.generic_prompt_prob,
+                config.generic_prompt,
+                config.prompt_noise,
             )
 
         def save(directory: Path) -> object:
@@ -109,6 +116,7 @@ class BaseTrainConfig:
     loop: LoopConfig = field(default_factory=lambda: LoopConfig())
     generic_prompt_prob: float = 0.0
     generic_prompt: str | None = None  # for samples without a deploy_instruction
+    prompt_noise: float = 0.0  # probability of phrasing noise on a sample's prompt
     objective: BaseObjective = field(default_factory=FlowObjective)
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
 
@@ -273,6 +281,12 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
     parser.add_argument("--renormalize", action="store_true")
     parser.add_argument("--generic-prompt-prob", type=float, default=0.0)
     parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
+    parser.add_argument(
+        "--prompt-noise",
+        type=float,
+        default=0.0,
+        help="probability that a sample's prompt gets phrasing noise (policy/prompt_noise.py)",
+    )
     parser.add_argument("--model-config", type=Path, help="JSON of BaseConfig fields to override")
     parser.add_argument("--tiny", action="store_true", help="the tiny test model (smoke runs)")
     parser.add_argument(
@@ -315,6 +329,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
             # Another objective builds its own batches (the VP-VLA baseline draws on them).
             raise AugmentConfigError("--random-shift, --colour-jitter and --channel-swap apply "
                                      "to the flow objective only")  # fmt: skip
+        check_prompt_noise(args.prompt_noise)
         check_dataset_views(dataset, model_config)
     except (AugmentConfigError, ViewConfigError) as error:
         if main_rank:
@@ -324,6 +339,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         loop=loop_config_from(args, LoopConfig()),
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
+        prompt_noise=args.prompt_noise,
         objective=objective,
         augment=augment,
     )
