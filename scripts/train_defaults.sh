@@ -181,6 +181,26 @@ if only views_dagger; then
         "$TRAIN/adapter_${NAME#base_}"
 fi
 
+if only relabel; then
+    # Target-relabelled states (docs/results/relabel.md): the open-gripper frames of the
+    # fine-tuning, viewpoint and DAgger-2 corpora, the instruction naming the scene's other bag
+    # and the re-planning labeller's chunk towards it; then the views stage's pass from the
+    # tagged base with them added. PROMPT_NOISE adds phrasing noise (--prompt-noise 0.5 was
+    # measured). Needs STAGE=views's corpora (and BASE_TAGGED, as there). Not part of `all`.
+    BASE_TAGGED=${BASE_TAGGED:-$TRAIN/base_tagged}
+    for source in finetune finetune_views dagger_d2; do
+        [[ -f $DATA/relabel_$source/meta/info.json ]] ||
+            python -m cueflow_rt.sim.relabel --source "$DATA/$source" -o "$DATA/relabel_$source"
+    done
+    RELABELLED=$DATA/relabel_finetune,$DATA/relabel_finetune_views,$DATA/relabel_dagger_d2
+    NAME=base_relabel${PROMPT_NOISE:+_noise}
+    cueflow train base --init "$BASE_TAGGED" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views,$RELABELLED" \
+        --out "$TRAIN/$NAME" --steps 800 --lr 5e-5 --warmup-steps 20 \
+        --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" --seed 0 \
+        ${PROMPT_NOISE:+--prompt-noise "$PROMPT_NOISE"}
+fi
+
 if only dagger_adapter; then
     # The adapter on the DAgger-2 base (docs/results/steered_dagger.md): one more round of
     # rollouts driven by that base, then the shipped adapter recipe on the fine-tuning set, its

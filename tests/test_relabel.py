@@ -11,6 +11,7 @@ from cueflow_rt.arm.kinematics import PiperKinematics
 from cueflow_rt.config import load_arm_profile
 from cueflow_rt.sim.corpora import command, episode_spec, record_seed
 from cueflow_rt.sim.dataset import DatasetWriter, DemoDataset, load_episode, read_episodes
+from cueflow_rt.sim.pretrain_objects import bag_word
 from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder
 from cueflow_rt.sim.relabel import (
     RelabelError,
@@ -118,11 +119,12 @@ def test_open_frames_counts_up_to_the_first_close() -> None:
     assert open_frames(state, 0.07, 0.005) == 6
 
 
-def test_scenes_other_than_setting_i_are_refused(tmp_path: Path) -> None:
+def test_only_scenes_whose_expert_goes_to_the_named_bag_are_relabelled(tmp_path: Path) -> None:
     assert scene_corpus({"seed": 1}, "finetune_views") == "finetune_views"
     assert scene_corpus({"seed": 1}, "dagger") == "finetune"
-    with pytest.raises(RelabelError, match="pretrain"):
-        scene_corpus({"seed": 1, "scene_corpus": "pretrain"}, "dagger")
+    assert (
+        scene_corpus({"seed": 1, "scene_corpus": "pretrain_tagged"}, "dagger") == "pretrain_tagged"
+    )
     with pytest.raises(RelabelError, match="counterfactual"):
         scene_corpus({"seed": 1}, "counterfactual")
 
@@ -132,3 +134,31 @@ def test_the_command_exits_2_on_an_existing_output(corpora: tuple[Path, Path]) -
     with pytest.raises(SystemExit) as exit_info:
         relabel_main(["--source", str(source), "-o", str(out)])
     assert exit_info.value.code == 2
+
+
+def test_a_pretraining_scene_of_three_bags_gives_one_episode_per_other_bag(
+    tmp_path: Path,
+) -> None:
+    cameras = CameraSetup.from_profiles()
+    seed = next(
+        s
+        for s in range(1_000_000, 1_000_050)
+        if len(episode_spec("pretrain", s, cameras).scene.world.bags) == 3
+    )
+    profile = load_arm_profile("piper")
+    recorder = Recorder(PiperKinematics(profile), profile, RecordConfig())
+    demo = record_seed("pretrain", seed, recorder, cameras)
+    assert isinstance(demo, Demonstration)
+    writer = DatasetWriter(tmp_path / "source", fps=15.0, corpus="pretrain")
+    writer.add(demo)
+    writer.close()
+    report = write_relabel_corpus(tmp_path / "source", tmp_path / "out", progress=False)
+    assert report.episodes == 2
+    scene = episode_spec("pretrain", seed, cameras).scene
+    named = [bag_word(b) for b in scene.world.bags if b.name != scene.target]
+    episodes = read_episodes(tmp_path / "out")
+    assert [e["instruction"] for e in episodes] == [command(w) for w in named]
+    assert all(e["paraphrases"] == [] for e in episodes)
+    first, second = (load_episode(tmp_path / "out", i) for i in range(2))
+    assert np.array_equal(first["observation.state"], second["observation.state"])
+    assert not np.allclose(first["action_chunk"], second["action_chunk"])  # two plans

@@ -1,5 +1,8 @@
 """Target-relabelled states: a corpus's frames on the way to one bag, labelled for another.
 
+Works on the fine-tuning, viewpoint and pretraining scene generators' corpora and on DAgger
+rollouts of them; a scene with three bags gives two relabelled episodes per source episode.
+
 Why: in every demonstration the arm leaves its rest pose towards the named bag, so after the
 first few frames the joint state alone says which bag is the target, and a base can fit every
 label but the first few without reading the instruction. Measured on held-out setting-I scenes,
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -34,15 +38,17 @@ from tqdm import tqdm
 from cueflow_rt.sim.corpora import command, episode_spec, prompts_for
 from cueflow_rt.sim.dataset import DatasetWriter, load_episode, read_episodes, read_info
 from cueflow_rt.sim.expert import PlanError
+from cueflow_rt.sim.pretrain_objects import bag_word
 from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder
 from cueflow_rt.sim.replan import ReplanningExpert
 from cueflow_rt.sim.rules import Outcome
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.sim.setup import CameraSetup
 
-# The corpora whose scenes are setting I's (the two training bags): their seeds name a scene of
-# ``corpora.episode_spec``; a DAgger corpus names its scene generator in ``scene_corpus``.
-SETTING_I_SOURCES = ("finetune", "finetune_views")
+# The scene generators whose episodes go to the bag their instruction names (a seed names a
+# scene of ``corpora.episode_spec``; a DAgger corpus names its generator in ``scene_corpus``).
+# Not ``counterfactual``: its expert goes to the bag the instruction does not name.
+SCENE_SOURCES = ("finetune", "finetune_views", "pretrain", "pretrain_tagged")
 
 
 class RelabelError(ValueError):
@@ -59,7 +65,7 @@ class RelabelConfig:
 class RelabelReport:
     episodes: int = 0
     frames: int = 0
-    skipped: int = 0  # episodes with too few open-gripper frames, or no plan to the other bag
+    skipped: int = 0  # source episodes with too few open-gripper frames, or no plan elsewhere
 
 
 def scene_corpus(episode: dict[str, object], source_corpus: str) -> str:
@@ -67,8 +73,8 @@ def scene_corpus(episode: dict[str, object], source_corpus: str) -> str:
     corpus = str(episode.get("scene_corpus") or source_corpus)
     if source_corpus == "dagger" and "scene_corpus" not in episode:
         corpus = "finetune"  # DAgger corpora that predate the field rolled out these scenes
-    if corpus not in SETTING_I_SOURCES:
-        raise RelabelError(f"scenes of {corpus!r} are not relabelled; only {SETTING_I_SOURCES}")
+    if corpus not in SCENE_SOURCES:
+        raise RelabelError(f"scenes of {corpus!r} are not relabelled; only {SCENE_SOURCES}")
     return corpus
 
 
@@ -78,12 +84,12 @@ def open_frames(state: npt.NDArray[np.float32], open_width_m: float, tolerance_m
     return int(closing[0]) if closing.size else int(state.shape[0])
 
 
-def other_bag(scene: Scene) -> str:
-    """The scene's other training bag: setting-I scenes hold exactly two bags."""
+def other_bags(scene: Scene) -> list[str]:
+    """Every bag of the scene but its target, in scene order (one per relabelled episode)."""
     others = [b.name for b in scene.world.bags if b.name != scene.target]
-    if len(others) != 1:
-        raise RelabelError(f"a setting-I scene holds two bags, this one {len(others) + 1}")
-    return others[0]
+    if not others:
+        raise RelabelError("a scene with one bag has no other bag to name")
+    return others
 
 
 def relabel_episode(
@@ -95,31 +101,54 @@ def relabel_episode(
     labeller: ReplanningExpert,
     cameras: CameraSetup,
     config: RelabelConfig,
-) -> Demonstration | None:
-    """One source episode's open-gripper frames, named and labelled for the other bag; None
-    where too few frames are open or the labeller has no plan to the other bag."""
-    spec = episode_spec(scene_corpus(meta, source_corpus), int(str(meta["seed"])), cameras)
-    scene = spec.scene
+) -> list[Demonstration]:
+    """One source episode's open-gripper frames, named and labelled for each other bag of its
+    scene; none where too few frames are open, none for a bag the labeller has no plan to."""
+    corpus = scene_corpus(meta, source_corpus)
+    scene = episode_spec(corpus, int(str(meta["seed"])), cameras).scene
     episode = load_episode(source, index)
     state = episode["observation.state"]
     expert = recorder.config.expert
     n = open_frames(state, expert.open_width_m, labeller.replan.open_tolerance_m)
     if n < config.min_frames:
-        return None
-    target = other_bag(scene)
+        return []
+    out = []
+    for target in other_bags(scene):
+        demo = _relabelled(scene, target, episode, n, bool(meta.get("paraphrases")), recorder,
+                           labeller, config)  # fmt: skip
+        if demo is not None:
+            demo.meta.update(seed=int(str(meta["seed"])), source_corpus=source_corpus,
+                             source_episode=index, scene_corpus=corpus)  # fmt: skip
+            out.append(demo)
+    return out
+
+
+def _relabelled(
+    scene: Scene,
+    target: str,
+    episode: dict[str, npt.NDArray[Any]],
+    n: int,
+    paraphrased: bool,
+    recorder: Recorder,
+    labeller: ReplanningExpert,
+    config: RelabelConfig,
+) -> Demonstration | None:
+    state = episode["observation.state"]
     try:
         labeller.reset(scene.world, target)
         mask, cue = recorder.ground_truth_cue(scene, target)
     except PlanError:
         return None
     arm = scene.world.arm
+    rest = (arm.q.copy(), arm.gripper_opening)
     labels = []
     for frame in range(n):
         arm.q = state[frame, :6].astype(np.float64)
         arm.gripper_opening = float(state[frame, 6])
         labels.append(labeller.label(scene.world, config.horizon))
+    arm.q, arm.gripper_opening = rest  # the next bag's plan starts from the scene's own pose
     chunks = np.asarray(labels, dtype=np.float32)
-    word = scene.world.bag(target).spec.descriptor.value
+    word = bag_word(scene.world.bag(target))
     return Demonstration(
         images=episode["observation.images"][:n],
         state=state[:n].copy(),
@@ -129,16 +158,8 @@ def relabel_episode(
         instruction=command(word),
         deploy_instruction=command(word),  # never the generic prompt (module docstring)
         outcome=Outcome.RUNNING,  # a prefix of an episode: it ends before any grasp
-        meta={
-            "seed": int(str(meta["seed"])),
-            "corpus": "relabel",
-            "source_corpus": source_corpus,
-            "source_episode": index,
-            "scene_corpus": scene_corpus(meta, source_corpus),
-            "go_to": target,
-            "source_target": scene.target,
-        },
-        paraphrases=prompts_for(word),
+        meta={"corpus": "relabel", "go_to": target, "source_target": scene.target},
+        paraphrases=prompts_for(word) if paraphrased else (),
         action_chunk=chunks,
     )
 
@@ -166,13 +187,12 @@ def write_relabel_corpus(
     report = RelabelReport()
     episodes = read_episodes(source)
     for index, meta in enumerate(tqdm(episodes, desc="relabel", disable=not progress)):
-        demo = relabel_episode(source, index, meta, corpus, recorder, labeller, cameras, cfg)
-        if demo is None:
-            report.skipped += 1
-            continue
-        writer.add(demo)
-        report.episodes += 1
-        report.frames += demo.length
+        demos = relabel_episode(source, index, meta, corpus, recorder, labeller, cameras, cfg)
+        report.skipped += not demos
+        for demo in demos:
+            writer.add(demo)
+            report.episodes += 1
+            report.frames += demo.length
     if report.episodes == 0:
         raise RelabelError(f"no episode of {source} has {cfg.min_frames} open-gripper frames")
     writer.extra["relabel"] = {"source": str(source), "source_corpus": corpus,
@@ -183,7 +203,7 @@ def write_relabel_corpus(
 
 def relabel_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cueflow_rt.sim.relabel", description=__doc__)
-    parser.add_argument("--source", type=Path, required=True, help="a setting-I corpus")
+    parser.add_argument("--source", type=Path, required=True, help=f"a corpus of {SCENE_SOURCES}")
     parser.add_argument("-o", "--out", type=Path, required=True)
     args = parser.parse_args(argv)
     try:
