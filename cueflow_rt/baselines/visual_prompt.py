@@ -8,11 +8,9 @@ as visual input and training the policy with an auxiliary grounding objective. H
   fine-tune corpus' cue, grounded once from each episode's first frame) and evaluation (System
   2's cue, grounded once from the first frame) use this one function, so the mark a trained
   policy sees at deployment is the one it was trained on.
-- :class:`GroundingHead`: the auxiliary grounding objective. From the prefix encoder's output
-  tokens of the third-person camera it predicts the cue heatmap on the cue's patch grid (each
-  visual token predicts the ``f x f`` cells it covers); the loss is the cross-entropy between
-  the softmax over the grid and the normalized cue. It trains the prefix to locate the prompted
-  region; it is not used at inference.
+- ``GroundingHead`` (``policy/grounding_head.py``): the auxiliary grounding objective, the cue
+  heatmap predicted from the prefix's third-person tokens. It trains the prefix to locate the
+  prompted region; it is not used at inference.
 - :class:`VisualPromptObjective`: the base trainer's objective for such a base (``cueflow train
   base --visual-prompt``, the flags in :class:`VisualPromptOption`): flow loss on overlaid
   images plus ``--grounding-weight`` times this loss. The run writes ``visual_prompt.json``
@@ -24,16 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import torch
-import torch.nn.functional as F  # noqa: N812
-from safetensors.torch import load_file, save_file
-from torch import nn
 
 from cueflow_rt.grounding.instruction import ParseFailure, parse_instruction
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
@@ -43,6 +37,13 @@ from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.errors import CheckpointKindError
 from cueflow_rt.policy.flow_loss import base_flow_loss
+from cueflow_rt.policy.grounding_head import (
+    GroundingHead,
+    PrefixTap,
+    grounding_loss,
+    load_head,
+    save_head,
+)
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.train import BaseObjective, BaseTrainConfig, ObjectiveParts
@@ -50,7 +51,6 @@ from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.predictor import ChunkPredictor
 
 MARKER_FILE = "visual_prompt.json"
-HEAD_FILE = "grounding_head.safetensors"
 
 
 @dataclass(frozen=True)
@@ -116,60 +116,6 @@ def overlay_images(
     for b in range(array.shape[0]):
         array[b, st.camera] = draw_visual_prompt(array[b, st.camera], cue_np[b], st)
     return torch.from_numpy(array).to(images.device)
-
-
-class GroundingHead(nn.Module):
-    """Prefix tokens of the prompted camera -> cue-grid logits (the auxiliary grounding head)."""
-
-    def __init__(self, config: BaseConfig, camera: int = 0) -> None:
-        super().__init__()
-        tokens = config.image_tokens_per_camera
-        side = math.isqrt(tokens)
-        rows, cols = config.cue_grid
-        if side * side != tokens or rows % side or cols % side or rows != cols:
-            raise ValueError(
-                f"{tokens} visual tokens per camera do not tile the {rows}x{cols} cue grid"
-            )
-        self.side, self.factor, self.camera = side, rows // side, camera
-        self.tokens = tokens
-        self.norm = nn.LayerNorm(config.width)
-        self.out = nn.Linear(config.width, self.factor * self.factor)
-
-    def forward(self, memory: torch.Tensor) -> torch.Tensor:
-        """(B, P, width) prefix output (visual tokens first, camera by camera) -> (B, R, R)."""
-        start = self.camera * self.tokens
-        visual = memory[:, start : start + self.tokens]
-        logits: torch.Tensor = self.out(self.norm(visual))  # (B, side*side, f*f)
-        b, s, f = logits.shape[0], self.side, self.factor
-        grid = logits.reshape(b, s, s, f, f).permute(0, 1, 3, 2, 4)
-        return grid.reshape(b, s * f, s * f)
-
-
-def grounding_loss(logits: torch.Tensor, cues: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy between softmax(logits) over the grid and the cue as a distribution;
-    zero cues (no target) are left out. Zero when no sample has a cue."""
-    flat_logits = logits.flatten(1)
-    target = cues.flatten(1).clamp_min(0)
-    total = target.sum(dim=1)
-    keep = total > 0
-    if not bool(keep.any()):
-        return flat_logits.sum() * 0.0
-    p = target[keep] / total[keep, None]
-    return -(p * F.log_softmax(flat_logits[keep], dim=1)).sum(dim=1).mean()
-
-
-class PrefixTap:
-    """Captures the prefix encoder's output (``prefix_norm``) on every forward pass."""
-
-    def __init__(self, model: CueflowVLA) -> None:
-        self.memory: torch.Tensor | None = None
-        self._handle = model.prefix_norm.register_forward_hook(self._hook)
-
-    def _hook(self, module: nn.Module, args: object, output: torch.Tensor) -> None:
-        self.memory = output
-
-    def close(self) -> None:
-        self._handle.remove()
 
 
 def write_marker(directory: str | Path, style: PromptStyle, grounding_weight: float) -> None:
@@ -298,21 +244,6 @@ def visual_prompt_loss(
     aux = grounding_loss(head(tap.memory), batch.cue)
     loss = flow + grounding_weight * aux
     return loss, {**metrics, "grounding": float(aux.detach()), "loss": float(loss.detach())}
-
-
-def save_head(directory: str | Path, head: GroundingHead) -> None:
-    path = Path(directory)
-    path.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}
-    write_file(
-        path, HEAD_FILE, lambda tmp: save_file(tensors, str(tmp))
-    )  # in the checkpoint's unit
-
-
-def load_head(directory: str | Path, config: BaseConfig) -> GroundingHead:
-    head = GroundingHead(config)
-    head.load_state_dict(load_file(str(Path(directory) / HEAD_FILE)), strict=True)
-    return head
 
 
 @dataclass(frozen=True)

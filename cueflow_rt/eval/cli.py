@@ -4,7 +4,7 @@ ablation tests. See docs/eval.md.
 
     cueflow eval --base CKPT [--base-l CKPT] [--adapter CKPT] [--vp CKPT] [--geometric] \\
         [--oracle-cue] [--expert] [--protocol paper|random --episodes N] \\
-        [--viewpoints training mobile_base] [--test table|cue-swap|reactivity|image-swap] \\
+        [--viewpoints training mobile_base] [--test table|cue-swap|reactivity|image-swap|word-swap] \\
         [--strength constant phase] [--ablation LABEL=ADAPTER[:phase] ...] \\
         --workers 2 --out runs/eval/table2
 
@@ -151,10 +151,12 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--test",
         default="table",
-        choices=["table", "cue-swap", "reactivity", "image-swap"],
+        choices=["table", "cue-swap", "reactivity", "image-swap", "word-swap"],
         help="table: Table 2; cue-swap: the instruction names bag A, the cue marks bag B;\n"
         "reactivity: the target moves after grounding; image-swap: --base's chunk from one\n"
-        "scene's joint state and another's camera views (--episodes pairs, setting I)",
+        "scene's joint state and another's camera views (--episodes pairs, setting I);\n"
+        "word-swap: --base's chunk with the command naming one training bag or the other\n"
+        "(--episodes scenes, setting I)",
     )
     e.add_argument("--first-seed", type=int, default=10_000, help="apart from training seeds")
     r = p.add_argument_group("running")
@@ -180,11 +182,26 @@ def _image_swap(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return 0
 
 
+def _word_swap(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from cueflow_rt.eval.word_swap import word_swap_main
+
+    if args.base is None:
+        p.error("--test word-swap needs --base")
+    text = word_swap_main(
+        args.base, args.episodes or 40, args.first_seed, args.out, progress=not args.no_progress
+    )
+    print(text)
+    print(f"\nwrote {args.out}/word_swap.md, word_swap.json")
+    return 0
+
+
 def eval_main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
     if args.test == "image-swap":
         return _image_swap(p, args)
+    if args.test == "word-swap":
+        return _word_swap(p, args)
     methods = methods_from_args(args)
     if not methods:
         p.error("nothing to evaluate: pass --base (and --adapter ...), --geometric or --expert")

@@ -40,6 +40,7 @@ from cueflow_rt.policy.errors import (
     ViewConfigError,
 )
 from cueflow_rt.policy.flow_loss import base_flow_loss
+from cueflow_rt.policy.language_grounding import LanguageGroundingObjective, check_grounding_weight
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.prompt_noise import check_prompt_noise
@@ -287,6 +288,14 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         default=0.0,
         help="probability that a sample's prompt gets phrasing noise (policy/prompt_noise.py)",
     )
+    parser.add_argument(
+        "--language-grounding",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="add W times the auxiliary loss that finds the named bag from the words "
+        "(policy/language_grounding.py); 0: the flow loss alone",
+    )
     parser.add_argument("--model-config", type=Path, help="JSON of BaseConfig fields to override")
     parser.add_argument("--tiny", action="store_true", help="the tiny test model (smoke runs)")
     parser.add_argument(
@@ -324,8 +333,13 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         model_config = load_base(args.init).config
     dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
     try:
+        check_grounding_weight(args.language_grounding)
+        if args.language_grounding > 0:
+            if not isinstance(objective, FlowObjective):
+                raise AugmentConfigError("--language-grounding adds to the flow objective only")
+            objective = LanguageGroundingObjective(args.language_grounding)
         augment = ImageAugmentConfig(args.random_shift, args.colour_jitter, args.channel_swap)
-        if augment.active and not isinstance(objective, FlowObjective):
+        if augment.active and not isinstance(objective, FlowObjective | LanguageGroundingObjective):
             # Another objective builds its own batches (the VP-VLA baseline draws on them).
             raise AugmentConfigError("--random-shift, --colour-jitter and --channel-swap apply "
                                      "to the flow objective only")  # fmt: skip
