@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -91,3 +92,24 @@ def test_eval_compares_base_rows_on_the_same_held_out_episodes(tmp_path: Path) -
 def test_a_malformed_base_row_is_refused() -> None:
     with pytest.raises(SystemExit):
         cli.main(["eval", "--base-row", "nolabel", "--out", "/nonexistent"])
+
+
+def test_the_training_command_row_hears_the_command_its_instruction_parses_to(
+    tmp_path: Path,
+) -> None:
+    from cueflow_rt.eval.methods import MethodSpec, PolicyMethod
+    from cueflow_rt.steer.predictor import ChunkPredictor
+
+    save_base(tmp_path / "a", CueflowVLA(BaseConfig()))
+    predictor = ChunkPredictor.from_checkpoints(tmp_path / "a")
+    method = PolicyMethod(predictor, command_prompt=True)
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    assert method.begin(None, frame, "Grab black bag and place it in the box") is None  # type: ignore[arg-type]
+    assert method._prompt == "pick up the black bag and put it into the box"
+    assert method.begin(None, frame, "sing me a song") is not None  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unsteered"):
+        MethodSpec("x", "policy", "b", "adapter", command_prompt=True)
+    argv = ["eval", "--base", str(tmp_path / "a"), "--base-command", "--settings", "I"]
+    argv += ["--viewpoints", "training", "--episodes", "1", "--max-steps", "8"]
+    assert cli.main([*argv, "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    assert "| Base [training command] |" in (tmp_path / "eval" / "table.md").read_text()

@@ -35,12 +35,17 @@ from cueflow_rt.sim.scene import Setting, Viewpoint
 ABLATION_EPISODES = 48
 
 
+COMMAND_ROW = "Base [training command]"
+
+
 def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
     base = str(args.base) if args.base else None
     specs: list[MethodSpec] = []
     policy = MethodKind.POLICY.value
     if base is not None and not args.ablation:
         specs.append(MethodSpec("Base", policy, base))
+    if base is not None and args.base_command:
+        specs.append(MethodSpec(COMMAND_ROW, policy, base, command_prompt=True))
     for item in args.base_row:
         label, path = parse_base_row(item)
         specs.append(MethodSpec(f"Base [{label}]", policy, path))
@@ -113,6 +118,12 @@ def parser() -> argparse.ArgumentParser:
         default=[],
         metavar="LABEL=CKPT",
         help="another base checkpoint as a row 'Base [LABEL]' on the same episodes (repeat)",
+    )
+    m.add_argument(
+        "--base-command",
+        action="store_true",
+        help=f"a row '{COMMAND_ROW}': --base given the standardized command the instruction "
+        "parses to (the fine-tuning corpora's one sentence), not the raw instruction",
     )
     m.add_argument("--adapter", type=Path, help="adapter checkpoint: the Ours row")
     m.add_argument("--vp", type=Path, help="a base trained with --visual-prompt: the VP-VLA row")

@@ -55,8 +55,11 @@ class PolicyMethod:
         *,
         oracle_renderer: Renderer | None = None,
         strength: StrengthRule | None = None,
+        command_prompt: bool = False,
     ) -> None:
         steered = predictor.adapter is not None
+        if command_prompt and steered:
+            raise ValueError("the command prompt is for an unsteered base (Ours grounds its own)")
         if steered and backend is None and oracle_renderer is None:
             raise ValueError("a steered method needs a System 2 backend to ground its cue")
         if oracle_renderer is not None and not steered:
@@ -65,6 +68,9 @@ class PolicyMethod:
         self.backend = backend
         self.oracle_renderer = oracle_renderer
         self.strength: StrengthRule = strength or ConstantRule()
+        # Unsteered: the raw instruction as its prompt, or (a diagnostic row) the standardized
+        # command the instruction parses to, the one sentence the fine-tuning corpora speak.
+        self.command_prompt = command_prompt
         self.strengths: list[float] = []  # this episode's, one per chunk (diagnostics)
         self._prompt = ""
         self._cue: npt.NDArray[np.float32] | None = None
@@ -89,6 +95,11 @@ class PolicyMethod:
         self.strengths, self._transform = [], None
         if self.predictor.adapter is None:
             self._prompt, self._cue = instruction, None
+            if self.command_prompt:
+                parsed = parse_instruction(instruction)
+                if isinstance(parsed, ParseFailure):
+                    return f"unparsed: {parsed.reason}"
+                self._prompt = parsed.command
             return None
         backend = self.backend
         if self.oracle_renderer is not None:
@@ -193,6 +204,7 @@ class MethodSpec:
     adapter: str | None = None
     oracle_cue: bool = False  # ground-truth cue instead of System 2 (labelled rows only)
     strength: str = "constant"  # steering strength rule (eval.phase): "constant" or "phase"
+    command_prompt: bool = False  # unsteered: the standardized command, not the raw instruction
 
     def __post_init__(self) -> None:
         kind = MethodKind(self.kind)
@@ -202,6 +214,8 @@ class MethodSpec:
             raise ValueError(f"{self.label}: only a steered policy takes an oracle cue")
         if self.strength not in STRENGTH_NAMES:
             raise ValueError(f"{self.label}: unknown strength {self.strength!r}")
+        if self.command_prompt and (kind is not MethodKind.POLICY or self.adapter is not None):
+            raise ValueError(f"{self.label}: only an unsteered base takes the command prompt")
         if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):
             raise ValueError(f"{self.label}: only a steered policy takes a strength rule")
         if self.reads_ground_truth and ORACLE_TAG not in self.label:
@@ -238,7 +252,7 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
         )
     predictor = ChunkPredictor.from_checkpoints(spec.base, spec.adapter)
     if spec.adapter is None:
-        return PolicyMethod(predictor)
+        return PolicyMethod(predictor, command_prompt=spec.command_prompt)
     strength = strength_rule(spec.strength)
     if spec.oracle_cue:
         if renderer is None:
