@@ -13,7 +13,8 @@ cue of the instructed bag). The images carry no mark, so only the words can say 
 The auxiliary term counts a sample only where its prompt names the bag the cue marks and the
 gripper is still open:
 
-- a sample whose instruction language dropout replaced with the generic prompt names no bag;
+- a sample whose instruction language dropout replaced with the generic prompt names no bag,
+  nor does one whose own instruction is the generic prompt;
 - once the gripper closes the bag moves with it, and the cue (made on the first frame) no
   longer marks where it is.
 
@@ -29,6 +30,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from cueflow_rt.grounding.instruction import GENERIC_COMMAND
 from cueflow_rt.policy.checkpoint import save_base
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.errors import AugmentConfigError
@@ -55,10 +57,15 @@ def check_grounding_weight(weight: float) -> None:
         raise AugmentConfigError(f"--language-grounding is a weight >= 0, got {weight}")
 
 
-def grounded_samples(batch: Batch, prompts: list[str]) -> torch.Tensor:
-    """(B,) True where the prompt is the sample's own named instruction and the gripper is open
-    (the cue marks where the named bag still is)."""
-    named = [p == own for p, own in zip(prompts, batch.instructions, strict=True)]
+def grounded_samples(
+    batch: Batch, prompts: list[str], generic: tuple[str | None, ...] = (GENERIC_COMMAND,)
+) -> torch.Tensor:
+    """(B,) True where the prompt is the sample's own instruction, that instruction is not a
+    generic prompt (it names a bag), and the gripper is open (the cue marks where the named bag
+    still is)."""
+    named = [
+        p == own and own not in generic for p, own in zip(prompts, batch.instructions, strict=True)
+    ]
     named_t = torch.tensor(named, dtype=torch.bool, device=batch.state.device)
     return named_t & (batch.state[:, -1] >= OPEN_GRIPPER_M)
 
@@ -78,7 +85,7 @@ def language_grounding_loss(
     prompts = choose_instructions(
         batch, config.generic_prompt_prob, generator, config.generic_prompt
     )
-    keep = grounded_samples(batch, prompts)
+    keep = grounded_samples(batch, prompts, (GENERIC_COMMAND, config.generic_prompt))
     tap.memory = None
     flow, metrics = base_flow_loss(
         model, tokenizer, replace(batch, instructions=tuple(prompts)), generator,
