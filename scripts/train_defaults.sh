@@ -182,23 +182,32 @@ if only views_dagger; then
 fi
 
 if only relabel; then
-    # Target-relabelled states (docs/results/relabel.md): the open-gripper frames of the
-    # fine-tuning, viewpoint and DAgger-2 corpora, the instruction naming the scene's other bag
-    # and the re-planning labeller's chunk towards it; then the views stage's pass from the
-    # tagged base with them added. PROMPT_NOISE adds phrasing noise (--prompt-noise 0.5 was
-    # measured). Needs STAGE=views's corpora (and BASE_TAGGED, as there). Not part of `all`.
+    # A base that reads its instruction (docs/results/relabel.md): the open-gripper frames of
+    # the fine-tuning, viewpoint and DAgger-2 corpora, the instruction naming the scene's other
+    # bag and the re-planning labeller's chunk towards it; then, from the tagged base, the views
+    # stage's corpora with those frames and the language-grounding loss: 1,600 steps at W = 0.1,
+    # then 2,000 with the relabelled corpora twice and W = 0.3 (base_lg2, which follows the
+    # word), then 800 with phrasing noise (base_lg2_noise). Needs STAGE=views's corpora (and
+    # BASE_TAGGED, as there). Not part of `all`.
     BASE_TAGGED=${BASE_TAGGED:-$TRAIN/base_tagged}
     for source in finetune finetune_views dagger_d2; do
         [[ -f $DATA/relabel_$source/meta/info.json ]] ||
             python -m cueflow_rt.sim.relabel --source "$DATA/$source" -o "$DATA/relabel_$source"
     done
+    PLAIN=$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views
     RELABELLED=$DATA/relabel_finetune,$DATA/relabel_finetune_views,$DATA/relabel_dagger_d2
-    NAME=base_relabel${PROMPT_NOISE:+_noise}
-    cueflow train base --init "$BASE_TAGGED" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views,$RELABELLED" \
-        --out "$TRAIN/$NAME" --steps 800 --lr 5e-5 --warmup-steps 20 \
-        --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" --seed 0 \
-        ${PROMPT_NOISE:+--prompt-noise "$PROMPT_NOISE"}
+    language_pass() {  # init, output, corpora, steps, lr, warm-up, grounding weight, seed, flags
+        local init=$1 out=$2 roots=$3 steps=$4 lr=$5 warmup=$6 weight=$7 seed=$8
+        shift 8
+        cueflow train base --init "$init" --dataset $DS:load_demo_datasets \
+            --dataset-arg roots="$roots" --out "$TRAIN/$out" --steps "$steps" --lr "$lr" \
+            --warmup-steps "$warmup" --generic-prompt-prob 0.3 --language-grounding "$weight" \
+            --save-every 200 --threads "$THREADS" --seed "$seed" "$@"
+    }
+    language_pass "$BASE_TAGGED" base_lg "$PLAIN,$RELABELLED" 1600 1e-4 50 0.1 0
+    language_pass "$TRAIN/base_lg" base_lg2 "$PLAIN,$RELABELLED,$RELABELLED" 2000 1e-4 50 0.3 1
+    language_pass "$TRAIN/base_lg2" base_lg2_noise "$PLAIN,$RELABELLED,$RELABELLED" 800 5e-5 20 \
+        0.3 2 --prompt-noise 0.5
 fi
 
 if only dagger_adapter; then

@@ -1,14 +1,15 @@
 """Language grounding: the flow loss plus an auxiliary loss that makes the prefix find the bag
 the instruction names (``cueflow train base --language-grounding W``).
 
-Why: measured on held-out scenes, the bases trained with the flow loss alone do not read the
-colour word. At the first frame, two instructions that name the two bags of one scene give
-chunks whose ends lie about 1 cm apart, where the expert's lie 9-19 cm apart; the pretrained
-base does the same with the pretraining colours. The flow loss asks for the word only in the
-few frames before the arm's heading gives the target away, a gradient too small to build the
-word-to-pixels path. The grounding head (``policy/grounding_head.py``) asks for it on every
-frame: from the prefix's third-person tokens, predict the named bag's heatmap (the corpus's
-cue of the instructed bag). The images carry no mark, so only the words can say which bag.
+Why: the bases trained with the flow loss alone do not read the colour word. In the word-swap
+test (``eval/word_swap.py``) on held-out scenes, naming the other bag at the first frame moves
+the chunk's end by 1.3 cm, where the expert's plan moves 17.4 cm. The flow loss asks for the word
+only in the few frames before the arm's heading gives the target away, a gradient too small to
+build the word-to-pixels path. The grounding head (``policy/grounding_head.py``) asks for it on
+every frame: from the prefix's third-person tokens, predict the named bag's heatmap (the
+corpus's cue of the instructed bag). The images carry no mark, so only the words can say which
+bag. Measured (``docs/results/relabel.md``): with relabelled states (``sim/relabel.py``) and
+this loss the chunk follows the word; with relabelled states alone it does not.
 
 The auxiliary term counts a sample only where its prompt names the bag the cue marks and the
 gripper is still open:
