@@ -272,7 +272,10 @@ def test_no_fresh_chunk_decelerates_and_holds_then_resumes(rig: FaultLockstep) -
     assert timeout <= first - pushed[-1] <= timeout + 1  # it braked at the timeout, not before
     assert [t for t, _ in held] == list(range(first, first + len(held)))  # and held on
     sent = np.array([q for _, q in held])
-    assert np.all(sent[brake_ticks(profile) :] == sent[-1])  # still after brake_ticks at most
+    # Still after brake_ticks at most. Within 1e-12 rad, not bit for bit: the smoother's last
+    # steps may creep by a rounding unit (5.6e-17 rad seen), far below the frames' 1.7e-5 rad
+    # resolution, which the exact check on the bus below holds to.
+    assert np.abs(sent[brake_ticks(profile) :] - sent[-1]).max() <= 1e-12
     frames = rig.frames()
     commands = np.array([q for _, q in joint_commands(frames)])
     deltas = np.abs(np.diff(commands, axis=0))

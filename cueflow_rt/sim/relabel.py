@@ -35,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
+from cueflow_rt._rust import CueflowError
 from cueflow_rt.sim.corpora import command, episode_spec, prompts_for
 from cueflow_rt.sim.dataset import DatasetWriter, load_episode, read_episodes, read_info
 from cueflow_rt.sim.expert import PlanError
@@ -51,7 +52,7 @@ from cueflow_rt.sim.setup import CameraSetup
 SCENE_SOURCES = ("finetune", "finetune_views", "pretrain", "pretrain_tagged")
 
 
-class RelabelError(ValueError):
+class RelabelError(CueflowError, ValueError):
     """A source corpus that cannot be relabelled (unknown scenes, other views, no frames)."""
 
 
