@@ -227,7 +227,7 @@ def test_train_base_visual_prompt_tiny_run_and_its_method(
 
 
 def test_visual_prompt_training_resumes_exactly_and_differs_from_plain(tmp_path: Path) -> None:
-    from cueflow_rt.baselines.visual_prompt import load_head
+    from cueflow_rt.policy.grounding_head import load_head
     from cueflow_rt.policy.loop import LoopConfig
     from cueflow_rt.policy.train import BaseTrainConfig, train_base
 

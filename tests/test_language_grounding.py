@@ -146,17 +146,3 @@ def test_train_base_saves_and_resumes_the_head(tmp_path: Path) -> None:
     first = head_file.read_bytes()
     assert cli.main([*argv, "--steps", "4"]) == 0  # resumes with the saved head
     assert head_file.read_bytes() != first
-
-
-@pytest.mark.parametrize(
-    "flags", [["--language-grounding", "-1"], ["--language-grounding", "0.5", "--visual-prompt"]]
-)
-def test_train_base_refuses_a_bad_grounding_weight(
-    tmp_path: Path, flags: list[str], capsys: pytest.CaptureFixture[str]
-) -> None:
-    from cueflow_rt import cli
-
-    argv = ["train", "base", "--tiny", "--dataset", "synthetic:2", "--steps", "1",
-            "--threads", "1", "--out", str(tmp_path / "run")]  # fmt: skip
-    assert cli.main([*argv, *flags]) == 2
-    assert "cueflow train base:" in capsys.readouterr().err

@@ -325,6 +325,8 @@ def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
         ["--channel-swap", "-0.5"],
         ["--random-shift", "-1"],
         ["--prompt-noise", "1.5"],
+        ["--language-grounding", "-1"],
+        ["--language-grounding", "0.5", "--visual-prompt"],
         ["--visual-prompt", "--random-shift", "2"],
     ],
 )

@@ -41,7 +41,7 @@ from cueflow_rt.policy.grounding_head import (
     GroundingHead,
     PrefixTap,
     grounding_loss,
-    load_head,
+    head_for_run,
     save_head,
 )
 from cueflow_rt.policy.model import CueflowVLA
@@ -262,9 +262,7 @@ class VisualPromptObjective:
         out: Path,
         resuming: bool,
     ) -> ObjectiveParts:
-        head = load_head(out, model.config) if resuming else GroundingHead(model.config)
-        head = head.to(next(model.parameters()).device).train()
-        tap = PrefixTap(model)
+        head, tap = head_for_run(model, out, resuming)
 
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
             return visual_prompt_loss(

@@ -180,39 +180,32 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _image_swap(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+def _swap_test(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``--test image-swap`` (``--episodes`` pairs, 24 by default) or ``word-swap`` (scenes,
+    40): probes of ``--base``'s chunk, each writing ``<name>.md`` and ``<name>.json``."""
     from cueflow_rt.eval.image_swap import image_swap_main
-
-    if args.base is None:
-        p.error("--test image-swap needs --base")
-    text = image_swap_main(
-        args.base, args.episodes or 24, args.first_seed, args.out, progress=not args.no_progress
-    )
-    print(text)
-    print(f"\nwrote {args.out}/image_swap.md, image_swap.json")
-    return 0
-
-
-def _word_swap(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from cueflow_rt.eval.word_swap import word_swap_main
 
+    run, default = {"image-swap": (image_swap_main, 24), "word-swap": (word_swap_main, 40)}[
+        args.test
+    ]
     if args.base is None:
-        p.error("--test word-swap needs --base")
-    text = word_swap_main(
-        args.base, args.episodes or 40, args.first_seed, args.out, progress=not args.no_progress
-    )
+        p.error(f"--test {args.test} needs --base")
+    text = run(
+        args.base, args.episodes or default, args.first_seed, args.out,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    name = args.test.replace("-", "_")
     print(text)
-    print(f"\nwrote {args.out}/word_swap.md, word_swap.json")
+    print(f"\nwrote {args.out}/{name}.md, {name}.json")
     return 0
 
 
 def eval_main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
-    if args.test == "image-swap":
-        return _image_swap(p, args)
-    if args.test == "word-swap":
-        return _word_swap(p, args)
+    if args.test in ("image-swap", "word-swap"):
+        return _swap_test(p, args)
     methods = methods_from_args(args)
     if not methods:
         p.error("nothing to evaluate: pass --base (and --adapter ...), --geometric or --expert")

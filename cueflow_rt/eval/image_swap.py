@@ -218,7 +218,7 @@ def run_image_swap(
     return results
 
 
-def _median(values: list[float]) -> float:
+def median_or_nan(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
 
@@ -247,15 +247,16 @@ def summarize(results: list[SwapResult]) -> dict[str, ProbeSummary]:
         rs = [r for r in results if r.probe == probe]
         out[probe] = ProbeSummary(
             pairs=len(rs),
-            median_follow=_median([r.follow for r in rs]),
+            median_follow=median_or_nan([r.follow for r in rs]),
             share_following_image=float(np.mean([r.follow > 0.5 for r in rs]))
             if rs
             else float("nan"),
-            median_to_state_handle_cm=100 * _median([r.to_state_handle_m for r in rs]),
-            median_to_image_handle_cm=100 * _median([r.to_image_handle_m for r in rs]),
-            median_own_to_state_handle_cm=100 * _median([r.own_to_state_handle_m for r in rs]),
-            median_separation_cm=100 * _median([r.separation_m for r in rs]),
-            median_shift_cm=100 * _median([r.shift_m for r in rs]),
+            median_to_state_handle_cm=100 * median_or_nan([r.to_state_handle_m for r in rs]),
+            median_to_image_handle_cm=100 * median_or_nan([r.to_image_handle_m for r in rs]),
+            median_own_to_state_handle_cm=100
+            * median_or_nan([r.own_to_state_handle_m for r in rs]),
+            median_separation_cm=100 * median_or_nan([r.separation_m for r in rs]),
+            median_shift_cm=100 * median_or_nan([r.shift_m for r in rs]),
         )
     return out
 

@@ -43,6 +43,7 @@ from cueflow_rt.eval.image_swap import (
     GraspModel,
     Probe,
     held_out_seeds,
+    median_or_nan,
     probe_scene,
 )
 from cueflow_rt.sim.expert import PlanError
@@ -114,7 +115,7 @@ def run_word_swap(
         for name in (FIRST_FRAME, LATE_REACH):
             results.append(word_swap(model, probes[name], name))
         if with_expert:
-            reference = ExpertChunkEnd(recorder, seed)
+            reference = ExpertChunkEnd(recorder, cameras, seed)
             results.append(word_swap(reference, probes[FIRST_FRAME], EXPERT))
         done += 1
         bar.update(1)
@@ -127,13 +128,15 @@ class ExpertChunkEnd:
     chunk's steps from the probe's state (the reference the base's ``follow`` is read against).
     Only defined at the first frame, where the expert plans from rest."""
 
-    def __init__(self, recorder: Recorder, seed: int, horizon: int = 16) -> None:
+    def __init__(
+        self, recorder: Recorder, cameras: CameraSetup, seed: int, horizon: int = 16
+    ) -> None:
         from cueflow_rt.sim.expert import ScriptedExpert
         from cueflow_rt.sim.scene import Setting, Viewpoint
         from cueflow_rt.sim.setup import build_scene
 
         self.recorder, self.horizon = recorder, horizon
-        self.scene = build_scene(Setting.I, seed, Viewpoint.TRAINING, CameraSetup.from_profiles())
+        self.scene = build_scene(Setting.I, seed, Viewpoint.TRAINING, cameras)
         self.expert = ScriptedExpert(recorder.kinematics, recorder.config.expert)
 
     def grasp(self, images: object, state: object, word: str) -> FloatArray:
@@ -142,10 +145,6 @@ class ExpertChunkEnd:
         targets = [t for segment in plan.segments for t in segment.targets]
         end = targets[min(self.horizon, len(targets)) - 1]
         return np.asarray(self.recorder.kinematics.tcp_pose(end[:6])[:3, 3])
-
-
-def _median(values: list[float]) -> float:
-    return float(np.median(values)) if values else float("nan")
 
 
 def _share(flags: list[bool]) -> float:
@@ -169,11 +168,11 @@ def summarize(results: list[WordSwapResult], probe: str) -> WordSwapSummary:
     rs = [r for r in results if r.probe == probe]
     return WordSwapSummary(
         scenes=len(rs),
-        median_follow=_median([r.follow for r in rs]),
+        median_follow=median_or_nan([r.follow for r in rs]),
         share_following_word=_share([r.follow > 0.5 for r in rs]),
         share_own_nearer=_share([r.own_nearer for r in rs]),
-        median_shift_cm=100 * _median([r.shift_m for r in rs]),
-        median_separation_cm=100 * _median([r.separation_m for r in rs]),
+        median_shift_cm=100 * median_or_nan([r.shift_m for r in rs]),
+        median_separation_cm=100 * median_or_nan([r.separation_m for r in rs]),
     )
 
 

@@ -95,4 +95,21 @@ def load_head(directory: str | Path, config: BaseConfig) -> GroundingHead:
     return head
 
 
-__all__ = ["HEAD_FILE", "GroundingHead", "PrefixTap", "grounding_loss", "load_head", "save_head"]
+def head_for_run(
+    model: CueflowVLA, out: str | Path, resuming: bool
+) -> tuple[GroundingHead, PrefixTap]:
+    """A run's head (the saved one when it resumes, else a fresh one) on the model's device, in
+    training mode, and the tap that hands it the model's prefix."""
+    head = load_head(out, model.config) if resuming else GroundingHead(model.config)
+    return head.to(next(model.parameters()).device).train(), PrefixTap(model)
+
+
+__all__ = [
+    "HEAD_FILE",
+    "GroundingHead",
+    "PrefixTap",
+    "grounding_loss",
+    "head_for_run",
+    "load_head",
+    "save_head",
+]
