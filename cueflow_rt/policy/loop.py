@@ -13,6 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from cueflow_rt.policy.distributed import (
     shard,
     wait_for_all,
 )
+from cueflow_rt.policy.weight_average import ONLINE_WEIGHTS, WeightAverage, check_resumable
 
 StepLoss = Callable[[Batch, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
 
@@ -50,6 +52,7 @@ class LoopConfig:
     seed: int = 0
     save_every: int = 1000
     num_workers: int = 0  # DataLoader worker processes; batches are the same for any number
+    ema_decay: float = 0.0  # > 0: the checkpoint holds an average of the weights (weight_average)
 
 
 def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
@@ -133,11 +136,15 @@ def run_loop(
     ranks = current_ranks()
     check_shardable(cfg.batch_size, len(dataset), ranks)  # type: ignore[arg-type]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    average = WeightAverage(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
     start = 0
     state = load_train_state(out_dir) if resume else None
     if state is not None:
+        check_resumable(average, state)
         optimizer.load_state_dict(state["optimizer"])
         start = int(state["step"])
+        if average is not None:
+            average.resume(state[ONLINE_WEIGHTS])
     check_same_on_all_ranks("step to resume from", start, ranks)
 
     if resume and state is None and ranks.is_main:
@@ -148,9 +155,13 @@ def run_loop(
     def checkpoint(step: int) -> None:
         if not ranks.is_main:
             return  # the ranks' weights and optimizers are the same: one copy is written
+        train_state = {"optimizer": optimizer.state_dict(), "step": step}
+        if average is not None:
+            train_state[ONLINE_WEIGHTS] = average.online()
         with checkpoint_unit(out_dir, step=step):  # weights, config and train state together
-            save(out_dir)
-            save_train_state(out_dir, {"optimizer": optimizer.state_dict(), "step": step})
+            with average.applied() if average is not None else nullcontext():
+                save(out_dir)  # the average, where there is one: what a server loads
+            save_train_state(out_dir, train_state)
 
     step_loss = data_parallel_loss(params, loss_fn, ranks)
     done = start  # steps whose optimizer update has been applied
@@ -177,6 +188,8 @@ def run_loop(
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             optimizer.step()
             done = step + 1
+            if average is not None:
+                average.update(done)
             bar.update(1)
             if time.monotonic() - last_log > 1.0:
                 bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items()})
@@ -189,5 +202,7 @@ def run_loop(
         raise
     bar.close()
     checkpoint(done)
+    if average is not None:
+        average.copy_into_params()  # the caller gets the weights the checkpoint holds
     wait_for_all(ranks)  # no rank returns before the checkpoint is on disk
     return done

@@ -45,6 +45,7 @@ from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.prompt_noise import check_prompt_noise
 from cueflow_rt.policy.tokenizer import WordTokenizer
+from cueflow_rt.policy.weight_average import WeightAverageError, check_decay
 
 
 @dataclass(frozen=True)
@@ -251,6 +252,14 @@ def add_loop_arguments(parser: argparse.ArgumentParser, defaults: LoopConfig) ->
     parser.add_argument(
         "--threads", type=int, default=0, help="torch CPU threads (0: torch's default)"
     )
+    parser.add_argument(
+        "--ema",
+        type=_decay,
+        default=defaults.ema_decay,
+        metavar="DECAY",
+        help="save an exponential moving average of the weights with this decay (0.999 is "
+        "Diffusion Policy's); 0: the last update's weights (policy/weight_average.py)",
+    )
 
 
 def loop_config_from(args: argparse.Namespace, defaults: LoopConfig) -> LoopConfig:
@@ -263,7 +272,17 @@ def loop_config_from(args: argparse.Namespace, defaults: LoopConfig) -> LoopConf
         seed=args.seed,
         save_every=args.save_every,
         num_workers=args.workers,
+        ema_decay=args.ema,
     )
+
+
+def _decay(text: str) -> float:
+    try:
+        decay = float(text)
+        check_decay(decay)
+    except ValueError as error:  # WeightAverageError is one
+        raise argparse.ArgumentTypeError(str(error)) from error
+    return decay
 
 
 def _weights(text: str) -> tuple[float, ...]:
@@ -373,6 +392,10 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         if main_rank:
             print(f"interrupted; resume with the same command (checkpoint in {args.out})")
         return 130
+    except WeightAverageError as error:
+        if main_rank:
+            print(f"cueflow train base: {error}", file=sys.stderr)
+        return 2
     if main_rank:
         print(f"base checkpoint: {args.out}")
     return 0

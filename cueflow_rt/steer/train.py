@@ -66,6 +66,7 @@ from cueflow_rt.policy.train import (
     check_dataset_views,
     loop_config_from,
 )
+from cueflow_rt.policy.weight_average import WeightAverageError
 from cueflow_rt.steer.adapter import CueAdapter, load_adapter, save_adapter
 from cueflow_rt.steer.config import AdapterConfig, ModulationForm
 from cueflow_rt.steer.losses import same_target_mask
@@ -368,6 +369,10 @@ def _train_adapter_command(
         if ranks.is_main:
             print(f"interrupted; resume with the same command (checkpoint in {args.out})")
         return 130
+    except WeightAverageError as error:
+        if ranks.is_main:
+            print(f"cueflow train adapter: {error}", file=sys.stderr)
+        return 2
     if ranks.is_main:
         print(f"adapter checkpoint: {args.out}")
     return 0
