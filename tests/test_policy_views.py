@@ -369,3 +369,30 @@ def test_augmented_batches_move_the_cue_by_the_images_cells() -> None:
         cols = torch.arange(8.0)[None, :].expand(8, 8)
         cx = float((out.cue[b] * cols).sum() / out.cue[b].sum())
         assert cx == pytest.approx(3 + (int(xs[0]) - 12) / 4, abs=1e-5)  # 32 px / 8 cells
+
+
+def test_a_trained_base_fine_tunes_into_other_views_and_keeps_its_architecture(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cueflow_rt.policy.train import train_base_main
+
+    run = ["--dataset", "synthetic:2", "--steps", "2", "--batch-size", "4", "--warmup-steps",
+           "1", "--save-every", "2", "--threads", "1"]  # fmt: skip
+    assert train_base_main([*run, "--tiny", "--out", str(tmp_path / "letterbox")]) == 0
+    before = load_base(tmp_path / "letterbox")
+    views = tmp_path / "views.json"
+    views.write_text(json.dumps({"wrist_fit": "crop"}))
+    tuned = ["--init", str(tmp_path / "letterbox"), "--model-config", str(views)]
+    assert train_base_main([*run, *tuned, "--out", str(tmp_path / "crop")]) == 0
+    after = load_base(tmp_path / "crop")
+    assert after.config.wrist_fit == "crop" and before.config.wrist_fit == "letterbox"
+    assert after.config == config_from_dict(
+        BaseConfig, {**config_to_dict(before.config), "wrist_fit": "crop"}
+    )
+    shapes = {k: v.shape for k, v in before.state_dict().items()}
+    assert {k: v.shape for k, v in after.state_dict().items()} == shapes
+
+    views.write_text(json.dumps({"wrist_fit": "crop", "width": 64}))
+    assert train_base_main([*run, *tuned, "--out", str(tmp_path / "wider")]) == 2
+    assert "width cannot change" in capsys.readouterr().err
+    assert not (tmp_path / "wider").exists()

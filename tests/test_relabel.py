@@ -162,3 +162,28 @@ def test_a_pretraining_scene_of_three_bags_gives_one_episode_per_other_bag(
     first, second = (load_episode(tmp_path / "out", i) for i in range(2))
     assert np.array_equal(first["observation.state"], second["observation.state"])
     assert not np.allclose(first["action_chunk"], second["action_chunk"])  # two plans
+
+
+def test_a_workspace_crop_corpus_keeps_its_views_and_its_cue_follows_them(tmp_path: Path) -> None:
+    """The relabelled cue is the named bag's heatmap through the source's own views (the
+    workspace crop here), so image and cue stay aligned."""
+    from cueflow_rt.sim.workspace import WORKSPACE_ROI
+
+    profile = load_arm_profile("piper")
+    kinematics = PiperKinematics(profile)
+    crop = RecordConfig(third_person_roi=WORKSPACE_ROI, wrist_fit="crop")
+    cameras = CameraSetup.from_profiles()
+    demo = record_seed("finetune", SEED, Recorder(kinematics, profile, crop), cameras)
+    assert isinstance(demo, Demonstration)
+    views = crop.policy_config().view_options
+    writer = DatasetWriter(tmp_path / "source", fps=15.0, corpus="finetune", extra={"views": views})
+    writer.add(demo)
+    writer.close()
+    write_relabel_corpus(tmp_path / "source", tmp_path / "out", progress=False)
+    assert DemoDataset(tmp_path / "out", horizon=16).view_options == views
+    scene = episode_spec("finetune", SEED, cameras).scene
+    other = next(b.name for b in scene.world.bags if b.name != scene.target)
+    _, crop_cue = Recorder(kinematics, profile, crop).ground_truth_cue(scene, other)
+    _, letterbox_cue = Recorder(kinematics, profile, RecordConfig()).ground_truth_cue(scene, other)
+    relabelled = load_episode(tmp_path / "out", 0)["cue"]
+    assert np.allclose(relabelled, crop_cue) and not np.allclose(relabelled, letterbox_cue)

@@ -30,6 +30,9 @@ ROUND_TRIP_S = 0.080
 SAMPLING_BUDGET_S = 0.040
 CAMERA_NAMES = ("third_person", "wrist")  # the order of ``num_cameras`` in the images
 WRIST_FITS = ("letterbox", "crop")
+# The fields that change what the images show but no weight's shape: a trained base can be
+# fine-tuned into other views (``cueflow train base --init B --model-config views.json``).
+VIEW_FIELDS = ("third_person_roi", "wrist_fit")
 
 
 @dataclass(frozen=True)
@@ -247,3 +250,23 @@ def read_config(cls: type[C], path: Path, kind: str) -> C:
     if payload.get("format_version") != 1:
         raise ValueError(f"{path}: unsupported format_version {payload.get('format_version')}")
     return config_from_dict(cls, payload["config"])
+
+
+def with_views(config: BaseConfig, overrides: dict[str, Any]) -> BaseConfig:
+    """``config`` with its view fields set from ``overrides`` (JSON values); any other field is
+    a :class:`ViewConfigError`, since the weights of ``config`` fix every other one."""
+    others = sorted(set(overrides) - set(VIEW_FIELDS))
+    if others:
+        raise ViewConfigError(
+            f"a fine-tuned base keeps its architecture: {', '.join(others)} cannot change "
+            f"(only {', '.join(VIEW_FIELDS)})"
+        )
+    roi = overrides.get("third_person_roi", config.third_person_roi)
+    box = None if roi is None else tuple(int(v) for v in roi)
+    if box is not None and len(box) != 4:
+        raise ViewConfigError(f"third_person_roi {roi!r}: four integers x, y, width, height")
+    return dataclasses.replace(
+        config,
+        third_person_roi=None if box is None else (box[0], box[1], box[2], box[3]),
+        wrist_fit=str(overrides.get("wrist_fit", config.wrist_fit)),
+    )

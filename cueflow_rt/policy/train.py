@@ -23,14 +23,19 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 from torch.utils.data import Dataset
 
 from cueflow_rt.policy.augment import ImageAugmentConfig, augment_images
 from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, load_base, save_base
-from cueflow_rt.policy.config import BaseConfig, config_from_dict, tiny_base_config
+from cueflow_rt.policy.config import (
+    BaseConfig,
+    config_from_dict,
+    tiny_base_config,
+    with_views,
+)
 from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
@@ -146,10 +151,12 @@ def train_base(
     device: str = "cpu",
     stop_after: int | None = None,
     rtc_prefix_delays: tuple[float, ...] | None = None,
+    views: dict[str, Any] | None = None,
 ) -> CueflowVLA:
     """Train (or resume training) a base; the checkpoint in ``out_dir`` is kept up to date.
     ``rtc_prefix_delays`` (weights of d = 0, 1, ...) trains, or fine-tunes ``init``, with
-    committed prefixes (training-time real-time chunking); the checkpoint records them."""
+    committed prefixes (training-time real-time chunking); the checkpoint records them.
+    ``views`` (``BaseConfig.view_options``) fine-tunes ``init`` into other views."""
     out = Path(out_dir)
     # A kill mid-checkpoint: finish the write (or drop it) first, on rank 0 alone.
     on_main_rank(lambda: out.is_dir() and complete_interrupted_write(out), current_ranks())
@@ -166,6 +173,8 @@ def train_base(
         _set_stats(model, dataset)
     if rtc_prefix_delays is not None:
         model.config = replace(model.config, rtc_prefix_delays=tuple(rtc_prefix_delays))
+    if views is not None:
+        model.config = with_views(model.config, views)
     model.train()
     tokenizer = WordTokenizer(model.config.vocab, model.config.max_tokens)
 
@@ -348,8 +357,13 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
     model_config = (
         tiny_base_config(**overrides) if args.tiny else config_from_dict(BaseConfig, overrides)
     )
-    if args.init is not None:
-        model_config = load_base(args.init).config
+    try:
+        if args.init is not None:  # its weights fix the architecture; views may change
+            model_config = with_views(load_base(args.init).config, overrides)
+    except ViewConfigError as error:
+        if main_rank:
+            print(f"cueflow train base: {error}", file=sys.stderr)
+        return 2
     dataset = resolve_dataset(args.dataset, model_config, parse_dataset_args(args.dataset_arg))
     try:
         check_grounding_weight(args.language_grounding)
@@ -387,6 +401,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
             resume=not args.no_resume,
             device=device,
             rtc_prefix_delays=args.rtc_prefix_delays,
+            views=model_config.view_options if args.init is not None else None,
         )
     except KeyboardInterrupt:
         if main_rank:

@@ -37,7 +37,13 @@ from tqdm import tqdm
 
 from cueflow_rt._rust import CueflowError
 from cueflow_rt.sim.corpora import command, episode_spec, prompts_for
-from cueflow_rt.sim.dataset import DatasetWriter, load_episode, read_episodes, read_info
+from cueflow_rt.sim.dataset import (
+    DatasetWriter,
+    load_episode,
+    read_episodes,
+    read_info,
+    recorded_view_fields,
+)
 from cueflow_rt.sim.expert import PlanError
 from cueflow_rt.sim.pretrain_objects import bag_word
 from cueflow_rt.sim.record import Demonstration, RecordConfig, Recorder
@@ -175,9 +181,8 @@ def write_relabel_corpus(
     cfg = config or RelabelConfig()
     info = read_info(source)
     views = info.get("views", {"third_person_roi": None, "wrist_fit": "letterbox"})
-    if views.get("third_person_roi") is not None or views.get("wrist_fit") != "letterbox":
-        raise RelabelError(f"{source} was recorded with views {views}; only the letterbox views")
-    record = RecordConfig(image_size=int(info["image_size"]))
+    # The new target's cue goes through the views the source's images were cut with.
+    record = RecordConfig(image_size=int(info["image_size"]), **recorded_view_fields(views))
     profile = load_arm_profile("piper")
     kinematics = PiperKinematics(profile)
     recorder = Recorder(kinematics, profile, record)
