@@ -135,6 +135,9 @@ def test_the_demo_names_a_missing_checkpoint(
     with pytest.raises(SystemExit):
         demo_main(["--flow-steps", "0"])
     assert "--flow-steps must be at least 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        demo_main(["--noise-scale", "-1"])
+    assert "--noise-scale must be" in capsys.readouterr().err
 
 
 def test_the_emulated_arm_starts_as_every_demonstration_does() -> None:

@@ -230,3 +230,16 @@ def test_strength_rows_on_the_command_line() -> None:
         MethodSpec("Base", "policy", "b", strength="phase")
     with pytest.raises(ValueError, match="unknown strength"):
         MethodSpec("Ours", "policy", "b", "a", strength="ramp")
+
+
+def test_the_noise_scale_reaches_the_learned_rows_only() -> None:
+    args = ["--base", "b", "--adapter", "a", "--expert", "--geometric", "--noise-scale", "0.5"]
+    specs = methods_from_args(parser().parse_args(args))
+    assert {s.label: s.noise_scale for s in specs} == {
+        "Base": 0.5,
+        "MOKA-like (geometric)": 1.0,
+        "Ours": 0.5,
+        "expert (oracle)": 1.0,
+    }
+    with pytest.raises(ValueError, match="learned policy"):
+        MethodSpec("expert", "expert", noise_scale=0.5)

@@ -464,6 +464,8 @@ def test_serve_reads_the_key_from_a_file_or_the_environment(
     assert "empty" in capsys.readouterr().err
     assert serve.serve_main(["--base", "b", "--flow-steps", "0"]) == 2
     assert "--flow-steps" in capsys.readouterr().err and len(served) == 2
+    assert serve.serve_main(["--base", "b", "--noise-scale", "nan"]) == 2
+    assert "--noise-scale" in capsys.readouterr().err and len(served) == 2
 
 
 def test_a_non_ascii_authorization_header_is_a_401_not_a_500() -> None:

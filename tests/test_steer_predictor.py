@@ -83,3 +83,30 @@ def test_the_flow_step_count_is_the_one_served_and_declared() -> None:
         assert declared["flow_steps"] == expected
     with pytest.raises(ValueError, match="at least 1"):
         ChunkPredictor(base, num_steps=0)
+
+
+def test_the_noise_scale_scales_the_starting_noise_and_zero_makes_chunks_repeat(
+    tmp_path: Path,
+) -> None:
+    torch.manual_seed(0)
+    cfg = tiny_base_config()
+    save_base(tmp_path / "base", CueflowVLA(cfg))
+    sample = SyntheticFlowDataset(cfg, episodes=1, frames_per_episode=1)[0]
+    args = (sample["images"], sample["state"], sample["instruction"])
+    prior = ChunkPredictor.from_checkpoints(tmp_path / "base", seed=3)
+    half = ChunkPredictor.from_checkpoints(tmp_path / "base", seed=3, noise_scale=0.5)
+    assert torch.equal(half.next_noise(), 0.5 * prior.next_noise())
+    from cueflow_rt.grounding import OfflineBackend
+    from cueflow_rt.runtime.service import CueSteeredPolicy
+
+    assert CueSteeredPolicy(half, OfflineBackend()).action_spec.extras["noise_scale"] == 0.5
+    cold = ChunkPredictor.from_checkpoints(tmp_path / "base", seed=3, noise_scale=0.0)
+    other_seed = ChunkPredictor.from_checkpoints(tmp_path / "base", seed=4, noise_scale=0.0)
+    first = cold.predict(*args)
+    assert np.array_equal(cold.predict(*args), first)  # no noise: the chunk of the observation
+    assert np.array_equal(other_seed.predict(*args), first)
+    prior.reset()
+    assert not np.array_equal(prior.predict(*args), first)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="noise_scale"):
+            ChunkPredictor.from_checkpoints(tmp_path / "base", noise_scale=bad)

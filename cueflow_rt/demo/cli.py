@@ -80,6 +80,7 @@ class DemoOptions:
     channel: str | None = None  # the virtual bus's channel (default: a fresh one)
     threads: int = 1
     flow_steps: int | None = None  # Euler steps per chunk; None: the base's
+    noise_scale: float = 1.0  # std of the noise each chunk starts from
     video: bool = True
     snapshot_every: int = 5  # observations between the frames kept for the strip and video
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
@@ -141,7 +142,11 @@ def run_demo(options: DemoOptions) -> DemoResult:
     setting = options.setting or setting_for(options.instruction).value
 
     predictor = ChunkPredictor.from_checkpoints(
-        options.base, options.adapter, num_steps=options.flow_steps, seed=options.seed
+        options.base,
+        options.adapter,
+        num_steps=options.flow_steps,
+        seed=options.seed,
+        noise_scale=options.noise_scale,
     )
     policy = CueSteeredPolicy(predictor, OfflineBackend(), action_rate_hz=profile.rates.action_hz)
     error: BaseException | None = None
@@ -336,6 +341,12 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-limit", type=float, default=60.0, help="episode time limit, s")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--flow-steps", type=int, help="Euler steps per chunk (default: the base's)")
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
+    )
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
     add_chunking_arguments(p)
     args = p.parse_args(argv)
@@ -343,6 +354,8 @@ def demo_main(argv: list[str] | None = None) -> int:
         p.error("--time-limit must be positive")
     if args.flow_steps is not None and args.flow_steps < 1:
         p.error("--flow-steps must be at least 1")
+    if not args.noise_scale >= 0 or args.noise_scale == float("inf"):
+        p.error("--noise-scale must be a finite number >= 0")
     try:
         chunking = chunking_choice(args.chunking, args.rtc, args.rtc_method)
     except ValueError as error:
@@ -357,6 +370,7 @@ def demo_main(argv: list[str] | None = None) -> int:
         time_limit_s=args.time_limit,
         threads=args.threads,
         flow_steps=args.flow_steps,
+        noise_scale=args.noise_scale,
         video=not args.no_video,
         chunking=chunking,
         rtc_method=args.rtc_method,

@@ -22,6 +22,7 @@ An ablation row takes one as ``LABEL=ADAPTER:phase`` (``:constant`` or nothing: 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from cueflow_rt.eval.episode import EvalTest
@@ -74,6 +75,10 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
         specs.append(MethodSpec(f"Ours [{label}]", policy, base, path, strength=strength))
     if args.expert:
         specs.append(MethodSpec(f"expert {ORACLE_TAG}", MethodKind.EXPERT.value))
+    if args.noise_scale != 1.0:
+        learned = (MethodKind.POLICY.value, MethodKind.VISUAL_PROMPT.value)
+        specs = [replace(s, noise_scale=args.noise_scale) if s.kind in learned else s
+                 for s in specs]  # fmt: skip
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
         # Records are keyed by label: two rows of one label would share (and skip) episodes.
@@ -173,6 +178,12 @@ def parser() -> argparse.ArgumentParser:
     r = p.add_argument_group("running")
     r.add_argument("--execution-horizon", type=int, default=8)
     r.add_argument("--max-steps", type=int, default=400)
+    r.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="std of the noise the learned policies' chunks start from (1: the training prior)",
+    )
     r.add_argument("--workers", type=int, default=1, help="processes (same results as one)")
     r.add_argument("--threads", type=int, default=1, help="torch threads per process")
     r.add_argument("--out", type=Path, default=Path("runs/eval"))

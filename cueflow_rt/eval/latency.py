@@ -473,7 +473,8 @@ def markdown(report: dict[str, object]) -> str:
         f"Delivery success vs injected round trip, setting {report['setting']}, "
         f"{report['episodes']} episodes per cell, inference {report['infer_ms']} ms assumed "
         f"({report.get('guided_infer_ms', report['infer_ms'])} ms for guided), "
-        f"H = {report['horizon']}, {report.get('flow_steps', 'default')} flow steps.",
+        f"H = {report['horizon']}, {report.get('flow_steps', 'default')} flow steps, "
+        f"noise scale {report.get('noise_scale', 1.0)}.",
         "",
         "| mode | round trip ms | delay steps | launch every | success | Wilson 95 % "
         "| underruns / episode | stale dropped / episode |",
@@ -519,6 +520,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
     )
+    parser.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
+    )
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("runs/latency_success"))
     args = parser.parse_args(argv)
@@ -537,7 +544,9 @@ def main(argv: list[str] | None = None) -> int:
     from cueflow_rt.steer.predictor import ChunkPredictor
 
     torch.set_num_threads(1)
-    predictor = ChunkPredictor.from_checkpoints(args.base, args.adapter, num_steps=args.flow_steps)
+    predictor = ChunkPredictor.from_checkpoints(
+        args.base, args.adapter, num_steps=args.flow_steps, noise_scale=args.noise_scale
+    )
     c = predictor.base.config
     method = PredictorMethod(predictor, OfflineBackend() if args.adapter else None)
     recorder = Recorder(
@@ -567,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     report["base"], report["adapter"] = str(args.base), str(args.adapter) if args.adapter else None
     report["flow_steps"] = predictor.num_steps
+    report["noise_scale"] = predictor.noise_scale
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
     table = markdown(report)

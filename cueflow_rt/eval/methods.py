@@ -205,6 +205,7 @@ class MethodSpec:
     oracle_cue: bool = False  # ground-truth cue instead of System 2 (labelled rows only)
     strength: str = "constant"  # steering strength rule (eval.phase): "constant" or "phase"
     command_prompt: bool = False  # unsteered: the standardized command, not the raw instruction
+    noise_scale: float = 1.0  # std of the noise a learned policy's chunk starts from
 
     def __post_init__(self) -> None:
         kind = MethodKind(self.kind)
@@ -216,6 +217,8 @@ class MethodSpec:
             raise ValueError(f"{self.label}: unknown strength {self.strength!r}")
         if self.command_prompt and (kind is not MethodKind.POLICY or self.adapter is not None):
             raise ValueError(f"{self.label}: only an unsteered base takes the command prompt")
+        if self.noise_scale != 1.0 and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
+            raise ValueError(f"{self.label}: only a learned policy samples from noise")
         if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):
             raise ValueError(f"{self.label}: only a steered policy takes a strength rule")
         if self.reads_ground_truth and ORACLE_TAG not in self.label:
@@ -248,9 +251,13 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
     if kind is MethodKind.VISUAL_PROMPT:
         style = read_style(spec.base)
         return VisualPromptMethod(
-            ChunkPredictor.from_checkpoints(spec.base), OfflineBackend(), style
+            ChunkPredictor.from_checkpoints(spec.base, noise_scale=spec.noise_scale),
+            OfflineBackend(),
+            style,
         )
-    predictor = ChunkPredictor.from_checkpoints(spec.base, spec.adapter)
+    predictor = ChunkPredictor.from_checkpoints(
+        spec.base, spec.adapter, noise_scale=spec.noise_scale
+    )
     if spec.adapter is None:
         return PolicyMethod(predictor, command_prompt=spec.command_prompt)
     strength = strength_rule(spec.strength)

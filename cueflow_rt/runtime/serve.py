@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -47,6 +48,12 @@ def serve_main(argv: list[str] | None = None) -> int:
         "--flow-steps", type=int, help="Euler steps per chunk (default: the base's)"
     )
     parser.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
+    )
+    parser.add_argument(
         "--compile", action="store_true",
         help="compile the built-in base's action expert (torch.compile) before serving",
     )  # fmt: skip
@@ -59,6 +66,8 @@ def serve_main(argv: list[str] | None = None) -> int:
         config.check()
         if args.flow_steps is not None and args.flow_steps < 1:
             raise ServerConfigError(f"--flow-steps must be at least 1, got {args.flow_steps}")
+        if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
+            raise ServerConfigError(f"--noise-scale must be >= 0, got {args.noise_scale}")
         config.ssl_context()
     except ServerConfigError as error:
         print(f"cueflow serve: {error}", file=sys.stderr)
@@ -108,7 +117,12 @@ def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
 
     torch.set_num_threads(args.threads)
     predictor = ChunkPredictor.from_checkpoints(
-        args.base, args.adapter, device=args.device, num_steps=args.flow_steps, seed=args.seed
+        args.base,
+        args.adapter,
+        device=args.device,
+        num_steps=args.flow_steps,
+        seed=args.seed,
+        noise_scale=args.noise_scale,
     )
     if args.compile:
         try:

@@ -126,6 +126,7 @@ class CueSteeredPolicy:
                 "rtc_modes": list(supported_rtc_methods(predictor)),
                 "rtc_prefix_delays": list(self._config.rtc_prefix_delays),
                 "flow_steps": int(predictor.num_steps),  # Euler steps per chunk, as served
+                "noise_scale": float(predictor.noise_scale),  # std of each chunk's start noise
                 "compiled_expert": predictor.expert_is_compiled,
             },
         )

@@ -17,6 +17,7 @@ model's (padded) action dims, its result the robot's.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal
 
@@ -71,6 +72,7 @@ class ChunkPredictor:
         integrator: Integrator | None = None,
         num_steps: int | None = None,
         seed: int = 0,
+        noise_scale: float = 1.0,
     ) -> None:
         self.base: ServedBase = base.eval()
         self.adapter = None if adapter is None else adapter.eval()
@@ -82,6 +84,9 @@ class ChunkPredictor:
         if num_steps is not None and num_steps < 1:
             raise ValueError(f"num_steps must be at least 1, got {num_steps}")
         self.num_steps = base.config.num_steps if num_steps is None else num_steps
+        if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
+            raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale}")
+        self.noise_scale = noise_scale
         self.seed = seed
         self.reset()
 
@@ -95,13 +100,24 @@ class ChunkPredictor:
         integrator: Integrator | None = None,
         num_steps: int | None = None,
         seed: int = 0,
+        noise_scale: float = 1.0,
     ) -> ChunkPredictor:
         """``num_steps``: Euler steps per chunk (default: the base's); fewer make a chunk
-        cheaper at some cost in accuracy, which only a closed-loop evaluation can tell."""
+        cheaper at some cost in accuracy, which only a closed-loop evaluation can tell.
+        ``noise_scale``: the standard deviation of the noise a chunk starts from (1: the
+        training prior; below 1, a colder sample nearer the mode; 0: the same chunk for the
+        same observation)."""
         adapter = None if adapter_dir is None else load_adapter(adapter_dir, device)
         cue_grid = None if adapter is None else adapter.config.cue_grid
         base = load_served_base(base_dir, device, cue_grid)
-        return cls(base, adapter, integrator=integrator, num_steps=num_steps, seed=seed)
+        return cls(
+            base,
+            adapter,
+            integrator=integrator,
+            num_steps=num_steps,
+            seed=seed,
+            noise_scale=noise_scale,
+        )
 
     @property
     def expert_is_compiled(self) -> bool:
@@ -178,6 +194,8 @@ class ChunkPredictor:
         """The next chunk's (1, H, D) noise from the seeded generator, on the model's device."""
         s = self.base.spec
         noise = torch.randn(1, s.horizon, s.action_dim, generator=self._generator)
+        if self.noise_scale != 1.0:
+            noise = noise * self.noise_scale
         return noise.to(self.device)
 
     def to_raw(self, normalized: torch.Tensor) -> npt.NDArray[np.float32]:
