@@ -243,3 +243,19 @@ def test_the_noise_scale_reaches_the_learned_rows_only() -> None:
     }
     with pytest.raises(ValueError, match="learned policy"):
         MethodSpec("expert", "expert", noise_scale=0.5)
+
+
+@pytest.mark.parametrize("bad", ["-0.5", "nan", "inf", "cold"])
+def test_a_bad_noise_scale_is_refused_by_both_evaluation_commands(
+    bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cueflow_rt.eval.latency import main as latency_success_main
+
+    with pytest.raises(SystemExit) as exit_info:
+        parser().parse_args(["--base", "b", "--noise-scale", bad])
+    assert exit_info.value.code == 2 and "--noise-scale" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        latency_success_main(["--base", "b", "--noise-scale", bad])
+    assert exit_info.value.code == 2 and "--noise-scale" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="noise_scale"):
+        MethodSpec("Base", "policy", "b", noise_scale=-1.0)

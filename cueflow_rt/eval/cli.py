@@ -27,6 +27,7 @@ from pathlib import Path
 
 from cueflow_rt.eval.episode import EvalTest
 from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
+from cueflow_rt.eval.options import noise_scale_arg
 from cueflow_rt.eval.phase import STRENGTH_NAMES
 from cueflow_rt.eval.protocol import build_plan
 from cueflow_rt.eval.report import build_report, write_report
@@ -180,7 +181,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--max-steps", type=int, default=400)
     r.add_argument(
         "--noise-scale",
-        type=float,
+        type=noise_scale_arg,
         default=1.0,
         help="std of the noise the learned policies' chunks start from (1: the training prior)",
     )

@@ -48,6 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, CueflowError
+from cueflow_rt.eval.options import noise_scale_arg
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
     RTC_METHODS,
@@ -522,7 +523,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--noise-scale",
-        type=float,
+        type=noise_scale_arg,
         default=1.0,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
