@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import math
 import sys
 import uuid
 from dataclasses import dataclass, field
@@ -354,7 +355,7 @@ def demo_main(argv: list[str] | None = None) -> int:
         p.error("--time-limit must be positive")
     if args.flow_steps is not None and args.flow_steps < 1:
         p.error("--flow-steps must be at least 1")
-    if not args.noise_scale >= 0 or args.noise_scale == float("inf"):
+    if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
         p.error("--noise-scale must be a finite number >= 0")
     try:
         chunking = chunking_choice(args.chunking, args.rtc, args.rtc_method)

@@ -222,6 +222,10 @@ def median_or_nan(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
 
+def share_or_nan(flags: list[bool]) -> float:
+    return float(np.mean(flags)) if flags else float("nan")
+
+
 @dataclass(frozen=True)
 class ProbeSummary:
     """The swapped pairs of one probe (a moment of the episode), as medians; NaN without pairs."""
@@ -248,9 +252,7 @@ def summarize(results: list[SwapResult]) -> dict[str, ProbeSummary]:
         out[probe] = ProbeSummary(
             pairs=len(rs),
             median_follow=median_or_nan([r.follow for r in rs]),
-            share_following_image=float(np.mean([r.follow > 0.5 for r in rs]))
-            if rs
-            else float("nan"),
+            share_following_image=share_or_nan([r.follow > 0.5 for r in rs]),
             median_to_state_handle_cm=100 * median_or_nan([r.to_state_handle_m for r in rs]),
             median_to_image_handle_cm=100 * median_or_nan([r.to_image_handle_m for r in rs]),
             median_own_to_state_handle_cm=100

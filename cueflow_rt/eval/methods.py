@@ -22,7 +22,6 @@ reads the ground truth must carry "(oracle)" in its label; constructing one with
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +42,7 @@ from cueflow_rt.sim.oracle import OracleBackend, bag_matches
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.adapter import cue_config_for
-from cueflow_rt.steer.predictor import ChunkPredictor, ServedView
+from cueflow_rt.steer.predictor import ChunkPredictor, ServedView, check_noise_scale
 
 ORACLE_TAG = "(oracle)"
 
@@ -218,8 +217,7 @@ class MethodSpec:
             raise ValueError(f"{self.label}: unknown strength {self.strength!r}")
         if self.command_prompt and (kind is not MethodKind.POLICY or self.adapter is not None):
             raise ValueError(f"{self.label}: only an unsteered base takes the command prompt")
-        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0.0):
-            raise ValueError(f"{self.label}: noise_scale must be a finite number >= 0")
+        check_noise_scale(self.noise_scale)
         if self.noise_scale != 1.0 and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
             raise ValueError(f"{self.label}: only a learned policy samples from noise")
         if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):

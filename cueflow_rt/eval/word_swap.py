@@ -45,6 +45,7 @@ from cueflow_rt.eval.image_swap import (
     held_out_seeds,
     median_or_nan,
     probe_scene,
+    share_or_nan,
 )
 from cueflow_rt.sim.expert import PlanError
 from cueflow_rt.sim.record import Recorder, record_config_for
@@ -147,10 +148,6 @@ class ExpertChunkEnd:
         return np.asarray(self.recorder.kinematics.tcp_pose(end[:6])[:3, 3])
 
 
-def _share(flags: list[bool]) -> float:
-    return float(np.mean(flags)) if flags else float("nan")
-
-
 @dataclass(frozen=True)
 class WordSwapSummary:
     scenes: int
@@ -169,8 +166,8 @@ def summarize(results: list[WordSwapResult], probe: str) -> WordSwapSummary:
     return WordSwapSummary(
         scenes=len(rs),
         median_follow=median_or_nan([r.follow for r in rs]),
-        share_following_word=_share([r.follow > 0.5 for r in rs]),
-        share_own_nearer=_share([r.own_nearer for r in rs]),
+        share_following_word=share_or_nan([r.follow > 0.5 for r in rs]),
+        share_own_nearer=share_or_nan([r.own_nearer for r in rs]),
         median_shift_cm=100 * median_or_nan([r.shift_m for r in rs]),
         median_separation_cm=100 * median_or_nan([r.separation_m for r in rs]),
     )

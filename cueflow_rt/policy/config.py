@@ -261,12 +261,5 @@ def with_views(config: BaseConfig, overrides: dict[str, Any]) -> BaseConfig:
             f"a fine-tuned base keeps its architecture: {', '.join(others)} cannot change "
             f"(only {', '.join(VIEW_FIELDS)})"
         )
-    roi = overrides.get("third_person_roi", config.third_person_roi)
-    box = None if roi is None else tuple(int(v) for v in roi)
-    if box is not None and len(box) != 4:
-        raise ViewConfigError(f"third_person_roi {roi!r}: four integers x, y, width, height")
-    return dataclasses.replace(
-        config,
-        third_person_roi=None if box is None else (box[0], box[1], box[2], box[3]),
-        wrist_fit=str(overrides.get("wrist_fit", config.wrist_fit)),
-    )
+    # The JSON round trip converts the values and checks them as any config file's are.
+    return config_from_dict(BaseConfig, {**config_to_dict(config), **overrides})

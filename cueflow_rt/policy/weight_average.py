@@ -38,7 +38,7 @@ class WeightAverage:
     def __init__(self, params: Sequence[torch.nn.Parameter], decay: float) -> None:
         check_decay(decay)
         self.params, self.decay = list(params), decay
-        self.shadow = [p.detach().clone() for p in self.params]
+        self.shadow = self.online()
 
     def rate(self, updates: int) -> float:
         """The weight kept of the old average after ``updates`` optimizer steps."""
@@ -53,7 +53,6 @@ class WeightAverage:
     def online(self) -> list[torch.Tensor]:
         return [p.detach().clone() for p in self.params]
 
-    @torch.no_grad()
     def resume(self, online: Sequence[torch.Tensor]) -> None:
         """The parameters hold the checkpoint's weights (the average) when a run resumes: they
         become the shadow, and the optimizer's own weights go back into the parameters."""
@@ -62,9 +61,8 @@ class WeightAverage:
                 f"the train state holds {len(online)} online tensors for {len(self.params)} "
                 "parameters"
             )
-        self.shadow = [p.detach().clone() for p in self.params]
-        for param, value in zip(self.params, online, strict=True):
-            param.copy_(value.to(param.device))
+        self.shadow = self.online()
+        self._set_params(online)
 
     @contextmanager
     def applied(self) -> Iterator[None]:
@@ -74,14 +72,15 @@ class WeightAverage:
         try:
             yield
         finally:
-            with torch.no_grad():
-                for param, value in zip(self.params, online, strict=True):
-                    param.copy_(value)
+            self._set_params(online)
+
+    def copy_into_params(self) -> None:
+        self._set_params(self.shadow)
 
     @torch.no_grad()
-    def copy_into_params(self) -> None:
-        for param, average in zip(self.params, self.shadow, strict=True):
-            param.copy_(average)
+    def _set_params(self, values: Sequence[torch.Tensor]) -> None:
+        for param, value in zip(self.params, values, strict=True):
+            param.copy_(value.to(param.device))
 
 
 def check_resumable(average: WeightAverage | None, state: dict[str, object]) -> None:

@@ -63,6 +63,12 @@ def _tokenizer_for(base: ServedBase) -> TextTokenizer:
     return WordTokenizer(base.config.vocab, base.config.max_tokens)
 
 
+def check_noise_scale(noise_scale: float) -> None:
+    """ValueError unless the noise's scale is a finite number >= 0."""
+    if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
+        raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale}")
+
+
 class ChunkPredictor:
     def __init__(
         self,
@@ -84,8 +90,7 @@ class ChunkPredictor:
         if num_steps is not None and num_steps < 1:
             raise ValueError(f"num_steps must be at least 1, got {num_steps}")
         self.num_steps = base.config.num_steps if num_steps is None else num_steps
-        if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
-            raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale}")
+        check_noise_scale(noise_scale)
         self.noise_scale = noise_scale
         self.seed = seed
         self.reset()
