@@ -28,7 +28,6 @@ import argparse
 import dataclasses
 import datetime
 import json
-import math
 import sys
 import uuid
 from dataclasses import dataclass, field
@@ -53,6 +52,7 @@ from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checke
 from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
 from cueflow_rt.demo.artifacts import frame_strip, latency_histogram, trajectory_plot, write_png
+from cueflow_rt.noise_scale import check_noise_scale
 from cueflow_rt.sim.video import write_video
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
@@ -355,7 +355,9 @@ def demo_main(argv: list[str] | None = None) -> int:
         p.error("--time-limit must be positive")
     if args.flow_steps is not None and args.flow_steps < 1:
         p.error("--flow-steps must be at least 1")
-    if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
+    try:
+        check_noise_scale(args.noise_scale)
+    except ValueError:
         p.error("--noise-scale must be a finite number >= 0")
     try:
         chunking = chunking_choice(args.chunking, args.rtc, args.rtc_method)

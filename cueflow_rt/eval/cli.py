@@ -27,11 +27,11 @@ from pathlib import Path
 
 from cueflow_rt.eval.episode import EvalTest
 from cueflow_rt.eval.methods import ORACLE_TAG, MethodKind, MethodSpec
-from cueflow_rt.eval.options import noise_scale_arg
 from cueflow_rt.eval.phase import STRENGTH_NAMES
 from cueflow_rt.eval.protocol import build_plan
 from cueflow_rt.eval.report import build_report, write_report
 from cueflow_rt.eval.runner import RunSettings, run_plan
+from cueflow_rt.noise_scale import noise_scale_arg
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
 ABLATION_EPISODES = 48

@@ -48,7 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, CueflowError
-from cueflow_rt.eval.options import noise_scale_arg
+from cueflow_rt.noise_scale import noise_scale_arg
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
     RTC_METHODS,

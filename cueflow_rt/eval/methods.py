@@ -36,13 +36,14 @@ from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import GroundingBackend
+from cueflow_rt.noise_scale import check_noise_scale
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
 from cueflow_rt.sim.oracle import OracleBackend, bag_matches
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.adapter import cue_config_for
-from cueflow_rt.steer.predictor import ChunkPredictor, ServedView, check_noise_scale
+from cueflow_rt.steer.predictor import ChunkPredictor, ServedView
 
 ORACLE_TAG = "(oracle)"
 

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import os
 import sys
 from pathlib import Path
 
+from cueflow_rt.noise_scale import check_noise_scale
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerConfigError, is_loopback
 
 log = logging.getLogger("cueflow.serve")
@@ -66,8 +66,10 @@ def serve_main(argv: list[str] | None = None) -> int:
         config.check()
         if args.flow_steps is not None and args.flow_steps < 1:
             raise ServerConfigError(f"--flow-steps must be at least 1, got {args.flow_steps}")
-        if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
-            raise ServerConfigError(f"--noise-scale must be >= 0, got {args.noise_scale}")
+        try:
+            check_noise_scale(args.noise_scale)
+        except ValueError:
+            raise ServerConfigError(f"--noise-scale must be >= 0, got {args.noise_scale}") from None
         config.ssl_context()
     except ServerConfigError as error:
         print(f"cueflow serve: {error}", file=sys.stderr)

@@ -17,7 +17,6 @@ model's (padded) action dims, its result the robot's.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Literal
 
@@ -25,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from cueflow_rt.noise_scale import check_noise_scale
 from cueflow_rt.policy.checkpoint import BASE_KIND, base_checkpoint_kind, load_base
 from cueflow_rt.policy.compiled import compile_expert, is_compiled, warm_up_expert
 from cueflow_rt.policy.config import BaseConfig
@@ -61,12 +61,6 @@ def _tokenizer_for(base: ServedBase) -> TextTokenizer:
     if isinstance(base, LeRobotBase):
         return base.tokenizer
     return WordTokenizer(base.config.vocab, base.config.max_tokens)
-
-
-def check_noise_scale(noise_scale: float) -> None:
-    """ValueError unless the noise's scale is a finite number >= 0."""
-    if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
-        raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale}")
 
 
 class ChunkPredictor:
