@@ -18,6 +18,8 @@ from cueflow_rt.policy.augment import (
     augment_images,
     channel_swap,
     colour_jitter,
+    hue_rotation,
+    hue_rotation_matrices,
     random_shift,
     shift_grid,
 )
@@ -252,6 +254,35 @@ def test_channel_swap_permutes_whole_samples_alike_in_every_camera() -> None:
         [10, 20, 30])).all(dim=1).any()  # fmt: skip
 
 
+def test_hue_rotation_keeps_greys_turns_colours_alike_in_every_camera() -> None:
+    images = torch.zeros((64, 2, 3, 4, 4), dtype=torch.uint8)
+    images[..., :2, :] = torch.tensor([236, 128, 178], dtype=torch.uint8)[:, None, None]  # pink
+    images[..., 2:, :] = 24  # black: on the grey axis
+    turned = hue_rotation(images, 0.5, _generator(4))
+    assert torch.equal(turned, hue_rotation(images, 0.5, _generator(4)))  # seeded
+    assert torch.equal(turned[..., 2:, :], images[..., 2:, :])  # greys never move
+    pink = turned[:, :, :, 0, 0].float()  # (B, cameras, 3)
+    assert torch.equal(pink[:, 0], pink[:, 1])  # both cameras, one angle
+    kept = (pink[:, 0] == images[:, 0, :, 0, 0].float()).all(dim=1)
+    assert 16 <= int(kept.sum()) <= 48  # about half are kept as they are
+    # A rotation about the grey axis keeps the mean and the distance from grey (up to the
+    # rounding and the clipping to uint8).
+    original = images[0, 0, :, 0, 0].float()
+    assert torch.allclose(pink.mean(dim=-1), original.mean().expand(64, 2), atol=2.0)
+    spread = (pink - pink.mean(dim=-1, keepdim=True)).norm(dim=-1)
+    assert float((spread - (original - original.mean()).norm()).abs().max()) < 12.0
+    # Among the turned samples some land on a pale blue: blue the largest channel.
+    assert int((pink[~kept, 0].argmax(dim=-1) == 2).sum()) > 0
+    assert torch.equal(hue_rotation(images, 0.0, _generator()), images)
+
+
+def test_a_third_of_a_turn_of_hue_is_a_channel_cycle() -> None:
+    rotation = hue_rotation_matrices(torch.tensor([2 * torch.pi / 3]))[0]
+    cycle = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    assert torch.allclose(rotation, cycle, atol=1e-6)
+    assert torch.allclose(rotation @ rotation.T, torch.eye(3), atol=1e-6)
+
+
 def test_augmentation_off_leaves_the_batch_and_the_generator_alone() -> None:
     batch = Batch(
         images=torch.randint(0, 256, (2, 2, 3, 32, 32), dtype=torch.uint8),
@@ -275,7 +306,13 @@ def test_augmentation_off_leaves_the_batch_and_the_generator_alone() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"shift_px": -1}, {"colour_jitter": 1.0}, {"colour_jitter": -0.1}, {"channel_swap": 1.5}],
+    [
+        {"shift_px": -1},
+        {"colour_jitter": 1.0},
+        {"colour_jitter": -0.1},
+        {"channel_swap": 1.5},
+        {"hue_rotation": -0.5},
+    ],
 )
 def test_bad_augmentation_settings_are_typed_errors(kwargs: dict[str, float]) -> None:
     with pytest.raises(AugmentConfigError):

@@ -1,5 +1,5 @@
-"""Training-time image augmentation of the base: random shift, mild colour jitter and channel
-swaps.
+"""Training-time image augmentation of the base: random shift, mild colour jitter, channel
+swaps and hue rotation.
 
 Random shift (DrQ, Kostrikov et al. 2020; RAD, Laskin et al. 2020): each image is padded by
 ``shift_px`` with its edge pixels and cut back to its size at a random offset, so the content
@@ -15,6 +15,13 @@ scene), with a given probability: a red bag turns green or blue, a light-blue on
 teaches that where to close the gripper does not depend on a bag's hue, for bags of colours no
 corpus holds. It breaks the link between the colour words of a prompt and the pixels for those
 samples, so it is for a base that a cue steers, not one that must pick a bag by its colour.
+
+Hue rotation turns a sample's colours (both cameras alike) about the grey axis of RGB space by
+an angle drawn uniformly from the whole circle, with a given probability. Channel swaps reach
+six hues of each colour; the rotation reaches every hue at the colour's own saturation and
+brightness, so a pale pink bag also passes for a pale blue or a pale green one. Grey, black and
+white pixels do not move. Its caveat is the channel swap's: the colour words of those samples
+no longer match their pixels.
 
 The cue heatmap lives on the third-person image's patch grid: :func:`random_shift` moves it with
 camera 0 when one is passed (bilinear, by the shift in patches, zero outside), so a consumer
@@ -36,18 +43,26 @@ class ImageAugmentConfig:
     shift_px: int = 0  # 0: no random shift; DrQ uses 4 at 84 px
     colour_jitter: float = 0.0  # 0: none; 0.1 scales brightness and contrast by up to +-10 %
     channel_swap: float = 0.0  # the probability that a sample's RGB channels are permuted
+    hue_rotation: float = 0.0  # the probability that a sample's hues are turned at random
 
     def __post_init__(self) -> None:
         if not isinstance(self.shift_px, int) or self.shift_px < 0:
             raise AugmentConfigError(f"shift_px {self.shift_px!r}: a whole number >= 0")
         if not 0.0 <= self.colour_jitter < 1.0:
             raise AugmentConfigError(f"colour_jitter {self.colour_jitter}: in [0, 1)")
-        if not 0.0 <= self.channel_swap <= 1.0:
-            raise AugmentConfigError(f"channel_swap {self.channel_swap}: in [0, 1]")
+        for name in ("channel_swap", "hue_rotation"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise AugmentConfigError(f"{name} {value}: in [0, 1]")
 
     @property
     def active(self) -> bool:
-        return self.shift_px > 0 or self.colour_jitter > 0 or self.channel_swap > 0
+        return (
+            self.shift_px > 0
+            or self.colour_jitter > 0
+            or self.channel_swap > 0
+            or self.hue_rotation > 0
+        )
 
 
 def augment_images(
@@ -65,6 +80,8 @@ def augment_images(
         images = colour_jitter(images, config.colour_jitter, generator)
     if config.channel_swap > 0:
         images = channel_swap(images, config.channel_swap, generator)
+    if config.hue_rotation > 0:
+        images = hue_rotation(images, config.hue_rotation, generator)
     return images, cue
 
 
@@ -148,3 +165,27 @@ def channel_swap(images: torch.Tensor, prob: float, generator: torch.Generator) 
     order = torch.where((draw < prob)[:, None], order, identity)
     index = order[:, None, :, None, None].expand_as(images)
     return torch.gather(images, 2, index)
+
+
+def hue_rotation_matrices(angles: torch.Tensor) -> torch.Tensor:
+    """(B,) angles in radians -> (B, 3, 3) rotations of RGB about the grey axis (1, 1, 1)."""
+    u = torch.full((3,), 3.0**-0.5, dtype=torch.float32, device=angles.device)
+    cross = torch.tensor(
+        [[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]], device=angles.device
+    )
+    cos, sin = torch.cos(angles)[:, None, None], torch.sin(angles)[:, None, None]
+    eye = torch.eye(3, device=angles.device)
+    return cos * eye + (1.0 - cos) * torch.outer(u, u) + sin * cross
+
+
+def hue_rotation(images: torch.Tensor, prob: float, generator: torch.Generator) -> torch.Tensor:
+    """(B, cameras, 3, S, S) uint8: each sample's colours, in every camera, turned about the
+    grey axis by a uniform random angle with probability ``prob``; clipped to uint8."""
+    b = images.shape[0]
+    draw = torch.rand(b, generator=generator, device=generator.device).to(images.device)
+    angles = torch.rand(b, generator=generator, device=generator.device).to(images.device)
+    angles = torch.where(draw < prob, angles * (2.0 * torch.pi), torch.zeros_like(angles))
+    rotation = hue_rotation_matrices(angles)  # (B, 3, 3)
+    x = images.to(torch.float32)
+    turned = torch.einsum("bij,bcjhw->bcihw", rotation, x)
+    return turned.clamp(0, 255).round().to(torch.uint8)

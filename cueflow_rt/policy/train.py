@@ -218,6 +218,21 @@ def add_augment_arguments(parser: argparse.ArgumentParser) -> None:
         help="training augmentation: permute a sample's RGB channels with probability P "
         "(hue-independent grasping, for a cue-steered base)",
     )
+    parser.add_argument(
+        "--hue-rotation",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="training augmentation: turn a sample's hues by a random angle with probability P "
+        "(grey, black and white stay; for a cue-steered base)",
+    )
+
+
+def augment_from_args(args: argparse.Namespace) -> ImageAugmentConfig:
+    """The augmentation :func:`add_augment_arguments`' flags ask for (AugmentConfigError)."""
+    return ImageAugmentConfig(
+        args.random_shift, args.colour_jitter, args.channel_swap, args.hue_rotation
+    )
 
 
 def check_dataset_views(dataset: Dataset[FlowSample], config: BaseConfig) -> None:
@@ -371,11 +386,12 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
             if not isinstance(objective, FlowObjective):
                 raise AugmentConfigError("--language-grounding adds to the flow objective only")
             objective = LanguageGroundingObjective(args.language_grounding)
-        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter, args.channel_swap)
+        augment = augment_from_args(args)
         if augment.active and not isinstance(objective, FlowObjective | LanguageGroundingObjective):
             # Another objective builds its own batches (the VP-VLA baseline draws on them).
-            raise AugmentConfigError("--random-shift, --colour-jitter and --channel-swap apply "
-                                     "to the flow objective only")  # fmt: skip
+            raise AugmentConfigError("image augmentation (--random-shift, --colour-jitter, "
+                                     "--channel-swap, --hue-rotation) applies to the flow "
+                                     "objective only")  # fmt: skip
         check_prompt_noise(args.prompt_noise)
         check_dataset_views(dataset, model_config)
     except (AugmentConfigError, ViewConfigError) as error:

@@ -62,6 +62,7 @@ from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.train import (
     add_augment_arguments,
     add_loop_arguments,
+    augment_from_args,
     augmented,
     check_dataset_views,
     loop_config_from,
@@ -292,7 +293,7 @@ def _train_adapter_command(
     ranks = current_ranks()
     modulation: ModulationForm = args.modulation
     try:
-        augment = ImageAugmentConfig(args.random_shift, args.colour_jitter, args.channel_swap)
+        augment = augment_from_args(args)
     except AugmentConfigError as error:
         if ranks.is_main:
             print(f"cueflow train adapter: {error}", file=sys.stderr)
