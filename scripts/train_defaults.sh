@@ -86,11 +86,13 @@ tune_dagger2() {
 }
 
 # The shipped adapter's recipe (the `adapter` stage's defaults) on the frozen base $1, the
-# corpora $2 (comma-separated), into $3: the adapters of the experiment stages below.
+# corpora $2 (comma-separated), into $3, with any further flags: the adapters of the experiment
+# stages below.
 adapter_recipe() {
     cueflow train adapter --base "$1" --dataset $DS:load_demo_datasets --dataset-arg roots="$2" \
         --out "$3" --steps 5000 --modulation per_position --generic-prompt-prob 0.5 \
-        --swap-prob 0.2 --visual-mask-prob 0.1 --save-every 250 --threads "$THREADS" --seed 0
+        --swap-prob 0.2 --visual-mask-prob 0.1 --save-every 250 --threads "$THREADS" --seed 0 \
+        "${@:4}"
 }
 
 if only dagger_pretrain; then
@@ -151,6 +153,28 @@ if only views; then
     adapter_recipe "$TRAIN/base_views" \
         "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views" \
         "$TRAIN/adapter_views"
+fi
+
+if only hue; then
+    # Setting III from the viewpoint pair (docs/results/hue.md): the views base 400 more steps
+    # on the views stage's corpora plus 300 tagged pretraining-generator demonstrations, half of
+    # the samples turned to a random hue (--hue-rotation 0.5), then the adapter recipe on that
+    # base with the same corpora and augmentation: checkpoints/experiments/hue. Without the
+    # hue rotation the same pass keeps setting III at 0 %. Needs STAGE=views's corpora and base
+    # (or the committed checkpoints/experiments/views/base as VIEWS_BASE) and
+    # STAGE=dagger_adapter's corpora. Not part of `all`.
+    VIEWS_BASE=${VIEWS_BASE:-$TRAIN/base_views}
+    [[ -f $DATA/pretrain_tagged/meta/info.json ]] ||
+        cueflow gen-data pretrain_tagged -o "$DATA/pretrain_tagged" --episodes 300 \
+            --action-noise 0.04 --workers "$THREADS"
+    HUE_CORPORA=$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged
+    cueflow train base --init "$VIEWS_BASE" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$HUE_CORPORA" --out "$TRAIN/base_hue" --steps 400 --lr 5e-5 \
+        --warmup-steps 20 --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" \
+        --seed 0 --hue-rotation 0.5
+    adapter_recipe "$TRAIN/base_hue" \
+        "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged" \
+        "$TRAIN/adapter_hue" --hue-rotation 0.5
 fi
 
 if only views_dagger; then
