@@ -172,6 +172,8 @@ if only hue; then
         --dataset-arg roots="$HUE_CORPORA" --out "$TRAIN/base_hue" --steps 400 --lr 5e-5 \
         --warmup-steps 20 --generic-prompt-prob 0.3 --save-every 100 --threads "$THREADS" \
         --seed 0 --hue-rotation 0.5
+    # The adapter's corpora in the order the committed adapter was trained with (the order sets
+    # which frames each seeded batch draws).
     adapter_recipe "$TRAIN/base_hue" \
         "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged" \
         "$TRAIN/adapter_hue" --hue-rotation 0.5
