@@ -15,8 +15,11 @@ import torch
 from cueflow_rt.policy import CueflowVLA, tiny_base_config
 from cueflow_rt.policy.config import BaseConfig, config_from_dict, config_to_dict
 from cueflow_rt.policy.data import Batch
+from cueflow_rt.policy.errors import PrefixDriftError
 from cueflow_rt.policy.flow import (
+    PREFIX_FADE_ROWS,
     committed_positions,
+    drifted_prefix_offsets,
     prefix_flow_times,
     sample_prefix_delays,
     velocity_target,
@@ -116,6 +119,68 @@ def test_without_prefix_delays_the_loss_is_the_plain_one() -> None:
     v, t = torch.randn(2, 4, 7), torch.randn(2, 4, 7)
     none = committed_positions(torch.tensor([0, 0]), 4)
     torch.testing.assert_close(prefix_masked_mse(v, t, none), torch.nn.functional.mse_loss(v, t))
+
+
+def test_a_drifted_prefix_grows_with_each_row_and_the_free_rows_fade_back() -> None:
+    delays = torch.tensor([0, 2, 5])
+    offsets = drifted_prefix_offsets(delays, 12, 7, 0.1, torch.Generator().manual_seed(3))
+    assert offsets.shape == (3, 12, 7)
+    assert torch.all(offsets[0] == 0)  # no prefix, nothing to drift
+    assert torch.all(offsets[:, :, 6] == 0)  # the gripper column is never drifted
+    for b, d in ((1, 2), (2, 5)):
+        v = offsets[b, 0]  # row 0 is off by one step's drift
+        assert torch.any(v != 0)
+        for i in range(d):
+            torch.testing.assert_close(offsets[b, i], v * (i + 1))
+        fades = [float(offsets[b, d + j, 0] / (v[0] * d)) for j in range(PREFIX_FADE_ROWS)]
+        assert fades == pytest.approx([1 - (j + 1) / PREFIX_FADE_ROWS for j in range(4)])
+        assert torch.all(offsets[b, d + PREFIX_FADE_ROWS - 1 :] == 0)
+    again = drifted_prefix_offsets(delays, 12, 7, 0.1, torch.Generator().manual_seed(3))
+    assert torch.equal(offsets, again)
+    draws = drifted_prefix_offsets(torch.full((4000,), 1), 4, 7, 0.1, torch.Generator())
+    assert float(draws[:, 0, :6].std()) == pytest.approx(0.1, rel=0.05)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(PrefixDriftError):
+            drifted_prefix_offsets(delays, 12, 7, bad)
+
+
+def test_the_loss_sees_the_drifted_prefix_and_learns_the_faded_rows() -> None:
+    torch.manual_seed(0)
+    model = CueflowVLA(tiny_base_config(rtc_prefix_delays=(0.0, 0.0, 1.0)))  # d = 2 always
+    tokenizer = WordTokenizer(model.config.vocab, model.config.max_tokens)
+    b = batch(model.config)
+    seen: list[torch.Tensor] = []
+    original = model.step
+
+    def spy(prefix: Any, x: torch.Tensor, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        seen.append(x.detach())
+        return original(prefix, x, tau)
+
+    model.step = spy  # type: ignore[method-assign]
+    base_flow_loss(model, tokenizer, b, torch.Generator().manual_seed(5), prefix_drift=0.2)
+    actions = model.normalize_actions(b.actions)
+    fed = seen[0][:, :2]
+    assert not torch.allclose(fed, actions[:, :2])  # the prefix given is not the clean one
+    drift = fed[:, 0] - actions[:, 0]
+    torch.testing.assert_close(fed[:, 1] - actions[:, 1], 2 * drift)
+    assert torch.all(drift[:, 6] == 0)
+    plain_loss, _ = base_flow_loss(model, tokenizer, b, torch.Generator().manual_seed(5))
+    assert torch.equal(seen[1][:, :2], actions[:, :2])  # drift 0: the clean prefix, as before
+    assert torch.isfinite(plain_loss)
+
+
+def test_prefix_drift_needs_committed_prefixes(tmp_path: Path) -> None:
+    from cueflow_rt import cli
+
+    argv = [
+        "train", "base", "--tiny", "--dataset", "synthetic:2", "--steps", "1", "--batch-size",
+        "2", "--warmup-steps", "1", "--out", str(tmp_path / "b"), "--threads", "1",
+    ]  # fmt: skip
+    assert cli.main([*argv, "--rtc-prefix-drift", "0.05"]) == 2
+    assert cli.main([*argv, "--rtc-prefix-delays", "1,1", "--rtc-prefix-drift", "-1"]) == 2
+    assert not (tmp_path / "b").exists()
+    ok = [*argv, "--rtc-prefix-delays", "1,1", "--rtc-prefix-drift", "0.05", "--save-every", "1"]
+    assert cli.main(ok) == 0
 
 
 def steered(config: BaseConfig) -> ChunkPredictor:

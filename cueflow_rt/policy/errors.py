@@ -42,6 +42,11 @@ class AugmentConfigError(PolicyInputError):
     or more, a colour jitter outside [0, 1)."""
 
 
+class PrefixDriftError(PolicyInputError):
+    """A drift of the committed prefixes in training that is negative or not finite, or one
+    asked of a base trained without committed prefixes."""
+
+
 class ExpertCompileError(PolicyInputError):
     """A compiled action expert asked of a base that is not the built-in one (a LeRobot policy's
     model is not ours to compile)."""

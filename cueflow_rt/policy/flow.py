@@ -13,11 +13,17 @@ positions only. At inference the committed leftover is that prefix, so no guidan
 
 from __future__ import annotations
 
+import math
+
 import torch
+
+from cueflow_rt.policy.errors import PrefixDriftError
 
 TAU_ALPHA = 1.5
 TAU_BETA = 1.0
 TAU_MIN = 0.001
+# Rows over which a drifted prefix's offset fades back to the demonstration.
+PREFIX_FADE_ROWS = 4
 
 
 def sample_training_tau(
@@ -57,6 +63,35 @@ def sample_prefix_delays(
 def committed_positions(delays: torch.Tensor, horizon: int) -> torch.Tensor:
     """(B, H) bool: position ``i`` of sample ``b`` is in its committed prefix (``i < d_b``)."""
     return torch.arange(horizon, device=delays.device)[None, :] < delays[:, None]
+
+
+def drifted_prefix_offsets(
+    delays: torch.Tensor,
+    horizon: int,
+    action_dim: int,
+    drift: float,
+    generator: torch.Generator | None = None,
+    joints: int = 6,
+    fade_rows: int = PREFIX_FADE_ROWS,
+) -> torch.Tensor:
+    """(B, H, D) offsets that turn a clean committed prefix into an old plan that drifted off.
+
+    Per sample a per-step drift ``v`` (normalized units, std ``drift``, joints only: the gripper
+    column stays 0) is drawn. The prefix row ``i < d`` is off by ``v (i + 1)``; the free rows
+    start off by ``v d`` and fade back to the demonstration over ``fade_rows`` rows. At
+    deployment the prefix is the robot's own earlier plan, never the expert's: with clean
+    prefixes alone a base can continue the prefix and ignore the cameras."""
+    if drift < 0 or not math.isfinite(drift):
+        raise PrefixDriftError(f"the prefix drift must be finite and >= 0, got {drift}")
+    b = delays.shape[0]
+    velocity = torch.zeros(b, 1, action_dim, device=delays.device)
+    draw = torch.randn(b, 1, joints, generator=generator, device=delays.device)
+    velocity[:, :, :joints] = drift * draw
+    rows = torch.arange(horizon, device=delays.device, dtype=velocity.dtype)[None, :]
+    d = delays[:, None].to(velocity.dtype)
+    fade = (1.0 - (rows - d + 1.0) / fade_rows).clamp(min=0.0)
+    scale = torch.where(rows < d, rows + 1.0, d * fade)
+    return scale[:, :, None] * velocity
 
 
 def prefix_flow_times(tau: torch.Tensor, committed: torch.Tensor) -> torch.Tensor:

@@ -13,6 +13,7 @@ import torch.nn.functional as F  # noqa: N812
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.flow import (
     committed_positions,
+    drifted_prefix_offsets,
     noisy_actions,
     prefix_flow_times,
     sample_prefix_delays,
@@ -58,7 +59,10 @@ def base_flow_loss(
     generic_prompt_prob: float = 0.0,
     generic_prompt: str | None = None,
     prompt_noise: float = 0.0,
+    prefix_drift: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
+    """``prefix_drift`` (a base trained with committed prefixes): the std of the per-step drift
+    that :func:`drifted_prefix_offsets` puts on each sample's prefix; 0 keeps them clean."""
     instructions = choose_instructions(batch, generic_prompt_prob, generator, generic_prompt)
     instructions = with_prompt_noise(instructions, prompt_noise, generator)
     prefix = model.prefix(batch.observation(tokenizer, instructions))
@@ -72,6 +76,9 @@ def base_flow_loss(
         return loss, {"flow": float(loss.detach())}
     delays = sample_prefix_delays(batch.size, weights, generator, actions.device)
     committed = committed_positions(delays, actions.shape[1])
+    if prefix_drift > 0:
+        h, dim = actions.shape[1], actions.shape[2]
+        actions = actions + drifted_prefix_offsets(delays, h, dim, prefix_drift, generator)
     tau_bh = prefix_flow_times(tau, committed)
     velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau_bh), tau_bh)
     loss = prefix_masked_mse(velocity, velocity_target(actions, noise), committed)

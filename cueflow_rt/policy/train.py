@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -42,6 +43,7 @@ from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_g
 from cueflow_rt.policy.errors import (
     AugmentConfigError,
     DistributedTrainingError,
+    PrefixDriftError,
     ViewConfigError,
 )
 from cueflow_rt.policy.flow_loss import base_flow_loss
@@ -100,6 +102,7 @@ class FlowObjective:
                 config.generic_prompt_prob,
                 config.generic_prompt,
                 config.prompt_noise,
+                config.prefix_drift,
             )
 
         def save(directory: Path) -> object:
@@ -124,6 +127,7 @@ class BaseTrainConfig:
     generic_prompt_prob: float = 0.0
     generic_prompt: str | None = None  # for samples without a deploy_instruction
     prompt_noise: float = 0.0  # probability of phrasing noise on a sample's prompt
+    prefix_drift: float = 0.0  # committed prefixes only: std of their per-step drift (flow.py)
     objective: BaseObjective = field(default_factory=FlowObjective)
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
 
@@ -318,6 +322,15 @@ def _weights(text: str) -> tuple[float, ...]:
         ) from error
 
 
+def check_prefix_drift(drift: float, delays: Sequence[float]) -> None:
+    """A drift is finite and >= 0, and needs a base trained with committed prefixes."""
+    if not (math.isfinite(drift) and drift >= 0):
+        raise PrefixDriftError(f"--rtc-prefix-drift must be finite and >= 0, got {drift}")
+    if drift > 0 and not delays:
+        raise PrefixDriftError("--rtc-prefix-drift needs committed prefixes: "
+                                 "--rtc-prefix-delays, or an --init base trained with them")  # fmt: skip
+
+
 def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOption] = ()) -> int:
     parser = argparse.ArgumentParser(prog="cueflow train base", description=__doc__)
     add_loop_arguments(parser, LoopConfig())
@@ -347,6 +360,14 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         metavar="W0,W1,...",
         help="training-time real-time chunking: weights of the delays d = 0, 1, ... steps (the "
         "first d actions given clean, no loss on them); with --init, fine-tunes that base so",
+    )
+    parser.add_argument(
+        "--rtc-prefix-drift",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="committed prefixes drift off the demonstration by a random per-step offset of std "
+        "SIGMA (normalized units), the free rows fading back to it (policy/flow.py); 0: clean",
     )
     add_augment_arguments(parser)
     for option in options:
@@ -393,8 +414,11 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
                                      "--channel-swap, --hue-rotation) applies to the flow "
                                      "objective only")  # fmt: skip
         check_prompt_noise(args.prompt_noise)
+        check_prefix_drift(
+            args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
+        )
         check_dataset_views(dataset, model_config)
-    except (AugmentConfigError, ViewConfigError) as error:
+    except (AugmentConfigError, PrefixDriftError, ViewConfigError) as error:
         if main_rank:
             print(f"cueflow train base: {error}", file=sys.stderr)
         return 2
@@ -403,6 +427,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
         prompt_noise=args.prompt_noise,
+        prefix_drift=args.rtc_prefix_drift,
         objective=objective,
         augment=augment,
     )
