@@ -97,6 +97,11 @@ def _context() -> _Context:
     return _CONTEXT[0]
 
 
+def method_for(spec: MethodSpec) -> ChunkMethod:
+    """This process's method object for ``spec``: the one :func:`run_one` runs, built once."""
+    return _context().method(spec)
+
+
 def build_episode_scene(episode: EpisodeSpec) -> Scene:
     scene = build_scene(
         Setting(episode.setting), episode.seed, Viewpoint(episode.viewpoint), _context().cameras
