@@ -22,8 +22,8 @@ from pathlib import Path
 
 from cueflow_rt.demo.world import instructed_bag, setting_for
 from cueflow_rt.eval.episode import EpisodeSpec
-from cueflow_rt.eval.methods import MethodKind, MethodSpec, PolicyMethod
-from cueflow_rt.eval.runner import RunSettings, method_for, run_one
+from cueflow_rt.eval.methods import MethodKind, MethodSpec
+from cueflow_rt.eval.runner import RunSettings, run_one
 from cueflow_rt.eval.stats import wilson
 from cueflow_rt.noise_scale import noise_scale_arg
 from cueflow_rt.sim.scene import Viewpoint
@@ -55,9 +55,6 @@ def run_seeds(
     spec: MethodSpec, instruction: str, seeds: list[int], draws: int, max_steps: int
 ) -> list[SeedResult]:
     setting = setting_for(instruction)
-    method = method_for(spec)
-    if not isinstance(method, PolicyMethod):
-        raise TypeError(f"{spec.label}: a learned policy is needed, got {type(method).__name__}")
     results = []
     for index, seed in enumerate(seeds):
         scene = build_scene(setting, seed, Viewpoint.TRAINING, CameraSetup.from_profiles())
@@ -69,8 +66,8 @@ def run_seeds(
                               index)  # fmt: skip
         delivered = []
         for noise_seed in noise_seeds(seed, draws):
-            method.predictor.seed = noise_seed  # re-seeded at the episode's start
-            record = run_one(spec, episode, RunSettings(max_steps=max_steps))
+            settings = RunSettings(max_steps=max_steps, noise_seed=noise_seed)
+            record = run_one(spec, episode, settings)
             delivered.append(record.success)
         results.append(SeedResult(seed, target, tuple(delivered)))
     return results

@@ -48,7 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, CueflowError
-from cueflow_rt.noise_scale import noise_scale_arg
+from cueflow_rt.noise_scale import noise_scale_arg, noise_seed_arg
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
     RTC_METHODS,
@@ -157,7 +157,11 @@ class PredictorMethod:
     """The built-in policy: System 2 once from the first frame when there is an adapter (Ours),
     else the raw instruction as the base's prompt (Base)."""
 
-    def __init__(self, predictor: object, backend: object | None = None) -> None:
+    def __init__(
+        self, predictor: object, backend: object | None = None, noise_seed: int | None = None
+    ) -> None:
+        """``noise_seed``: the predictor's seed at each episode's start; None: the scene's seed
+        (one integer gives every episode the same noise sequence, docs/eval.md)."""
         from cueflow_rt.steer.predictor import ChunkPredictor
 
         if not isinstance(predictor, ChunkPredictor):
@@ -166,6 +170,7 @@ class PredictorMethod:
             raise LatencyConfigError("a steered method needs a System 2 backend for its cue")
         self.predictor = predictor
         self.backend = backend
+        self.noise_seed = noise_seed
         self.prompt = ""
         self.cue: npt.NDArray[np.float32] | None = None
         self.rtc_calls = 0
@@ -178,6 +183,7 @@ class PredictorMethod:
         from cueflow_rt.grounding.types import GroundingBackend
         from cueflow_rt.steer.adapter import cue_config_for
 
+        self.predictor.seed = scene.seed if self.noise_seed is None else self.noise_seed
         self.predictor.reset()
         if self.predictor.adapter is None:
             self.prompt, self.cue = instruction, None
@@ -527,6 +533,13 @@ def main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
+    parser.add_argument(
+        "--noise-seed",
+        type=noise_seed_arg,
+        default=None,
+        help="the noise's seed at each episode's start: 'episode' (the default: the scene's "
+        "seed) or one integer for every episode (0: the tables before docs/results/noise_seed.md)",
+    )
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("runs/latency_success"))
     args = parser.parse_args(argv)
@@ -549,7 +562,7 @@ def main(argv: list[str] | None = None) -> int:
         args.base, args.adapter, num_steps=args.flow_steps, noise_scale=args.noise_scale
     )
     c = predictor.base.config
-    method = PredictorMethod(predictor, OfflineBackend() if args.adapter else None)
+    method = PredictorMethod(predictor, OfflineBackend() if args.adapter else None, args.noise_seed)
     recorder = Recorder(
         PiperKinematics.from_profile("piper"),
         load_arm_profile("piper"),

@@ -47,6 +47,10 @@ class RunSettings:
     execution_horizon: int = 8
     max_steps: int = 400
     threads: int = 1  # torch threads per process
+    # The seed of a learned policy's noise at each episode's start. None seeds each with its
+    # scene seed, as `cueflow demo` does. One integer gives every episode the same noise
+    # sequence, so a whole table rests on one draw of it (docs/eval.md, "Noise seeds").
+    noise_seed: int | None = None
 
 
 def record_key(method: str, episode_key: str) -> str:
@@ -95,11 +99,6 @@ def _context() -> _Context:
     if not _CONTEXT:
         _CONTEXT.append(_Context())
     return _CONTEXT[0]
-
-
-def method_for(spec: MethodSpec) -> ChunkMethod:
-    """This process's method object for ``spec``: the one :func:`run_one` runs, built once."""
-    return _context().method(spec)
 
 
 def build_episode_scene(episode: EpisodeSpec) -> Scene:
@@ -160,6 +159,9 @@ def run_one(method: MethodSpec, episode: EpisodeSpec, settings: RunSettings) -> 
     if episode.move_after_steps is not None:
         perturb = mover(scene, episode.move_after_steps, episode.move_distance_m)
     chosen = context.method(method)
+    predictor = getattr(chosen, "predictor", None)  # learned policies: re-seeded at begin()
+    if predictor is not None:
+        predictor.seed = episode.seed if settings.noise_seed is None else settings.noise_seed
     result = run_episode(
         scene,
         chosen,
