@@ -40,3 +40,21 @@ def noise_seed_arg(text: str) -> int | None:
     if value < 0:
         raise argparse.ArgumentTypeError(f"an integer >= 0 or 'episode', got {text!r}")
     return value
+
+
+def episode_noise_seed(noise_seed: int | None, scene_seed: int) -> int:
+    """The seed an episode's noise starts from: the fixed one, or (None) the scene's own."""
+    return scene_seed if noise_seed is None else noise_seed
+
+
+def add_noise_seed_argument(parser: argparse._ActionsContainer) -> None:  # a parser or a group
+    """The evaluation commands' ``--noise-seed`` (default: each scene's own seed)."""
+    parser.add_argument(
+        "--noise-seed",
+        type=noise_seed_arg,
+        default=None,
+        help="seed of the learned policy's noise at each episode's start: 'episode' (the "
+        "default) seeds each with its scene seed, as cueflow demo does; an integer gives every "
+        "episode the same noise sequence (0: how the tables before docs/results/noise_seed.md "
+        "were made)",
+    )

@@ -31,7 +31,7 @@ from cueflow_rt.eval.phase import STRENGTH_NAMES
 from cueflow_rt.eval.protocol import build_plan
 from cueflow_rt.eval.report import build_report, write_report
 from cueflow_rt.eval.runner import RunSettings, run_plan
-from cueflow_rt.noise_scale import noise_scale_arg, noise_seed_arg
+from cueflow_rt.noise_scale import add_noise_seed_argument, noise_scale_arg
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
 ABLATION_EPISODES = 48
@@ -185,15 +185,7 @@ def parser() -> argparse.ArgumentParser:
         default=1.0,
         help="std of the noise the learned policies' chunks start from (1: the training prior)",
     )
-    r.add_argument(
-        "--noise-seed",
-        type=noise_seed_arg,
-        default=None,
-        help="seed of the learned policies' noise at each episode's start: 'episode' (the "
-        "default) seeds each with its scene seed, as cueflow demo does; an integer gives every "
-        "episode the same noise sequence (0: how the tables before docs/results/noise_seed.md "
-        "were made)",
-    )
+    add_noise_seed_argument(r)
     r.add_argument("--workers", type=int, default=1, help="processes (same results as one)")
     r.add_argument("--threads", type=int, default=1, help="torch threads per process")
     r.add_argument("--out", type=Path, default=Path("runs/eval"))

@@ -48,7 +48,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, CueflowError
-from cueflow_rt.noise_scale import noise_scale_arg, noise_seed_arg
+from cueflow_rt.noise_scale import add_noise_seed_argument, episode_noise_seed, noise_scale_arg
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
     RTC_METHODS,
@@ -183,7 +183,7 @@ class PredictorMethod:
         from cueflow_rt.grounding.types import GroundingBackend
         from cueflow_rt.steer.adapter import cue_config_for
 
-        self.predictor.seed = scene.seed if self.noise_seed is None else self.noise_seed
+        self.predictor.seed = episode_noise_seed(self.noise_seed, scene.seed)
         self.predictor.reset()
         if self.predictor.adapter is None:
             self.prompt, self.cue = instruction, None
@@ -533,13 +533,7 @@ def main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
-    parser.add_argument(
-        "--noise-seed",
-        type=noise_seed_arg,
-        default=None,
-        help="the noise's seed at each episode's start: 'episode' (the default: the scene's "
-        "seed) or one integer for every episode (0: the tables before docs/results/noise_seed.md)",
-    )
+    add_noise_seed_argument(parser)
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("runs/latency_success"))
     args = parser.parse_args(argv)

@@ -32,6 +32,7 @@ from cueflow_rt.config import load_arm_profile
 from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec, RecordFormatError
 from cueflow_rt.eval.methods import MethodSpec, build_method
 from cueflow_rt.eval.rollout import ChunkMethod, EpisodeResult, Perturbation, run_episode
+from cueflow_rt.noise_scale import episode_noise_seed
 from cueflow_rt.sim.geometry import Pose
 from cueflow_rt.sim.objects import WorldState
 from cueflow_rt.sim.record import Recorder, record_config_for
@@ -161,7 +162,7 @@ def run_one(method: MethodSpec, episode: EpisodeSpec, settings: RunSettings) -> 
     chosen = context.method(method)
     predictor = getattr(chosen, "predictor", None)  # learned policies: re-seeded at begin()
     if predictor is not None:
-        predictor.seed = episode.seed if settings.noise_seed is None else settings.noise_seed
+        predictor.seed = episode_noise_seed(settings.noise_seed, episode.seed)
     result = run_episode(
         scene,
         chosen,

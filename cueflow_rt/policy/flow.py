@@ -65,6 +65,12 @@ def committed_positions(delays: torch.Tensor, horizon: int) -> torch.Tensor:
     return torch.arange(horizon, device=delays.device)[None, :] < delays[:, None]
 
 
+def check_prefix_drift(drift: float) -> None:
+    """PrefixDriftError unless the prefix drift is a finite number >= 0."""
+    if not (math.isfinite(drift) and drift >= 0):
+        raise PrefixDriftError(f"the prefix drift must be finite and >= 0, got {drift}")
+
+
 def drifted_prefix_offsets(
     delays: torch.Tensor,
     horizon: int,
@@ -81,8 +87,7 @@ def drifted_prefix_offsets(
     start off by ``v d`` and fade back to the demonstration over ``fade_rows`` rows. At
     deployment the prefix is the robot's own earlier plan, never the expert's: with clean
     prefixes alone a base can continue the prefix and ignore the cameras."""
-    if drift < 0 or not math.isfinite(drift):
-        raise PrefixDriftError(f"the prefix drift must be finite and >= 0, got {drift}")
+    check_prefix_drift(drift)
     b = delays.shape[0]
     velocity = torch.zeros(b, 1, action_dim, device=delays.device)
     draw = torch.randn(b, 1, joints, generator=generator, device=delays.device)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -46,6 +45,7 @@ from cueflow_rt.policy.errors import (
     PrefixDriftError,
     ViewConfigError,
 )
+from cueflow_rt.policy.flow import check_prefix_drift
 from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.language_grounding import LanguageGroundingObjective, check_grounding_weight
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
@@ -322,10 +322,9 @@ def _weights(text: str) -> tuple[float, ...]:
         ) from error
 
 
-def check_prefix_drift(drift: float, delays: Sequence[float]) -> None:
+def check_prefix_drift_for(drift: float, delays: Sequence[float]) -> None:
     """A drift is finite and >= 0, and needs a base trained with committed prefixes."""
-    if not (math.isfinite(drift) and drift >= 0):
-        raise PrefixDriftError(f"--rtc-prefix-drift must be finite and >= 0, got {drift}")
+    check_prefix_drift(drift)
     if drift > 0 and not delays:
         raise PrefixDriftError("--rtc-prefix-drift needs committed prefixes: "
                                  "--rtc-prefix-delays, or an --init base trained with them")  # fmt: skip
@@ -414,7 +413,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
                                      "--channel-swap, --hue-rotation) applies to the flow "
                                      "objective only")  # fmt: skip
         check_prompt_noise(args.prompt_noise)
-        check_prefix_drift(
+        check_prefix_drift_for(
             args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
         )
         check_dataset_views(dataset, model_config)
