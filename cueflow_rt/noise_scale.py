@@ -1,6 +1,6 @@
-"""The scale of the Gaussian noise a flow policy's chunk is integrated from, checked once for
-every entry point (the predictor, `cueflow serve`, `cueflow demo`, the evaluation commands),
-and the evaluation commands' seed of that noise. Free of torch, so that a command's ``--help``
+"""The scale of the Gaussian noise a flow policy's chunk is integrated from and the number of
+draws a chunk averages, checked once for every entry point (the predictor, `cueflow serve`,
+`cueflow demo`, the evaluation commands), and the evaluation commands' seed of that noise. Free of torch, so that a command's ``--help``
 and its refusals answer at once."""
 
 from __future__ import annotations
@@ -13,6 +13,23 @@ def check_noise_scale(noise_scale: float) -> None:
     """ValueError unless the noise's scale is a finite number >= 0."""
     if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
         raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale}")
+
+
+def check_chunk_samples(samples: int) -> None:
+    """ValueError unless the noise draws per chunk are an integer >= 1."""
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
+
+
+def chunk_samples_arg(text: str) -> int:
+    """The argparse type of ``--chunk-samples``: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"an integer >= 1, got {text!r}")
+    return value
 
 
 def noise_scale_arg(text: str) -> float:
@@ -57,4 +74,16 @@ def add_noise_seed_argument(parser: argparse._ActionsContainer) -> None:  # a pa
         "default) seeds each with its scene seed, as cueflow demo does; an integer gives every "
         "episode the same noise sequence (0: how the tables before docs/results/noise_seed.md "
         "were made)",
+    )
+
+
+def add_chunk_samples_argument(parser: argparse._ActionsContainer) -> None:
+    """``--chunk-samples K`` (default 1) of every command that samples a learned policy."""
+    parser.add_argument(
+        "--chunk-samples",
+        type=chunk_samples_arg,
+        default=1,
+        metavar="K",
+        help="noise draws per chunk, integrated as one batch; the chunk is their mean (1: one "
+        "draw; see docs/results/chunk_samples.md)",
     )

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from cueflow_rt.noise_scale import chunk_samples_arg
+
 
 @dataclass(frozen=True)
 class Percentiles:
@@ -68,6 +70,8 @@ class Ratios:
     # With --compile: the action expert through torch.compile against the eager one.
     compiled_over_eager_steered_p50: float | None = None
     compiled_over_eager_unsteered_p50: float | None = None
+    # With --chunk-samples K ...: a steered chunk averaging K draws against one draw.
+    draws_over_one_steered_p50: dict[int, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,7 @@ def run(
     num_steps: int = 10,
     seed: int = 0,
     compiled: bool = False,
+    chunk_samples: tuple[int, ...] = (),
 ) -> PolicyBenchResult:
     # torch loads when the benchmark runs, not when `cueflow bench` lists or helps.
     import torch
@@ -178,6 +183,8 @@ def run(
     }
     if compiled:
         variants |= _compiled_variants(base, adapter, obs, cue, noise, num_steps)
+    for k in chunk_samples:
+        variants[_draws_name(k)] = _draws_variant(steered_rust, obs, cue, num_steps, k)
     names = list(variants)
     times: dict[str, list[float]] = {n: [] for n in names}
     for r in range(warmup + rounds):
@@ -241,6 +248,10 @@ def run(
             ),
             compiled_over_eager_steered_p50=compiled_ratio("steered"),
             compiled_over_eager_unsteered_p50=compiled_ratio("unsteered"),
+            draws_over_one_steered_p50={
+                k: ratio(_draws_name(k), "chunk steered (rust)") for k in chunk_samples
+            }
+            or None,
         ),
     )
 
@@ -268,6 +279,22 @@ def _compiled_variants(
     }
 
 
+def _draws_name(k: int) -> str:
+    return f"chunk steered, {k} draws averaged (rust)"
+
+
+def _draws_variant(
+    sampler: Any, obs: Any, cue: Any, num_steps: int, k: int
+) -> Callable[[], object]:
+    """A steered chunk as ``ChunkPredictor(samples=k)`` samples it: the prefix encoded once and
+    shared by k noise draws, integrated as one batch, then their mean."""
+    import torch
+
+    spec = sampler.policy.spec
+    noise = torch.randn(k, spec.horizon, spec.action_dim)
+    return lambda: sampler.sample(obs, cue, noise, num_steps).mean(dim=0)
+
+
 def format_report(result: PolicyBenchResult) -> str:
     config, params = result.config, result.parameters
     lines = [
@@ -283,7 +310,11 @@ def format_report(result: PolicyBenchResult) -> str:
             f"| {name} | {s.min_ms:.2f} | {s.p50_ms:.2f} | {s.p99_ms:.2f} | {s.mean_ms:.2f} |"
         )
     lines.append("")
-    lines += [f"- {k}: {v:.3f}" for k, v in asdict(result.ratios).items() if v is not None]
+    for k, v in asdict(result.ratios).items():
+        if isinstance(v, dict):
+            lines += [f"- {k}[{draws}]: {r:.3f}" for draws, r in v.items()]
+        elif v is not None:
+            lines.append(f"- {k}: {v:.3f}")
     lines.append(
         f"- parameters: base {params.base:,}, expert {params.expert:,}, adapter "
         f"{params.adapter:,} ({100 * params.adapter / params.base:.1f} % of the base; "
@@ -300,9 +331,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--compile", action="store_true", help="also time chunks with a compiled action expert"
     )
+    parser.add_argument(
+        "--chunk-samples", type=chunk_samples_arg, nargs="*", default=[], metavar="K",
+        help="also time steered chunks that average K noise draws (ChunkPredictor(samples=K))",
+    )  # fmt: skip
     parser.add_argument("--json", help="also write the figures to this file")
     args = parser.parse_args(argv)
-    result = run(args.rounds, args.warmup, args.steps, compiled=args.compile)
+    result = run(
+        args.rounds,
+        args.warmup,
+        args.steps,
+        compiled=args.compile,
+        chunk_samples=tuple(args.chunk_samples),
+    )
     print(format_report(result))
     if args.json:
         with open(args.json, "w") as f:

@@ -52,7 +52,7 @@ from cueflow_rt.bridge.session import ServerChecker, TaskSession, connect_checke
 from cueflow_rt.bridge.websocket_link import ClientLink
 from cueflow_rt.config import ArmProfile, load_arm_profile
 from cueflow_rt.demo.artifacts import frame_strip, latency_histogram, trajectory_plot, write_png
-from cueflow_rt.noise_scale import check_noise_scale
+from cueflow_rt.noise_scale import add_chunk_samples_argument, check_noise_scale
 from cueflow_rt.sim.video import write_video
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
@@ -82,6 +82,7 @@ class DemoOptions:
     threads: int = 1
     flow_steps: int | None = None  # Euler steps per chunk; None: the base's
     noise_scale: float = 1.0  # std of the noise each chunk starts from
+    chunk_samples: int = 1  # noise draws each chunk averages
     video: bool = True
     snapshot_every: int = 5  # observations between the frames kept for the strip and video
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
@@ -148,6 +149,7 @@ def run_demo(options: DemoOptions) -> DemoResult:
         num_steps=options.flow_steps,
         seed=options.seed,
         noise_scale=options.noise_scale,
+        samples=options.chunk_samples,
     )
     policy = CueSteeredPolicy(predictor, OfflineBackend(), action_rate_hz=profile.rates.action_hz)
     error: BaseException | None = None
@@ -348,6 +350,7 @@ def demo_main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
+    add_chunk_samples_argument(p)
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
     add_chunking_arguments(p)
     args = p.parse_args(argv)
@@ -374,6 +377,7 @@ def demo_main(argv: list[str] | None = None) -> int:
         threads=args.threads,
         flow_steps=args.flow_steps,
         noise_scale=args.noise_scale,
+        chunk_samples=args.chunk_samples,
         video=not args.no_video,
         chunking=chunking,
         rtc_method=args.rtc_method,

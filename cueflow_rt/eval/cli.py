@@ -31,7 +31,11 @@ from cueflow_rt.eval.phase import STRENGTH_NAMES
 from cueflow_rt.eval.protocol import build_plan
 from cueflow_rt.eval.report import build_report, write_report
 from cueflow_rt.eval.runner import RunSettings, run_plan
-from cueflow_rt.noise_scale import add_noise_seed_argument, noise_scale_arg
+from cueflow_rt.noise_scale import (
+    add_chunk_samples_argument,
+    add_noise_seed_argument,
+    noise_scale_arg,
+)
 from cueflow_rt.sim.scene import Setting, Viewpoint
 
 ABLATION_EPISODES = 48
@@ -76,10 +80,10 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
         specs.append(MethodSpec(f"Ours [{label}]", policy, base, path, strength=strength))
     if args.expert:
         specs.append(MethodSpec(f"expert {ORACLE_TAG}", MethodKind.EXPERT.value))
-    if args.noise_scale != 1.0:
+    if args.noise_scale != 1.0 or args.chunk_samples != 1:
         learned = (MethodKind.POLICY.value, MethodKind.VISUAL_PROMPT.value)
-        specs = [replace(s, noise_scale=args.noise_scale) if s.kind in learned else s
-                 for s in specs]  # fmt: skip
+        sampling = {"noise_scale": args.noise_scale, "chunk_samples": args.chunk_samples}
+        specs = [replace(s, **sampling) if s.kind in learned else s for s in specs]
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
         # Records are keyed by label: two rows of one label would share (and skip) episodes.
@@ -185,6 +189,7 @@ def parser() -> argparse.ArgumentParser:
         default=1.0,
         help="std of the noise the learned policies' chunks start from (1: the training prior)",
     )
+    add_chunk_samples_argument(r)
     add_noise_seed_argument(r)
     r.add_argument("--workers", type=int, default=1, help="processes (same results as one)")
     r.add_argument("--threads", type=int, default=1, help="torch threads per process")

@@ -25,7 +25,7 @@ from cueflow_rt.eval.episode import EpisodeSpec
 from cueflow_rt.eval.methods import MethodKind, MethodSpec
 from cueflow_rt.eval.runner import RunSettings, run_one
 from cueflow_rt.eval.stats import wilson
-from cueflow_rt.noise_scale import noise_scale_arg
+from cueflow_rt.noise_scale import add_chunk_samples_argument, noise_scale_arg
 from cueflow_rt.sim.scene import Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 
@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base", required=True)
     parser.add_argument("--adapter", required=True)
     parser.add_argument("--noise-scale", type=noise_scale_arg, default=1.0)
+    add_chunk_samples_argument(parser)
     parser.add_argument("--seeds", default=",".join(map(str, README_SEEDS)))
     parser.add_argument("--draws", type=int, default=5, help="noise seeds per scene")
     parser.add_argument("--max-steps", type=int, default=DEMO_STEPS)
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     spec = MethodSpec("Ours", MethodKind.POLICY.value, args.base, args.adapter,
-                      noise_scale=args.noise_scale)  # fmt: skip
+                      noise_scale=args.noise_scale, chunk_samples=args.chunk_samples)  # fmt: skip
     results = run_seeds(spec, args.instruction, seeds, args.draws, args.max_steps)
     for r in results:
         shown = "refused (no such bag)" if r.target is None else "".join(

@@ -48,7 +48,12 @@ import numpy as np
 import numpy.typing as npt
 
 from cueflow_rt._rust import ChunkQueue, CueflowError
-from cueflow_rt.noise_scale import add_noise_seed_argument, episode_noise_seed, noise_scale_arg
+from cueflow_rt.noise_scale import (
+    add_chunk_samples_argument,
+    add_noise_seed_argument,
+    episode_noise_seed,
+    noise_scale_arg,
+)
 from cueflow_rt.runtime.rtc_fields import rtc_request
 from cueflow_rt.runtime.scheduler import (
     RTC_METHODS,
@@ -481,7 +486,8 @@ def markdown(report: dict[str, object]) -> str:
         f"{report['episodes']} episodes per cell, inference {report['infer_ms']} ms assumed "
         f"({report.get('guided_infer_ms', report['infer_ms'])} ms for guided), "
         f"H = {report['horizon']}, {report.get('flow_steps', 'default')} flow steps, "
-        f"noise scale {report.get('noise_scale', 1.0)}.",
+        f"noise scale {report.get('noise_scale', 1.0)}, "
+        f"{report.get('chunk_samples', 1)} noise draw(s) per chunk.",
         "",
         "| mode | round trip ms | delay steps | launch every | success | Wilson 95 % "
         "| underruns / episode | stale dropped / episode |",
@@ -533,6 +539,7 @@ def main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
+    add_chunk_samples_argument(parser)
     add_noise_seed_argument(parser)
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("runs/latency_success"))
@@ -553,7 +560,11 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     predictor = ChunkPredictor.from_checkpoints(
-        args.base, args.adapter, num_steps=args.flow_steps, noise_scale=args.noise_scale
+        args.base,
+        args.adapter,
+        num_steps=args.flow_steps,
+        noise_scale=args.noise_scale,
+        samples=args.chunk_samples,
     )
     c = predictor.base.config
     method = PredictorMethod(predictor, OfflineBackend() if args.adapter else None, args.noise_seed)
@@ -585,6 +596,7 @@ def main(argv: list[str] | None = None) -> int:
     report["base"], report["adapter"] = str(args.base), str(args.adapter) if args.adapter else None
     report["flow_steps"] = predictor.num_steps
     report["noise_scale"] = predictor.noise_scale
+    report["chunk_samples"] = predictor.samples
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
     table = markdown(report)

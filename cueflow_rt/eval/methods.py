@@ -36,7 +36,7 @@ from cueflow_rt.grounding.offline import OfflineBackend
 from cueflow_rt.grounding.system2 import NoCue, ground_instruction
 from cueflow_rt.grounding.transform import PolicyImageTransform
 from cueflow_rt.grounding.types import GroundingBackend
-from cueflow_rt.noise_scale import check_noise_scale
+from cueflow_rt.noise_scale import check_chunk_samples, check_noise_scale
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.sim.expert import PlanError, ScriptedExpert
 from cueflow_rt.sim.oracle import OracleBackend, bag_matches
@@ -207,6 +207,7 @@ class MethodSpec:
     strength: str = "constant"  # steering strength rule (eval.phase): "constant" or "phase"
     command_prompt: bool = False  # unsteered: the standardized command, not the raw instruction
     noise_scale: float = 1.0  # std of the noise a learned policy's chunk starts from
+    chunk_samples: int = 1  # noise draws a learned policy's chunk averages
 
     def __post_init__(self) -> None:
         kind = MethodKind(self.kind)
@@ -219,7 +220,9 @@ class MethodSpec:
         if self.command_prompt and (kind is not MethodKind.POLICY or self.adapter is not None):
             raise ValueError(f"{self.label}: only an unsteered base takes the command prompt")
         check_noise_scale(self.noise_scale)
-        if self.noise_scale != 1.0 and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
+        check_chunk_samples(self.chunk_samples)
+        samples_noise = self.noise_scale != 1.0 or self.chunk_samples != 1
+        if samples_noise and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
             raise ValueError(f"{self.label}: only a learned policy samples from noise")
         if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):
             raise ValueError(f"{self.label}: only a steered policy takes a strength rule")
@@ -253,12 +256,14 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
     if kind is MethodKind.VISUAL_PROMPT:
         style = read_style(spec.base)
         return VisualPromptMethod(
-            ChunkPredictor.from_checkpoints(spec.base, noise_scale=spec.noise_scale),
+            ChunkPredictor.from_checkpoints(
+                spec.base, noise_scale=spec.noise_scale, samples=spec.chunk_samples
+            ),
             OfflineBackend(),
             style,
         )
     predictor = ChunkPredictor.from_checkpoints(
-        spec.base, spec.adapter, noise_scale=spec.noise_scale
+        spec.base, spec.adapter, noise_scale=spec.noise_scale, samples=spec.chunk_samples
     )
     if spec.adapter is None:
         return PolicyMethod(predictor, command_prompt=spec.command_prompt)

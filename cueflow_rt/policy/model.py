@@ -40,6 +40,21 @@ class PrefixCache:
     def batch_size(self) -> int:
         return int(self.key_mask.shape[0])
 
+    def broadcast(self, batch: int) -> PrefixCache:
+        """A batch-of-one prefix shared by ``batch`` rows (views, no copy): several noise draws
+        of one observation encode it once."""
+        if batch == self.batch_size:
+            return self
+        if self.batch_size != 1:
+            raise ValueError(
+                f"only a batch-of-one prefix broadcasts, this one has {self.batch_size}"
+            )
+        return PrefixCache(
+            keys=tuple(k.expand(batch, *k.shape[1:]) for k in self.keys),
+            values=tuple(v.expand(batch, *v.shape[1:]) for v in self.values),
+            key_mask=self.key_mask.expand(batch, *self.key_mask.shape[1:]),
+        )
+
 
 STEM_NORM_GROUPS = 8
 

@@ -57,6 +57,21 @@ class Observation:
     def batch_size(self) -> int:
         return int(self.state.shape[0])
 
+    def repeat(self, batch: int) -> Observation:
+        """A batch-of-one observation as ``batch`` identical rows."""
+        if self.batch_size != 1:
+            raise ValueError(
+                f"only a batch-of-one observation repeats, this one has {self.batch_size}"
+            )
+        keep = None if self.visual_keep is None else self.visual_keep.repeat(batch, 1)
+        return Observation(
+            self.images.repeat(batch, *([1] * (self.images.dim() - 1))),
+            self.state.repeat(batch, 1),
+            self.tokens.repeat(batch, 1),
+            self.token_mask.repeat(batch, 1),
+            keep,
+        )
+
     def to(self, device: torch.device | str) -> Observation:
         keep = None if self.visual_keep is None else self.visual_keep.to(device)
         return Observation(

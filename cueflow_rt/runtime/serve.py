@@ -21,7 +21,7 @@ import os
 import sys
 from pathlib import Path
 
-from cueflow_rt.noise_scale import check_noise_scale
+from cueflow_rt.noise_scale import add_chunk_samples_argument, check_noise_scale
 from cueflow_rt.runtime.server import PolicyServer, ServerConfig, ServerConfigError, is_loopback
 
 log = logging.getLogger("cueflow.serve")
@@ -53,6 +53,7 @@ def serve_main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
+    add_chunk_samples_argument(parser)
     parser.add_argument(
         "--compile", action="store_true",
         help="compile the built-in base's action expert (torch.compile) before serving",
@@ -125,6 +126,7 @@ def _serve(args: argparse.Namespace, config: ServerConfig) -> int:
         num_steps=args.flow_steps,
         seed=args.seed,
         noise_scale=args.noise_scale,
+        samples=args.chunk_samples,
     )
     if args.compile:
         try:

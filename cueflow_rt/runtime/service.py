@@ -127,6 +127,7 @@ class CueSteeredPolicy:
                 "rtc_prefix_delays": list(self._config.rtc_prefix_delays),
                 "flow_steps": int(predictor.num_steps),  # Euler steps per chunk, as served
                 "noise_scale": float(predictor.noise_scale),  # std of each chunk's start noise
+                "chunk_samples": int(predictor.samples),  # noise draws each chunk averages
                 "compiled_expert": predictor.expert_is_compiled,
             },
         )

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from cueflow_rt.noise_scale import check_noise_scale
+from cueflow_rt.noise_scale import check_chunk_samples, check_noise_scale
 from cueflow_rt.policy.checkpoint import BASE_KIND, base_checkpoint_kind, load_base
 from cueflow_rt.policy.compiled import compile_expert, is_compiled, warm_up_expert
 from cueflow_rt.policy.config import BaseConfig
@@ -73,6 +73,7 @@ class ChunkPredictor:
         num_steps: int | None = None,
         seed: int = 0,
         noise_scale: float = 1.0,
+        samples: int = 1,
     ) -> None:
         self.base: ServedBase = base.eval()
         self.adapter = None if adapter is None else adapter.eval()
@@ -85,7 +86,9 @@ class ChunkPredictor:
             raise ValueError(f"num_steps must be at least 1, got {num_steps}")
         self.num_steps = base.config.num_steps if num_steps is None else num_steps
         check_noise_scale(noise_scale)
+        check_chunk_samples(samples)
         self.noise_scale = noise_scale
+        self.samples = samples
         self.seed = seed
         self.reset()
 
@@ -100,12 +103,14 @@ class ChunkPredictor:
         num_steps: int | None = None,
         seed: int = 0,
         noise_scale: float = 1.0,
+        samples: int = 1,
     ) -> ChunkPredictor:
         """``num_steps``: Euler steps per chunk (default: the base's); fewer make a chunk
         cheaper at some cost in accuracy, which only a closed-loop evaluation can tell.
         ``noise_scale``: the standard deviation of the noise a chunk starts from (1: the
         training prior; below 1, a colder sample nearer the mode; 0: the same chunk for the
-        same observation)."""
+        same observation). ``samples``: noise draws per chunk, integrated as one batch; the
+        chunk is their mean (1: one draw, as sampled)."""
         adapter = None if adapter_dir is None else load_adapter(adapter_dir, device)
         cue_grid = None if adapter is None else adapter.config.cue_grid
         base = load_served_base(base_dir, device, cue_grid)
@@ -116,6 +121,7 @@ class ChunkPredictor:
             num_steps=num_steps,
             seed=seed,
             noise_scale=noise_scale,
+            samples=samples,
         )
 
     @property
@@ -133,7 +139,8 @@ class ChunkPredictor:
         images = np.zeros((c.num_cameras, 3, c.image_size, c.image_size), np.uint8)
         cue = None if self.adapter is None else np.zeros(self.adapter.config.cue_grid, np.float32)
         obs, _ = self.model_inputs(images, np.zeros(c.state_dim, np.float32), "", cue)
-        return warm_up_expert(self.base, self.base.encode_prefix(obs))
+        prefix = self.base.encode_prefix(obs).broadcast(self.samples)
+        return warm_up_expert(self.base, prefix, batch=self.samples)
 
     def reset(self) -> None:
         """Re-seed the noise: the next chunks repeat those after construction."""
@@ -170,8 +177,8 @@ class ChunkPredictor:
         *,
         layout: ImageLayout = "chw",
     ) -> tuple[Observation, torch.Tensor | None]:
-        """The batch-of-one observation and cue the sampler takes; ValueError on bad shapes or a
-        steered predictor without a cue."""
+        """The batch-of-one observation and cue the sampler takes (it shares them among the
+        chunk's noise draws); ValueError on bad shapes or a steered predictor without a cue."""
         c = self.base.config
         img = torch.as_tensor(np.asarray(images, dtype=np.uint8))
         if layout == "hwc":
@@ -190,16 +197,20 @@ class ChunkPredictor:
         return obs, cue_t
 
     def next_noise(self) -> torch.Tensor:
-        """The next chunk's (1, H, D) noise from the seeded generator, on the model's device."""
+        """The next chunk's (samples, H, D) noise from the seeded generator, on the model's
+        device."""
         s = self.base.spec
-        noise = torch.randn(1, s.horizon, s.action_dim, generator=self._generator)
+        noise = torch.randn(self.samples, s.horizon, s.action_dim, generator=self._generator)
         if self.noise_scale != 1.0:
             noise = noise * self.noise_scale
         return noise.to(self.device)
 
     def to_raw(self, normalized: torch.Tensor) -> npt.NDArray[np.float32]:
-        """A sampled (1, H, D) chunk in the normalized space -> (H, D) float32 in raw units."""
+        """Sampled (samples, H, D) chunks in the normalized space -> their mean, (H, D) float32
+        in raw units. The mean of several draws is a lower-variance estimate of the chunk the
+        policy expects for this observation (docs/results/chunk_samples.md)."""
         with torch.no_grad():
-            actions = self.base.unnormalize_actions(normalized.to(self.device))
+            mean = normalized.to(self.device).mean(dim=0, keepdim=True)
+            actions = self.base.unnormalize_actions(mean)
         out: npt.NDArray[np.float32] = actions[0].cpu().numpy().astype(np.float32)
         return out

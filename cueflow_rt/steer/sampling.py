@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from cueflow_rt.integrate import F32Array, sample_chunk
+from cueflow_rt.policy.model import PrefixCache
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
 from cueflow_rt.policy.sampling import Integrator, flow_times, integrate_torch, per_chunk_strength
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
@@ -80,12 +81,15 @@ class SteeredSampler:
         if rtc is not None and committed is not None:
             raise ValueError("guided (rtc) and committed-prefix sampling are two modes; pick one")
         n = num_steps or self.policy.spec.num_steps
+        draws = noise.shape[0]
         with torch.no_grad():
-            prefix = self.policy.encode_prefix(obs)
+            prefix = self._prefix_for(obs, draws)
             context = None
             if self.adapter is not None:
                 if cue is None:
                     raise ValueError("a steered sampler needs a cue (use the zero cue for none)")
+                if cue.shape[0] == 1 and draws > 1:
+                    cue = cue.expand(draws, *cue.shape[1:])
                 context = self._context_for(self.adapter, cue, n)
             if rtc is not None:
                 return self._sample_guided(prefix, context, noise, n, options, rtc)
@@ -95,6 +99,19 @@ class SteeredSampler:
             if self.integrator == "torch":
                 return self._sample_torch(prefix, context, noise, n, options, step)
             return self._sample_rust(prefix, context, noise, n, options, step)
+
+    def _prefix_for(self, obs: Observation, draws: int) -> object:
+        """The prefix for ``draws`` rows of noise: one batch-of-one observation is encoded once
+        and shared (a ``PrefixCache``), or encoded as repeated rows (a policy whose prefix does
+        not broadcast)."""
+        if obs.batch_size == draws:
+            return self.policy.encode_prefix(obs)
+        if obs.batch_size != 1:
+            raise ValueError(f"{obs.batch_size} observations for {draws} rows of noise")
+        prefix = self.policy.encode_prefix(obs)
+        if isinstance(prefix, PrefixCache):
+            return prefix.broadcast(draws)
+        return self.policy.encode_prefix(obs.repeat(draws))
 
     def _plain_step(
         self, prefix: object, x: torch.Tensor, tau: float
