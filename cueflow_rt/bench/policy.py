@@ -182,7 +182,7 @@ def run(
         "loop steered (torch, prefix+cue cached)": loop_only(True),
     }
     if compiled:
-        variants |= _compiled_variants(base, adapter, obs, cue, noise, num_steps)
+        variants |= _compiled_variants(base, adapter, obs, cue, noise, num_steps, chunk_samples)
     for k in chunk_samples:
         variants[_draws_name(k)] = _draws_variant(steered_rust, obs, cue, num_steps, k)
     names = list(variants)
@@ -257,7 +257,13 @@ def run(
 
 
 def _compiled_variants(
-    base: Any, adapter: Any, obs: Any, cue: Any, noise: Any, num_steps: int
+    base: Any,
+    adapter: Any,
+    obs: Any,
+    cue: Any,
+    noise: Any,
+    num_steps: int,
+    chunk_samples: tuple[int, ...] = (),
 ) -> dict[str, Callable[[], object]]:
     """The plain and steered chunk on a copy of the base whose action expert is compiled
     (``policy.compiled``), its graphs made before timing starts."""
@@ -268,15 +274,21 @@ def _compiled_variants(
 
     twin = copy.deepcopy(base)
     compile_expert(twin)
-    warm_up_expert(twin, twin.encode_prefix(obs))
+    prefix = twin.encode_prefix(obs)
+    warm_up_expert(twin, prefix)
     plain = SteeredSampler(twin, None, "rust")
     steered = SteeredSampler(twin, adapter, "rust")
+    draws: dict[str, Callable[[], object]] = {}
+    for k in chunk_samples:
+        warm_up_expert(twin, prefix.broadcast(k), batch=k)
+        name = _draws_name(k).replace(" (rust)", ", compiled expert (rust)")
+        draws[name] = _draws_variant(steered, obs, cue, num_steps, k)
     return {
         "chunk unsteered, compiled expert (rust)": lambda: plain.sample(
             obs, None, noise, num_steps
         ),
         "chunk steered, compiled expert (rust)": lambda: steered.sample(obs, cue, noise, num_steps),
-    }
+    } | draws
 
 
 def _draws_name(k: int) -> str:
