@@ -269,9 +269,15 @@ def _compiled_variants(
     (``policy.compiled``), its graphs made before timing starts."""
     import copy
 
+    import torch._dynamo
+
     from cueflow_rt.policy.compiled import compile_expert, warm_up_expert
     from cueflow_rt.steer import SteeredSampler
 
+    # Three graphs per batch size (plain, per-position, gradient): raise dynamo's limit so that
+    # no timed variant falls back to the eager expert.
+    limit = torch._dynamo.config.recompile_limit
+    torch._dynamo.config.recompile_limit = max(limit, 3 * (1 + len(chunk_samples)))
     twin = copy.deepcopy(base)
     compile_expert(twin)
     prefix = twin.encode_prefix(obs)
