@@ -1,4 +1,5 @@
-"""The compiled action expert serves the chunks the eager one does, in every sampling path."""
+"""The compiled action expert serves the chunks the eager one does, in every sampling path, with
+one noise draw per chunk or several."""
 
 from __future__ import annotations
 
@@ -17,14 +18,14 @@ from cueflow_rt.steer.predictor import ChunkPredictor
 from cueflow_rt.steer.rtc_predict import predict_rtc
 
 
-def _predictor() -> ChunkPredictor:
+def _predictor(samples: int = 1) -> ChunkPredictor:
     torch.manual_seed(0)
     # declared trained with committed prefixes, so both real-time chunking paths serve
     base = CueflowVLA(dataclasses.replace(tiny_base_config(), rtc_prefix_delays=(1.0, 1.0, 1.0)))
     adapter = CueAdapter(AdapterConfig.for_policy(base.spec, base.config.cue_grid, "per_position"))
     with torch.no_grad():  # a non-zero head: the modulation does work
         adapter.film.out.weight.normal_(0.0, 0.05)
-    return ChunkPredictor(base, adapter, integrator="rust")
+    return ChunkPredictor(base, adapter, integrator="rust", samples=samples)
 
 
 def _inputs(predictor: ChunkPredictor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -50,8 +51,9 @@ def _chunks(predictor: ChunkPredictor) -> dict[str, np.ndarray]:
     return out
 
 
-def test_compiled_expert_gives_the_eager_chunks() -> None:
-    predictor = _predictor()
+@pytest.mark.parametrize("samples", [1, 3])  # 3: the draws share one broadcast prefix
+def test_compiled_expert_gives_the_eager_chunks(samples: int) -> None:
+    predictor = _predictor(samples)
     eager = _chunks(predictor)
     seconds = predictor.compile_expert()
     assert seconds > 0 and is_compiled(predictor.base)  # type: ignore[arg-type]
