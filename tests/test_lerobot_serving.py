@@ -148,6 +148,26 @@ def test_the_adapter_steers_a_lerobot_base(checkpoints: tuple[Path, Path]) -> No
     )
 
 
+def test_several_draws_per_chunk_on_a_lerobot_base(checkpoints: tuple[Path, Path]) -> None:
+    """Its prefix does not broadcast: the observation is encoded as repeated rows, and the chunk
+    is still the mean of the draws, each sampled alone."""
+    policy, adapter = checkpoints
+    many = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", adapter, seed=1, samples=3)
+    one = ChunkPredictor.from_checkpoints(f"lerobot:{policy}", adapter, seed=1)
+    cue = np.zeros(CUE_GRID, np.float32)
+    cue[2, 5] = 1.0
+    args = (views(1), np.zeros(7, np.float32), "pick up the bag", cue)
+    for _ in range(2):  # the second chunk takes the path the first one found
+        chunk = many.predict(*args)
+    many.reset()
+    many.next_noise()
+    noise = many.next_noise()
+    obs, cue_t = one.model_inputs(*args)
+    draws = [one.to_raw(one.sampler.sample(obs, cue_t, noise[i : i + 1], one.num_steps))
+             for i in range(3)]  # fmt: skip
+    np.testing.assert_allclose(chunk, np.mean(draws, axis=0), atol=1e-5)
+
+
 def test_real_time_chunking_on_a_lerobot_base(checkpoints: tuple[Path, Path]) -> None:
     """The leftover comes in the robot's 7 dims and is normalized and padded to the model's 8;
     guidance pulls the frozen steps towards it."""

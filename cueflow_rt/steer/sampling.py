@@ -63,6 +63,7 @@ class SteeredSampler:
         self.integrator = integrator
         self._context_key: object = None
         self._context: CueContext | None = None
+        self._prefix_broadcasts: bool | None = None  # None: not yet known
 
     def sample(
         self,
@@ -101,16 +102,18 @@ class SteeredSampler:
             return self._sample_rust(prefix, context, noise, n, options, step)
 
     def _prefix_for(self, obs: Observation, draws: int) -> object:
-        """The prefix for ``draws`` rows of noise: one batch-of-one observation is encoded once
-        and shared (a ``PrefixCache``), or encoded as repeated rows (a policy whose prefix does
-        not broadcast)."""
+        """The prefix for ``draws`` rows of noise. A batch-of-one observation is encoded once and
+        shared when the policy's prefix broadcasts (a ``PrefixCache``); otherwise it is encoded
+        as ``draws`` repeated rows (what the first chunk finds out is remembered)."""
         if obs.batch_size == draws:
             return self.policy.encode_prefix(obs)
         if obs.batch_size != 1:
             raise ValueError(f"{obs.batch_size} observations for {draws} rows of noise")
-        prefix = self.policy.encode_prefix(obs)
-        if isinstance(prefix, PrefixCache):
-            return prefix.broadcast(draws)
+        if self._prefix_broadcasts is not False:
+            prefix = self.policy.encode_prefix(obs)
+            self._prefix_broadcasts = isinstance(prefix, PrefixCache)
+            if isinstance(prefix, PrefixCache):
+                return prefix.broadcast(draws)
         return self.policy.encode_prefix(obs.repeat(draws))
 
     def _plain_step(
