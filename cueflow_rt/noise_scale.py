@@ -1,7 +1,7 @@
 """The scale of the Gaussian noise a flow policy's chunk is integrated from and the number of
 draws a chunk averages, checked once for every entry point (the predictor, `cueflow serve`,
-`cueflow demo`, the evaluation commands), and the evaluation commands' seed of that noise. Free of torch, so that a command's ``--help``
-and its refusals answer at once."""
+`cueflow demo`, the evaluation commands), and the evaluation commands' seed of that noise.
+Free of torch, so that a command's ``--help`` and its refusals answer at once."""
 
 from __future__ import annotations
 
@@ -25,10 +25,9 @@ def chunk_samples_arg(text: str) -> int:
     """The argparse type of ``--chunk-samples``: an integer >= 1."""
     try:
         value = int(text)
+        check_chunk_samples(value)
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"an integer >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"an integer >= 1, got {text!r}") from None
     return value
 
 

@@ -287,8 +287,7 @@ def _compiled_variants(
     draws: dict[str, Callable[[], object]] = {}
     for k in chunk_samples:
         warm_up_expert(twin, prefix.broadcast(k), batch=k)
-        name = _draws_name(k).replace(" (rust)", ", compiled expert (rust)")
-        draws[name] = _draws_variant(steered, obs, cue, num_steps, k)
+        draws[_draws_name(k, compiled=True)] = _draws_variant(steered, obs, cue, num_steps, k)
     return {
         "chunk unsteered, compiled expert (rust)": lambda: plain.sample(
             obs, None, noise, num_steps
@@ -297,8 +296,9 @@ def _compiled_variants(
     } | draws
 
 
-def _draws_name(k: int) -> str:
-    return f"chunk steered, {k} draws averaged (rust)"
+def _draws_name(k: int, compiled: bool = False) -> str:
+    expert = ", compiled expert" if compiled else ""
+    return f"chunk steered, {k} draws averaged{expert} (rust)"
 
 
 def _draws_variant(
