@@ -114,12 +114,12 @@ class LanguageGroundingObjective:
         out: Path,
         resuming: bool,
     ) -> ObjectiveParts:
-        from cueflow_rt.policy.train import ObjectiveParts, augmented
+        from cueflow_rt.policy.train import ObjectiveParts, training_batch
 
         head, tap = head_for_run(model, out, resuming)
 
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-            batch = augmented(batch, config.augment, g)
+            batch = training_batch(batch, config, g)
             return language_grounding_loss(model, head, tap, tokenizer, batch, g, config,
                                            self.weight)  # fmt: skip
 

@@ -51,6 +51,7 @@ from cueflow_rt.policy.language_grounding import LanguageGroundingObjective, che
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.prompt_noise import check_prompt_noise
+from cueflow_rt.policy.state_noise import check_state_noise, noisy_state
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.weight_average import WeightAverageError, check_decay
 
@@ -93,7 +94,7 @@ class FlowObjective:
         resuming: bool,
     ) -> ObjectiveParts:
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-            batch = augmented(batch, config.augment, g)
+            batch = training_batch(batch, config, g)
             return base_flow_loss(
                 model,
                 tokenizer,
@@ -130,6 +131,7 @@ class BaseTrainConfig:
     prefix_drift: float = 0.0  # committed prefixes only: std of their per-step drift (flow.py)
     objective: BaseObjective = field(default_factory=FlowObjective)
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
+    state_noise: float = 0.0  # std (rad) of the noise on the joint-state input (state_noise.py)
 
 
 def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generator) -> Batch:
@@ -141,6 +143,12 @@ def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generat
     cue_patch = int(batch.images.shape[-1]) // max(int(batch.cue.shape[-1]), 1)
     images, cue = augment_images(batch.images, config, generator, batch.cue, cue_patch)
     return replace(batch, images=images, cue=batch.cue if cue is None else cue)
+
+
+def training_batch(batch: Batch, config: BaseTrainConfig, generator: torch.Generator) -> Batch:
+    """What a base objective trains on: the batch's images augmented, then its joint state
+    made noisy, as ``config`` says."""
+    return noisy_state(augmented(batch, config.augment, generator), config.state_noise, generator)
 
 
 def train_base(
@@ -369,6 +377,15 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         "SIGMA (normalized units), the free rows fading back to it (policy/flow.py); 0: clean",
     )
     add_augment_arguments(parser)
+    parser.add_argument(
+        "--state-noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="training augmentation: add Gaussian noise of std SIGMA (rad) to each sample's "
+        "joint-state input, the labels clean, so that the base reads the arm off the cameras "
+        "(policy/state_noise.py); 0: none",
+    )
     for option in options:
         option.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -413,6 +430,11 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
                                      "--channel-swap, --hue-rotation) applies to the flow "
                                      "objective only")  # fmt: skip
         check_prompt_noise(args.prompt_noise)
+        check_state_noise(args.state_noise)
+        if args.state_noise > 0 and not isinstance(
+            objective, FlowObjective | LanguageGroundingObjective
+        ):
+            raise AugmentConfigError("--state-noise applies to the flow objective only")
         check_prefix_drift_for(
             args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
         )
@@ -429,6 +451,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         prefix_drift=args.rtc_prefix_drift,
         objective=objective,
         augment=augment,
+        state_noise=args.state_noise,
     )
     try:
         train_base(

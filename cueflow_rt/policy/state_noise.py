@@ -1,0 +1,48 @@
+"""Training-time noise on the base's joint-state input: ``--state-noise SIGMA``.
+
+Why: late in the reach a base trained by behaviour cloning reads where to go from its joint
+state and stops looking at the cameras (the image-swap test, ``docs/eval.md``): the state of a
+demonstration step predicts the next target almost exactly, the pixels only roughly. Noise on
+the state input, with the labels left clean, makes the state a worse predictor of the target,
+so that the loss pays for reading the arm and the handle off the images (the copycat problem of
+behaviour cloning; Wen et al. 2020 add noise to the history for the same reason).
+
+Each sample's six joint angles get an independent Gaussian offset of std ``SIGMA`` radians; the
+gripper opening is left as it is (the jaws' state is not what the shortcut rides on). Draws
+come from the training loop's generator, so a resumed run draws the same. Serving never adds
+it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+
+from cueflow_rt.policy.data import Batch
+from cueflow_rt.policy.errors import AugmentConfigError
+
+JOINTS = 6  # the first six state entries are joint angles (rad); the seventh is the gripper
+
+
+def check_state_noise(sigma: float) -> None:
+    """AugmentConfigError unless ``sigma`` is a finite std in radians, below 0.5 (beyond it the
+    state says nothing and the base is better trained without it)."""
+    if not (math.isfinite(sigma) and 0.0 <= sigma < 0.5):
+        raise AugmentConfigError(f"--state-noise is a std in radians in [0, 0.5), got {sigma}")
+
+
+def noisy_state(batch: Batch, sigma: float, generator: torch.Generator) -> Batch:
+    """The batch with Gaussian noise of std ``sigma`` (rad) on each sample's joint angles; the
+    same batch, and no draws from the generator, when ``sigma`` is 0."""
+    if sigma == 0.0:
+        return batch
+    state = batch.state
+    joints = min(JOINTS, int(state.shape[-1]))
+    noise = torch.randn((state.shape[0], joints), generator=generator, dtype=torch.float32).to(
+        state.device
+    )
+    noisy = state.clone()
+    noisy[:, :joints] += sigma * noise
+    return replace(batch, state=noisy)
