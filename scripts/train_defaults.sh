@@ -179,6 +179,24 @@ if only hue; then
         "$TRAIN/adapter_hue" --hue-rotation 0.5
 fi
 
+if only state_noise; then
+    # The hue stage with noise on the joint-state input (docs/results/state_noise.md): the same
+    # 400-step pass from the views base with --state-noise 0.02 (rad), then the adapter recipe
+    # on that base with the hue stage's corpora and hue rotation:
+    # checkpoints/experiments/state_noise. STATE_NOISE sets the std (0.05 was measured too).
+    # Needs what STAGE=hue needs.
+    VIEWS_BASE=${VIEWS_BASE:-$TRAIN/base_views}
+    SIGMA=${STATE_NOISE:-0.02}
+    HUE_CORPORA=$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged
+    cueflow train base --init "$VIEWS_BASE" --dataset $DS:load_demo_datasets \
+        --dataset-arg roots="$HUE_CORPORA" --out "$TRAIN/base_state_noise_$SIGMA" --steps 400 \
+        --lr 5e-5 --warmup-steps 20 --generic-prompt-prob 0.3 --save-every 100 \
+        --threads "$THREADS" --seed 0 --hue-rotation 0.5 --state-noise "$SIGMA"
+    adapter_recipe "$TRAIN/base_state_noise_$SIGMA" \
+        "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged" \
+        "$TRAIN/adapter_state_noise_$SIGMA" --hue-rotation 0.5
+fi
+
 if only views_dagger; then
     # A DAgger round of the views pair (docs/results/steered_dagger.md, "A DAgger round of the
     # views pair", measured as a loss): it drives 120 viewpoint scenes and 120 tagged pretraining-generator scenes, the
