@@ -365,6 +365,8 @@ def test_train_base_runs_with_every_option_on(tmp_path: Path) -> None:
         ["--language-grounding", "-1"],
         ["--language-grounding", "0.5", "--visual-prompt"],
         ["--visual-prompt", "--random-shift", "2"],
+        ["--visual-prompt", "--state-noise", "0.02"],
+        ["--state-noise", "-0.1"],
     ],
 )
 def test_train_base_refuses_bad_or_unused_augmentation(

@@ -40,9 +40,9 @@ def noisy_state(batch: Batch, sigma: float, generator: torch.Generator) -> Batch
         return batch
     state = batch.state
     joints = min(JOINTS, int(state.shape[-1]))
-    noise = torch.randn((state.shape[0], joints), generator=generator, dtype=torch.float32).to(
-        state.device
-    )
+    shape = (int(state.shape[0]), joints)
+    # Drawn where the generator lives (a CUDA run's generator is on the GPU), as augment.py does.
+    noise = torch.randn(shape, generator=generator, device=generator.device).to(state.device)
     noisy = state.clone()
     noisy[:, :joints] += sigma * noise
     return replace(batch, state=noisy)

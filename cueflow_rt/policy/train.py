@@ -424,16 +424,15 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
                 raise AugmentConfigError("--language-grounding adds to the flow objective only")
             objective = LanguageGroundingObjective(args.language_grounding)
         augment = augment_from_args(args)
-        if augment.active and not isinstance(objective, FlowObjective | LanguageGroundingObjective):
-            # Another objective builds its own batches (the VP-VLA baseline draws on them).
+        # Another objective builds its own batches (the VP-VLA baseline draws on them).
+        own_batches = not isinstance(objective, FlowObjective | LanguageGroundingObjective)
+        if augment.active and own_batches:
             raise AugmentConfigError("image augmentation (--random-shift, --colour-jitter, "
                                      "--channel-swap, --hue-rotation) applies to the flow "
                                      "objective only")  # fmt: skip
         check_prompt_noise(args.prompt_noise)
         check_state_noise(args.state_noise)
-        if args.state_noise > 0 and not isinstance(
-            objective, FlowObjective | LanguageGroundingObjective
-        ):
+        if args.state_noise > 0 and own_batches:
             raise AugmentConfigError("--state-noise applies to the flow objective only")
         check_prefix_drift_for(
             args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
