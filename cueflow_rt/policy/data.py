@@ -49,6 +49,7 @@ class Batch:
     episode: torch.Tensor  # (B,) int64; unknown episodes get distinct negative ids
     instructions: tuple[str, ...]
     deploy_instructions: tuple[str | None, ...]
+    state_keep: torch.Tensor | None = None  # (B,) bool: rows whose state token is attended to
 
     @property
     def size(self) -> int:
@@ -61,7 +62,7 @@ class Batch:
         visual_keep: torch.Tensor | None = None,
     ) -> Observation:
         tokens, mask = tokenizer(list(instructions or self.instructions))
-        return Observation(self.images, self.state, tokens, mask, visual_keep)
+        return Observation(self.images, self.state, tokens, mask, visual_keep, self.state_keep)
 
     def to(self, device: torch.device | str) -> Batch:
         return Batch(
@@ -72,6 +73,7 @@ class Batch:
             self.episode.to(device),
             self.instructions,
             self.deploy_instructions,
+            None if self.state_keep is None else self.state_keep.to(device),
         )
 
 

@@ -161,7 +161,10 @@ class CueflowVLA(nn.Module):
         visual_keep = obs.visual_keep
         if visual_keep is None:
             visual_keep = torch.ones(b, c.num_visual_tokens, dtype=torch.bool, device=tokens.device)
-        state_keep = torch.ones(b, 1, dtype=torch.bool, device=tokens.device)
+        if obs.state_keep is None:
+            state_keep = torch.ones(b, 1, dtype=torch.bool, device=tokens.device)
+        else:
+            state_keep = obs.state_keep.to(device=tokens.device, dtype=torch.bool)[:, None]
         keep = torch.cat([visual_keep, obs.token_mask.to(torch.bool), state_keep], dim=1)
         key_mask = keep[:, None, None, :]
         for block in self.prefix_blocks:

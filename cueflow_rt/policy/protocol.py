@@ -44,7 +44,9 @@ class Observation:
     ``images`` (B, cameras, 3, S, S) uint8 in the policy's view (the transform that places the
     cue on the patch grid); ``state`` (B, state_dim) raw units; ``tokens``/``token_mask``
     (B, L) from the policy's tokenizer; ``visual_keep`` (B, visual tokens) bool or None: image
-    tokens to keep (adapter training masks some while the cue stays whole).
+    tokens to keep (adapter training masks some while the cue stays whole); ``state_keep`` (B,)
+    bool or None: whether each row's state token is attended to (base training drops some,
+    ``policy/state_noise.py``; serving never does).
     """
 
     images: torch.Tensor
@@ -52,6 +54,7 @@ class Observation:
     tokens: torch.Tensor
     token_mask: torch.Tensor
     visual_keep: torch.Tensor | None = None
+    state_keep: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -64,22 +67,26 @@ class Observation:
                 f"only a batch-of-one observation repeats, this one has {self.batch_size}"
             )
         keep = None if self.visual_keep is None else self.visual_keep.repeat(batch, 1)
+        state_keep = None if self.state_keep is None else self.state_keep.repeat(batch)
         return Observation(
             self.images.repeat(batch, *([1] * (self.images.dim() - 1))),
             self.state.repeat(batch, 1),
             self.tokens.repeat(batch, 1),
             self.token_mask.repeat(batch, 1),
             keep,
+            state_keep,
         )
 
     def to(self, device: torch.device | str) -> Observation:
         keep = None if self.visual_keep is None else self.visual_keep.to(device)
+        state_keep = None if self.state_keep is None else self.state_keep.to(device)
         return Observation(
             self.images.to(device),
             self.state.to(device),
             self.tokens.to(device),
             self.token_mask.to(device),
             keep,
+            state_keep,
         )
 
 

@@ -51,7 +51,12 @@ from cueflow_rt.policy.language_grounding import LanguageGroundingObjective, che
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.prompt_noise import check_prompt_noise
-from cueflow_rt.policy.state_noise import check_state_noise, noisy_state
+from cueflow_rt.policy.state_noise import (
+    check_state_dropout,
+    check_state_noise,
+    dropped_state,
+    noisy_state,
+)
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.weight_average import WeightAverageError, check_decay
 
@@ -132,6 +137,7 @@ class BaseTrainConfig:
     objective: BaseObjective = field(default_factory=FlowObjective)
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
     state_noise: float = 0.0  # std (rad) of the noise on the joint-state input (state_noise.py)
+    state_dropout: float = 0.0  # probability that a sample's state token is masked out
 
 
 def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generator) -> Batch:
@@ -147,8 +153,9 @@ def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generat
 
 def training_batch(batch: Batch, config: BaseTrainConfig, generator: torch.Generator) -> Batch:
     """What a base objective trains on: the batch's images augmented, then its joint state
-    made noisy, as ``config`` says."""
-    return noisy_state(augmented(batch, config.augment, generator), config.state_noise, generator)
+    made noisy and its state token dropped, as ``config`` says."""
+    batch = noisy_state(augmented(batch, config.augment, generator), config.state_noise, generator)
+    return dropped_state(batch, config.state_dropout, generator)
 
 
 def train_base(
@@ -386,6 +393,15 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         "joint-state input, the labels clean, so that the base reads the arm off the cameras "
         "(policy/state_noise.py); 0: none",
     )
+    parser.add_argument(
+        "--state-dropout",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="training augmentation: mask the state token out of the prefix for a fraction P "
+        "of the samples, so that they are acted on from the cameras alone "
+        "(policy/state_noise.py); 0: none",
+    )
     for option in options:
         option.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -434,6 +450,9 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         check_state_noise(args.state_noise)
         if args.state_noise > 0 and own_batches:
             raise AugmentConfigError("--state-noise applies to the flow objective only")
+        check_state_dropout(args.state_dropout)
+        if args.state_dropout > 0 and own_batches:
+            raise AugmentConfigError("--state-dropout applies to the flow objective only")
         check_prefix_drift_for(
             args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
         )
@@ -451,6 +470,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         objective=objective,
         augment=augment,
         state_noise=args.state_noise,
+        state_dropout=args.state_dropout,
     )
     try:
         train_base(

@@ -13,6 +13,9 @@ measured in the ablation table:
   the cue and actions of its nearest neighbour (robot state) with a different target.
 - ``visual_mask_prob``: drop each image token of the base's prefix with this probability; the
   cue is never masked.
+- ``state_noise``: Gaussian noise (rad) on each sample's joint-state input, the labels clean,
+  as in base training (``policy/state_noise.py``): the adapter then learns to steer from states
+  near a demonstration, which is where a closed-loop rollout is.
 - counterfactual demonstrations come from the dataset (the simulator writes them).
 
 ``--base lerobot:DIR`` (alias ``--policy``) steers a LeRobot flow policy instead of the
@@ -58,6 +61,7 @@ from cueflow_rt.policy.flow_loss import choose_instructions
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.loop import LoopConfig, run_loop
 from cueflow_rt.policy.protocol import FlowPolicy, Observation
+from cueflow_rt.policy.state_noise import check_state_noise, noisy_state
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.train import (
     add_augment_arguments,
@@ -97,6 +101,7 @@ class AdapterTrainConfig:
     # Random shift and colour jitter of the images (policy/augment.py), the cue shifted with the
     # third-person image so cue and pixels stay aligned; off by default.
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)
+    state_noise: float = 0.0  # std (rad) of the noise on the joint-state input (state_noise.py)
 
 
 def nearest_neighbour_swap(
@@ -192,7 +197,7 @@ def train_adapter(
     adapter.train()
 
     def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-        batch = augmented(batch, train_config.augment, g)
+        batch = noisy_state(augmented(batch, train_config.augment, g), train_config.state_noise, g)
         return adapter_batch_loss(
             base, adapter, tokenizer, batch, g, train_config, num_visual_tokens
         )
@@ -271,6 +276,15 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--visual-mask-prob", type=float, default=defaults.visual_mask_prob)
     add_augment_arguments(parser)
     parser.add_argument(
+        "--state-noise",
+        type=float,
+        default=defaults.state_noise,
+        metavar="SIGMA",
+        help="add Gaussian noise of std SIGMA (rad) to each sample's joint-state input, as "
+        "`cueflow train base --state-noise` does, so that the adapter learns to steer from the "
+        "states near a demonstration, not only on it (built-in bases; 0: none)",
+    )
+    parser.add_argument(
         "--allow-base-change",
         action="store_true",
         help="resume on a base whose weights differ from the one the adapter was trained on",
@@ -294,6 +308,10 @@ def _train_adapter_command(
     modulation: ModulationForm = args.modulation
     try:
         augment = augment_from_args(args)
+        check_state_noise(args.state_noise)
+        if args.state_noise > 0 and args.base.startswith(LEROBOT_PREFIX):
+            # A LeRobot policy's state need not start with six joint angles in radians.
+            raise AugmentConfigError("--state-noise applies to built-in bases only")
     except AugmentConfigError as error:
         if ranks.is_main:
             print(f"cueflow train adapter: {error}", file=sys.stderr)
@@ -311,6 +329,7 @@ def _train_adapter_command(
         swap_prob=args.swap_prob,
         visual_mask_prob=args.visual_mask_prob,
         augment=augment,
+        state_noise=args.state_noise,
     )
     base: TrainablePolicy
     tokenizer: TextTokenizer
