@@ -313,3 +313,95 @@ def test_the_server_declares_the_mode_its_base_was_trained_for() -> None:
     assert trained.action_spec.extras["rtc_prefix_delays"] == [1.0, 3.0]
     guided = CueSteeredPolicy(steered(tiny_base_config()), OfflineBackend())
     assert guided.action_spec.extras["rtc_mode"] == "guided"
+
+
+# ---- the adapter on a base trained with committed prefixes -------------------------------------
+
+
+def test_the_adapter_loss_feeds_the_base_a_clean_prefix_and_skips_it() -> None:
+    from cueflow_rt.steer.train import AdapterTrainConfig, adapter_batch_loss
+
+    torch.manual_seed(0)
+    model = CueflowVLA(tiny_base_config(rtc_prefix_delays=(0.0, 0.0, 1.0)))  # d = 2 always
+    c = model.config
+    adapter = CueAdapter(AdapterConfig.for_policy(model.spec, c.cue_grid, "per_position"))
+    tokenizer = WordTokenizer(c.vocab, c.max_tokens)
+    b = batch(c)
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+    original = model.step
+
+    def spy(prefix: Any, x: torch.Tensor, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        seen.append((x, tau))
+        return original(prefix, x, tau)
+
+    model.step = spy  # type: ignore[method-assign]
+    config = AdapterTrainConfig(prefix_delays=c.rtc_prefix_delays, generic_prompt_prob=0.0)
+
+    def loss_for(actions: torch.Tensor) -> torch.Tensor:
+        g = torch.Generator().manual_seed(3)
+        return adapter_batch_loss(model, adapter, tokenizer, replace(b, actions=actions), g,
+                                  config, c.num_visual_tokens)[0]  # fmt: skip
+
+    loss = loss_for(b.actions)
+    x, tau = seen[0]
+    torch.testing.assert_close(x[:, :2], model.normalize_actions(b.actions)[:, :2])
+    assert tau.shape == (3, c.horizon) and torch.all(tau[:, :2] == 0) and torch.all(tau[:, 2:] > 0)
+    plain = AdapterTrainConfig(generic_prompt_prob=0.0)
+    g = torch.Generator().manual_seed(3)
+    plain_loss = adapter_batch_loss(model, adapter, tokenizer, b, g, plain, c.num_visual_tokens)[0]
+    assert seen[-1][1].shape == (3,)  # without prefixes: one flow time per sample
+    assert not torch.isclose(loss, plain_loss)
+
+
+def test_the_adapter_flow_loss_leaves_the_committed_rows_out() -> None:
+    from cueflow_rt.steer.objective import LossWeights, adapter_objective
+
+    torch.manual_seed(0)
+    c = tiny_base_config()
+    spec = CueflowVLA(c).spec
+    adapter = CueAdapter(AdapterConfig.for_policy(spec, c.cue_grid, "per_position"))
+    for p in adapter.parameters():
+        p.data.normal_(0.0, 0.05)
+    h, dim = c.horizon, c.action_dim
+    velocity, target = torch.randn(3, h, dim), torch.randn(3, h, dim)
+    feature = torch.randn(3, h, spec.feature_dim)
+    committed = committed_positions(torch.tensor([2, 2, 2]), h)
+    flow_only = LossWeights(sp=0.0, res=0.0, reg=0.0)
+    cue = torch.rand(3, *c.cue_grid)
+
+    def flow(target: torch.Tensor) -> float:
+        _, metrics = adapter_objective(adapter, velocity=velocity, feature=feature,
+                                       tau=torch.full((3,), 0.5), target=target,
+                                       cue=cue, episode=None,
+                                       weights=flow_only, committed=committed)  # fmt: skip
+        return metrics["flow"]
+
+    moved_prefix, moved_free = target.clone(), target.clone()
+    moved_prefix[:, :2] += 5.0
+    moved_free[:, 2:] += 5.0
+    assert flow(moved_prefix) == pytest.approx(flow(target))
+    assert flow(moved_free) > flow(target) + 1.0
+
+
+def test_the_adapter_trainer_trains_on_committed_prefixes_of_a_base_that_has_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cueflow_rt import cli
+
+    run = ["--dataset", "synthetic:2", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1",
+           "--threads", "1"]  # fmt: skip
+    plain_base, rtc_base = tmp_path / "plain", tmp_path / "rtc"
+    assert cli.main(["train", "base", "--tiny", *run, "--out", str(plain_base)]) == 0
+    assert cli.main(["train", "base", "--tiny", *run, "--out", str(rtc_base),
+                     "--rtc-prefix-delays", "0,1,1"]) == 0  # fmt: skip
+    capsys.readouterr()
+    refused = ["train", "adapter", *run, "--base", str(plain_base), "--committed-prefixes"]
+    assert cli.main([*refused, "--out", str(tmp_path / "a0")]) == 2
+    assert "rtc_prefix_delays" in capsys.readouterr().err
+    adapter = ["train", "adapter", *run, "--base", str(rtc_base), "--seed", "0"]
+    assert cli.main([*adapter, "--out", str(tmp_path / "a1")]) == 0
+    assert cli.main([*adapter, "--out", str(tmp_path / "a2"), "--committed-prefixes"]) == 0
+    from cueflow_rt.steer.adapter import load_adapter
+
+    one, two = (load_adapter(tmp_path / n).state_dict() for n in ("a1", "a2"))
+    assert any(not torch.equal(one[k], two[k]) for k in one)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from cueflow_rt.policy.flow_loss import prefix_masked_mse
 from cueflow_rt.steer.adapter import CueAdapter, CueContext
 from cueflow_rt.steer.losses import (
     derangement,
@@ -55,10 +56,18 @@ def adapter_objective(
     contrastive: ContrastiveConfig = ContrastiveConfig(),
     generator: torch.Generator | None = None,
     diagnose: bool = True,
+    committed: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
+    """``committed`` (B, H) bool: positions given to the base as a clean prefix (training-time
+    real-time chunking). Sampling leaves them as they are and does not modulate them, so
+    L_flow leaves them out."""
     context = adapter.prepare(cue)
     gamma, beta = adapter.modulation(context, feature, tau)
-    l_flow = flow_loss(steered_velocity(velocity, gamma, beta), target)
+    steered = steered_velocity(velocity, gamma, beta)
+    if committed is None:
+        l_flow = flow_loss(steered, target)
+    else:
+        l_flow = prefix_masked_mse(steered, target, committed)
     l_reg = modulation_regularizer(gamma, beta)
     total = l_flow + weights.reg * l_reg
     metrics = {"flow": float(l_flow.detach()), "reg": float(l_reg.detach())}

@@ -16,6 +16,10 @@ measured in the ablation table:
 - ``state_noise``: Gaussian noise (rad) on each sample's joint-state input, the labels clean,
   as in base training (``policy/state_noise.py``): the adapter then learns to steer from states
   near a demonstration, which is where a closed-loop rollout is.
+- ``prefix_delays`` (``--committed-prefixes``): on a base trained with committed prefixes, each
+  sample's first d positions are given clean with flow time 0, d drawn from the base's delay
+  weights, and L_flow skips them: the features the adapter reads are then the ones the trained
+  real-time mode produces.
 - counterfactual demonstrations come from the dataset (the simulator writes them).
 
 ``--base lerobot:DIR`` (alias ``--policy``) steers a LeRobot flow policy instead of the
@@ -56,7 +60,14 @@ from cueflow_rt.policy.data import Batch, FlowSample
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
 from cueflow_rt.policy.errors import AugmentConfigError, DistributedTrainingError, ViewConfigError
-from cueflow_rt.policy.flow import noisy_actions, sample_training_tau, velocity_target
+from cueflow_rt.policy.flow import (
+    committed_positions,
+    noisy_actions,
+    prefix_flow_times,
+    sample_prefix_delays,
+    sample_training_tau,
+    velocity_target,
+)
 from cueflow_rt.policy.flow_loss import choose_instructions
 from cueflow_rt.policy.lerobot_flow import TextTokenizer
 from cueflow_rt.policy.loop import LoopConfig, run_loop
@@ -102,6 +113,9 @@ class AdapterTrainConfig:
     # third-person image so cue and pixels stay aligned; off by default.
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)
     state_noise: float = 0.0  # std (rad) of the noise on the joint-state input (state_noise.py)
+    # Weights of the committed-prefix delays d = 0, 1, ... (the base's rtc_prefix_delays); empty:
+    # every position is sampled, as plain sampling does.
+    prefix_delays: tuple[float, ...] = ()
 
 
 def nearest_neighbour_swap(
@@ -150,7 +164,13 @@ def adapter_batch_loss(
         a = base.normalize_actions(actions)
         noise = torch.randn(a.shape, generator=generator, device=a.device)
         tau = sample_training_tau(batch.size, generator, a.device)
-        velocity, feature = base.step(prefix, noisy_actions(a, noise, tau), tau)
+        committed = None
+        base_tau = tau
+        if config.prefix_delays:  # as the trained real-time mode samples: a clean prefix, tau 0
+            delays = sample_prefix_delays(batch.size, config.prefix_delays, generator, a.device)
+            committed = committed_positions(delays, a.shape[1])
+            base_tau = prefix_flow_times(tau, committed)
+        velocity, feature = base.step(prefix, noisy_actions(a, noise, base_tau), base_tau)
     return adapter_objective(
         adapter,
         velocity=velocity,
@@ -162,6 +182,7 @@ def adapter_batch_loss(
         weights=config.weights,
         contrastive=config.contrastive,
         generator=generator,
+        committed=committed,
     )
 
 
@@ -285,6 +306,13 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
         "states near a demonstration, not only on it (built-in bases; 0: none)",
     )
     parser.add_argument(
+        "--committed-prefixes",
+        action="store_true",
+        help="train as the trained real-time mode samples: each sample's first d positions "
+        "given clean, d drawn from the base's rtc_prefix_delays (a built-in base trained with "
+        "committed prefixes), and L_flow on the other positions",
+    )
+    parser.add_argument(
         "--allow-base-change",
         action="store_true",
         help="resume on a base whose weights differ from the one the adapter was trained on",
@@ -312,6 +340,8 @@ def _train_adapter_command(
         if args.state_noise > 0 and args.base.startswith(LEROBOT_PREFIX):
             # A LeRobot policy's state need not start with six joint angles in radians.
             raise AugmentConfigError("--state-noise applies to built-in bases only")
+        if args.committed_prefixes and args.base.startswith(LEROBOT_PREFIX):
+            raise AugmentConfigError("--committed-prefixes needs a built-in base trained with them")
     except AugmentConfigError as error:
         if ranks.is_main:
             print(f"cueflow train adapter: {error}", file=sys.stderr)
@@ -349,7 +379,14 @@ def _train_adapter_command(
         dataset = resolve_dataset(args.dataset, bc, parse_dataset_args(args.dataset_arg))
         try:
             check_dataset_views(dataset, bc)  # the cue must sit where the base sees the bag
-        except ViewConfigError as error:
+            if args.committed_prefixes:
+                if not bc.rtc_prefix_delays:
+                    raise AugmentConfigError(
+                        f"--committed-prefixes: {base_dir} was trained without committed "
+                        "prefixes (its config has no rtc_prefix_delays)"
+                    )
+                train_config = replace(train_config, prefix_delays=bc.rtc_prefix_delays)
+        except (ViewConfigError, AugmentConfigError) as error:
             if ranks.is_main:
                 print(f"cueflow train adapter: {error}", file=sys.stderr)
             return 2
