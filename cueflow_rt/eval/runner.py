@@ -39,6 +39,7 @@ from cueflow_rt.sim.record import Recorder, record_config_for
 from cueflow_rt.sim.scene import Scene, SceneConfig, Setting, Viewpoint
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.world import SimWorld
+from cueflow_rt.worker_exit import exit_with_parent
 
 RESULTS_FILE = "episodes.jsonl"
 
@@ -232,6 +233,7 @@ def _end_cut_line(path: Path) -> None:
 
 
 def _worker_init(threads: int) -> None:
+    exit_with_parent()  # a killed `cueflow eval` leaves no workers computing for nobody
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     torch.set_num_threads(threads)
 

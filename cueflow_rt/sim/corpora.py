@@ -46,6 +46,7 @@ from cueflow_rt.sim.scene import (
 )
 from cueflow_rt.sim.setup import CameraSetup, build_scene
 from cueflow_rt.sim.workspace import WORKSPACE_ROI
+from cueflow_rt.worker_exit import exit_with_parent
 
 CORPORA = ("pretrain", "finetune", "counterfactual")  # what `gen-data all` writes
 # The pretraining generator's scenes with every bag tagged (order numbers 1-3, setting III's
@@ -167,6 +168,7 @@ _WORKER: tuple[Recorder, CameraSetup] | None = None
 
 def _init_worker(config: RecordConfig) -> None:
     global _WORKER
+    exit_with_parent()  # a killed generation leaves no workers recording for nobody
     profile = load_arm_profile("piper")
     _WORKER = (Recorder(PiperKinematics(profile), profile, config), CameraSetup.from_profiles())
 
