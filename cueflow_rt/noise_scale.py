@@ -76,12 +76,12 @@ def add_noise_seed_argument(parser: argparse._ActionsContainer) -> None:  # a pa
     )
 
 
-def add_chunk_samples_argument(parser: argparse._ActionsContainer) -> None:
+def add_chunk_samples_argument(parser: argparse._ActionsContainer, default: int = 1) -> None:
     """``--chunk-samples K`` (default 1) of every command that samples a learned policy."""
     parser.add_argument(
         "--chunk-samples",
         type=chunk_samples_arg,
-        default=1,
+        default=default,
         metavar="K",
         help="noise draws per chunk, integrated as one batch; the chunk is their mean (1: one "
         "draw; see docs/results/chunk_samples.md)",

@@ -72,7 +72,7 @@ def test_the_execution_horizon_is_the_servers_or_half_the_horizon() -> None:
         check_server(dataclasses.replace(GOOD_ACTIONS, execution_horizon=17), GOOD_OBS, EMULATED)
 
 
-def test_auto_chunking_is_training_time_rtc_where_the_server_offers_it_else_async() -> None:
+def test_auto_chunking_is_training_time_rtc_where_the_server_offers_it_else_sync() -> None:
     trained = dataclasses.replace(
         GOOD_ACTIONS, extras={"rtc_mode": "trained", "rtc_modes": ["guided", "trained"]}
     )
@@ -80,7 +80,7 @@ def test_auto_chunking_is_training_time_rtc_where_the_server_offers_it_else_asyn
     plain = check_server(GOOD_ACTIONS, GOOD_OBS, EMULATED)  # declares nothing: guided only
     assert offers.rtc_modes == ("guided", "trained") and plain.rtc_modes == ("guided",)
     assert chunking_for("auto", None, offers) == (Mode.RTC, "trained")
-    assert chunking_for("auto", None, plain) == (Mode.ASYNC, None)
+    assert chunking_for("auto", None, plain) == (Mode.SYNC, None)
     assert chunking_for("sync", None, offers) == (Mode.SYNC, None)
     assert chunking_for("rtc", None, plain) == (Mode.RTC, None)  # the server's declared way
     assert chunking_for("auto", "guided", offers) == (Mode.RTC, "guided")

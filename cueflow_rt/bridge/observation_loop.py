@@ -18,8 +18,8 @@ every action step (the profile's 15 Hz). The first observation of a task carries
 instruction and the third-person camera's full frame, as the server's protocol wants
 (docs/runtime.md); System 2 grounds it once. ``LoopConfig.chunking`` picks the scheduler's mode
 against the server's contract (``server_check.chunking_for``; ``auto`` takes training-time
-real-time chunking where the server offers it); with real-time chunking, every observation also
-carries the scheduler's real-time-chunking fields once there is a plan.
+real-time chunking where the server offers it, else sync); with real-time chunking, every
+observation also carries the scheduler's real-time-chunking fields once there is a plan.
 
 Faults of the link: a reply later than ``request_timeout_s`` or a dropped connection makes the
 loop reconnect with bounded backoff (:class:`~cueflow_rt.bridge.policy_link.Backoff`);

@@ -83,7 +83,7 @@ def add_chunking_arguments(parser: argparse.ArgumentParser) -> None:
     take them (read back with :func:`chunking_choice`)."""
     parser.add_argument("--chunking", choices=CHUNKING, default="auto",
                         help="sync, async, rtc (real-time chunking), or auto: training-time RTC "
-                             "where the server offers it, else async (docs/bench.md)")  # fmt: skip
+                             "where the server offers it, else sync (docs/bench.md)")  # fmt: skip
     parser.add_argument("--rtc", action="store_true", help="the same as --chunking rtc")
     parser.add_argument("--rtc-method", choices=RTC_METHODS,
                         help="real-time chunking (implies --rtc) honoured this way (default: the "
@@ -110,7 +110,10 @@ def chunking_for(
     if rtc_method is not None:
         return Mode.RTC, rtc_method
     if choice == "auto":
-        return (Mode.RTC, "trained") if "trained" in contract.rtc_modes else (Mode.ASYNC, None)
+        # Measured under injected delay (docs/bench.md, docs/results/rtc_hue.md): a base trained
+        # with committed prefixes does best with them; any other does best holding for each
+        # chunk (sync), which kept its 0 ms success at 300 ms where the naive switch lost a third.
+        return (Mode.RTC, "trained") if "trained" in contract.rtc_modes else (Mode.SYNC, None)
     return Mode(choice), None
 
 

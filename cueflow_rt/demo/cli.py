@@ -12,10 +12,14 @@ cue on the first frame), ``trajectory.png`` (commanded vs measured joints), ``la
 (observation -> chunk round trips), ``strip.png`` (frames over the episode), ``video.mp4`` and
 ``result.json``.
 
-Seeds: the scene is ``--seed`` (default 12: setting III, three tagged bags, order numbers 1-3;
-chosen as a scene the shipped policy delivers, see the README for how often others are) of the
-setting the instruction names (order number: III; black/plastic: I; red/brown: II); the
-policy's noise generator is seeded with it too. The run itself is real time (threads on a shared
+The default pair is the best one measured in simulation (``checkpoints/experiments/state_noise``),
+sampled as it was measured: each chunk the mean of 4 noise draws (``--chunk-samples``) of std 0.75
+(``--noise-scale``), and chunking ``auto`` (sync for this base: it holds while a chunk is computed).
+
+Seeds: the scene is ``--seed`` of the setting the instruction names (order number: III;
+black/plastic: I; red/brown: II); the policy's noise generator is seeded with it too. The default,
+5402, is the first of ten seeds drawn at random for the README's measured rate, not a scene picked
+for being delivered. The run itself is real time (threads on a shared
 CPU), so two runs from the same seed see the same scene and noise but not bit-identical timing.
 
 Exit status: 0 when the instructed bag was delivered and the arm is back at its waiting pose;
@@ -56,9 +60,14 @@ from cueflow_rt.noise_scale import add_chunk_samples_argument, check_noise_scale
 from cueflow_rt.sim.video import write_video
 
 DEFAULT_INSTRUCTION = "Give me the bag with order number 2"
-DEFAULT_SEED = 12
-DEFAULT_BASE = Path("checkpoints/base")
-DEFAULT_ADAPTER = Path("checkpoints/adapter")
+# The first of `numpy.random.default_rng(20261223).integers(0, 10000, 10)`, the README's seeds.
+DEFAULT_SEED = 5402
+DEFAULT_PAIR = Path("checkpoints/experiments/state_noise")
+DEFAULT_BASE = DEFAULT_PAIR / "base"
+DEFAULT_ADAPTER = DEFAULT_PAIR / "adapter"
+# How the pair was sampled when it was measured (docs/results/chunk_samples.md, noise_scale.md).
+DEFAULT_NOISE_SCALE = 0.75
+DEFAULT_CHUNK_SAMPLES = 4
 # The in-process emulator shares the interpreter (and its GIL) with rendering and inference:
 # its feedback can pause for longer than the real arm's 50 ms watchdog allows. The demo's profile
 # gives it 250 ms; the real arm's profile is untouched.
@@ -81,8 +90,8 @@ class DemoOptions:
     channel: str | None = None  # the virtual bus's channel (default: a fresh one)
     threads: int = 1
     flow_steps: int | None = None  # Euler steps per chunk; None: the base's
-    noise_scale: float = 1.0  # std of the noise each chunk starts from
-    chunk_samples: int = 1  # noise draws each chunk averages
+    noise_scale: float = DEFAULT_NOISE_SCALE  # std of the noise each chunk starts from
+    chunk_samples: int = DEFAULT_CHUNK_SAMPLES  # noise draws each chunk averages
     video: bool = True
     snapshot_every: int = 5  # observations between the frames kept for the strip and video
     feedback_timeout_s: float = DEMO_FEEDBACK_TIMEOUT_S
@@ -347,10 +356,10 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--noise-scale",
         type=float,
-        default=1.0,
+        default=DEFAULT_NOISE_SCALE,
         help="std of the noise a chunk starts from (1: the training prior; 0.5: colder)",
     )
-    add_chunk_samples_argument(p)
+    add_chunk_samples_argument(p, default=DEFAULT_CHUNK_SAMPLES)
     p.add_argument("--no-video", action="store_true", help="skip video.mp4 (the strip stays)")
     add_chunking_arguments(p)
     args = p.parse_args(argv)
