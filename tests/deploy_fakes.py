@@ -184,14 +184,16 @@ class Harness:
 
 def harness(
     *,
-    chunking: str = "auto",
+    chunking: str = "async",
     time_limit: float = 60.0,
     backoff: Backoff | None = None,
     execution_horizon: int = 1,
     rtc_method: str | None = None,
     rtc_modes: tuple[str, ...] = ("guided",),
 ) -> Harness:
-    """A loop over the fakes; by default it asks every action step (``execution_horizon`` 1)."""
+    """A loop over the fakes; by default it asks every action step (``execution_horizon`` 1) and
+    keeps the arm moving while a request is out (``async``), the mode whose bookkeeping the
+    tests follow step by step; ``auto`` would pick sync on this guided-only server."""
     clock = FakeClock()
     arm = FakeArm()
     link = FakeLink(arm, clock)

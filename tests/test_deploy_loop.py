@@ -17,6 +17,7 @@ from cueflow_rt.bridge.errors import (
 )
 from cueflow_rt.bridge.observation_loop import LoopConfig, Phase
 from cueflow_rt.bridge.policy_link import Backoff
+from cueflow_rt.runtime.scheduler import Mode
 
 
 def phase(h: Harness) -> Phase:
@@ -121,12 +122,14 @@ def test_rtc_inputs_are_the_leftover_and_the_recent_delay() -> None:
 
 
 @pytest.mark.parametrize(
-    ("offered", "carries_rtc"), [(("guided", "trained"), True), (("guided",), False)]
+    ("offered", "carries_rtc", "mode"),
+    [(("guided", "trained"), True, Mode.RTC), (("guided",), False, Mode.SYNC)],
 )
 def test_auto_chunking_takes_training_time_rtc_only_where_the_server_offers_it(
-    offered: tuple[str, ...], carries_rtc: bool
+    offered: tuple[str, ...], carries_rtc: bool, mode: Mode
 ) -> None:
-    h = harness(rtc_modes=offered)
+    h = harness(chunking="auto", rtc_modes=offered)
+    assert h.loop.scheduler.config.mode is mode  # else sync: it held its success under delay
     h.loop.update()
     h.clock.t += 1 / 15
     h.arm.consume(1)
