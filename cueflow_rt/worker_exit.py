@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 
 POLL_S = 0.5  # how often the parent is checked; a re-parented worker idles at most this long
 
@@ -20,10 +21,9 @@ def exit_with_parent(poll_s: float = POLL_S) -> threading.Thread:
     parent = os.getppid()
 
     def watch() -> None:
-        stop = threading.Event()
-        while not stop.wait(poll_s):
-            if os.getppid() != parent:
-                os._exit(1)  # no cleanup: what the worker holds is the dead parent's business
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)  # no cleanup: what the worker holds is the dead parent's business
 
     thread = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
     thread.start()

@@ -104,6 +104,20 @@ def prefix_flow_times(tau: torch.Tensor, committed: torch.Tensor) -> torch.Tenso
     return tau[:, None].expand(committed.shape).masked_fill(committed, 0.0)
 
 
+def sample_committed_prefix(
+    tau: torch.Tensor,
+    weights: tuple[float, ...],
+    horizon: int,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One training sample of the trained real-time mode, for each of ``tau``'s (B,) rows: the
+    delays ``d`` drawn from ``weights`` (B,), the committed positions (B, H) and the per-position
+    flow times (B, H), 0 on the prefix. Base and adapter training both draw their prefixes here."""
+    delays = sample_prefix_delays(tau.shape[0], weights, generator, tau.device)
+    committed = committed_positions(delays, horizon)
+    return delays, committed, prefix_flow_times(tau, committed)
+
+
 def velocity_target(actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     """dx_tau / dtau = eps - a."""
     return noise - actions

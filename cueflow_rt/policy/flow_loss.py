@@ -12,11 +12,9 @@ import torch.nn.functional as F  # noqa: N812
 
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.flow import (
-    committed_positions,
     drifted_prefix_offsets,
     noisy_actions,
-    prefix_flow_times,
-    sample_prefix_delays,
+    sample_committed_prefix,
     sample_training_tau,
     velocity_target,
 )
@@ -74,12 +72,10 @@ def base_flow_loss(
         velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau), tau)
         loss = F.mse_loss(velocity, velocity_target(actions, noise))
         return loss, {"flow": float(loss.detach())}
-    delays = sample_prefix_delays(batch.size, weights, generator, actions.device)
-    committed = committed_positions(delays, actions.shape[1])
+    delays, committed, tau_bh = sample_committed_prefix(tau, weights, actions.shape[1], generator)
     if prefix_drift > 0:
         h, dim = actions.shape[1], actions.shape[2]
         actions = actions + drifted_prefix_offsets(delays, h, dim, prefix_drift, generator)
-    tau_bh = prefix_flow_times(tau, committed)
     velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau_bh), tau_bh)
     loss = prefix_masked_mse(velocity, velocity_target(actions, noise), committed)
     return loss, {"flow": float(loss.detach()), "prefix_delay": float(delays.float().mean())}

@@ -61,10 +61,8 @@ from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
 from cueflow_rt.policy.errors import AugmentConfigError, DistributedTrainingError, ViewConfigError
 from cueflow_rt.policy.flow import (
-    committed_positions,
     noisy_actions,
-    prefix_flow_times,
-    sample_prefix_delays,
+    sample_committed_prefix,
     sample_training_tau,
     velocity_target,
 )
@@ -167,9 +165,9 @@ def adapter_batch_loss(
         committed = None
         base_tau = tau
         if config.prefix_delays:  # as the trained real-time mode samples: a clean prefix, tau 0
-            delays = sample_prefix_delays(batch.size, config.prefix_delays, generator, a.device)
-            committed = committed_positions(delays, a.shape[1])
-            base_tau = prefix_flow_times(tau, committed)
+            _, committed, base_tau = sample_committed_prefix(
+                tau, config.prefix_delays, a.shape[1], generator
+            )
         velocity, feature = base.step(prefix, noisy_actions(a, noise, base_tau), base_tau)
     return adapter_objective(
         adapter,
