@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from cueflow_rt.policy.data import Batch
+from cueflow_rt.policy.errors import AugmentConfigError
 from cueflow_rt.steer import AdapterConfig, CueAdapter
 from cueflow_rt.steer.losses import (
     derangement,
@@ -86,6 +87,52 @@ def test_shift_negatives_follow_the_paper_rule() -> None:
                     if 0 <= r - dr < rows and 0 <= c - dc < cols:
                         want[r, c] = src[r - dr, c - dc]
             np.testing.assert_array_equal(neg[b, k].numpy(), want)
+
+
+def _centroid(cue: torch.Tensor) -> tuple[float, float]:
+    rr, cc = torch.meshgrid(
+        torch.arange(cue.shape[0], dtype=torch.float64),
+        torch.arange(cue.shape[1], dtype=torch.float64),
+        indexing="ij",
+    )
+    w = cue.double()
+    return float((w * rr).sum() / w.sum()), float((w * cc).sum() / w.sum())
+
+
+def test_sub_patch_shift_negatives_move_the_centroid_and_keep_the_peak() -> None:
+    # Far from the border a bilinear shift moves the centroid by exactly (dr, dc), and each
+    # negative is scaled back to the positive's peak, so peak height cannot give it away.
+    rows = cols = 16
+    cue = gaussian(rows, cols, 8, 7)[None]
+    magnitudes = (0.5, 1.5)
+    neg, valid = shift_negatives(cue, 64, torch.Generator().manual_seed(1), magnitudes)
+    assert valid.all()
+    r0, c0 = _centroid(cue[0])
+    seen = set()
+    for k in range(64):
+        assert float(neg[0, k].max()) == pytest.approx(float(cue.max()), abs=1e-6)
+        r, c = _centroid(neg[0, k])
+        dr, dc = round(r - r0, 4), round(c - c0, 4)
+        assert abs(dr) in magnitudes and abs(dc) in magnitudes
+        seen.add((dr, dc))
+    assert len(seen) == 16  # every signed pair drawn
+
+
+def test_sub_patch_shifts_keep_the_peak_on_the_grid() -> None:
+    # A peak on the last row can move up by 0.5 but not down: every negative stays on the grid.
+    cue = gaussian(16, 16, 15, 0)[None]
+    neg, valid = shift_negatives(cue, 32, torch.Generator().manual_seed(2), (0.5,))
+    assert valid.all()
+    for k in range(32):
+        r, c = _centroid(neg[0, k])
+        r0, c0 = _centroid(cue[0])
+        assert r < r0 and c > c0
+
+
+@pytest.mark.parametrize("magnitudes", [(), (0.0,), (-1.0,), (float("nan"),)])
+def test_shift_magnitudes_must_be_positive(magnitudes: tuple[float, ...]) -> None:
+    with pytest.raises(AugmentConfigError):
+        shift_negatives(gaussian(16, 16, 8, 8)[None], 4, None, magnitudes)
 
 
 def test_regularizer_and_steered_velocity() -> None:

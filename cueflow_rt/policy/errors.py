@@ -38,8 +38,9 @@ class ViewConfigError(PolicyInputError):
 
 
 class AugmentConfigError(PolicyInputError):
-    """Training-time image augmentation out of range: a negative shift or one of half the image
-    or more, a colour jitter outside [0, 1)."""
+    """Training-time augmentation out of range: a negative image shift or one of half the image
+    or more, a colour jitter outside [0, 1), a spatial-shift negative's magnitude that is not a
+    positive number of patches."""
 
 
 class PrefixDriftError(PolicyInputError):

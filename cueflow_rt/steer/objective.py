@@ -39,7 +39,7 @@ class LossWeights:
 class ContrastiveConfig:
     temperature: float = 0.1  # InfoNCE softmax temperature (not flow time)
     num_shift_negatives: int = 8  # K; the paper does not state it
-    shift_magnitudes: tuple[int, ...] = SHIFT_MAGNITUDES
+    shift_magnitudes: tuple[float, ...] = SHIFT_MAGNITUDES  # patches per axis
     mask_same_target: bool = True  # drop equal-cue / same-episode pairs from the negatives
 
 

@@ -85,6 +85,7 @@ from cueflow_rt.steer.adapter import CueAdapter, load_adapter, save_adapter
 from cueflow_rt.steer.config import AdapterConfig, ModulationForm
 from cueflow_rt.steer.losses import same_target_mask
 from cueflow_rt.steer.objective import ContrastiveConfig, LossWeights, adapter_objective
+from cueflow_rt.steer.shifts import check_shift_magnitudes
 
 BASE_REF = "base_ref.json"
 LEROBOT_PREFIX = "lerobot:"  # --base lerobot:DIR, --dataset lerobot:ROOT
@@ -289,6 +290,15 @@ def train_adapter_main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--shift-negatives", type=int, default=defaults.contrastive.num_shift_negatives
     )
+    parser.add_argument(
+        "--shift-magnitudes",
+        type=float,
+        nargs="+",
+        default=list(defaults.contrastive.shift_magnitudes),
+        metavar="PATCHES",
+        help="the signed shifts of each axis of a spatial-shift negative, in patches; fractions "
+        "are interpolated (default: the paper's 3 4 5 6 7)",
+    )
     parser.add_argument("--generic-prompt-prob", type=float, default=defaults.generic_prompt_prob)
     parser.add_argument("--generic-prompt", help="prompt for samples without a deploy_instruction")
     parser.add_argument("--swap-prob", type=float, default=defaults.swap_prob)
@@ -335,6 +345,7 @@ def _train_adapter_command(
     try:
         augment = augment_from_args(args)
         check_state_noise(args.state_noise)
+        check_shift_magnitudes(tuple(args.shift_magnitudes))
         if args.state_noise > 0 and args.base.startswith(LEROBOT_PREFIX):
             # A LeRobot policy's state need not start with six joint angles in radians.
             raise AugmentConfigError("--state-noise applies to built-in bases only")
@@ -351,6 +362,7 @@ def _train_adapter_command(
             defaults.contrastive,
             temperature=args.temperature,
             num_shift_negatives=args.shift_negatives,
+            shift_magnitudes=tuple(args.shift_magnitudes),
         ),
         generic_prompt_prob=args.generic_prompt_prob,
         generic_prompt=args.generic_prompt,
