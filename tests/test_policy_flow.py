@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from cueflow_rt.integrate import sample_chunk
+from cueflow_rt.policy.errors import FlowTimeConfigError
 from cueflow_rt.policy.flow import (
+    LOW_TAU_MAX,
     TAU_MIN,
     noisy_actions,
     sample_training_tau,
@@ -34,6 +36,29 @@ def test_training_tau_is_beta_1_5_1_weighted_toward_noise() -> None:
         sample_training_tau(8, torch.Generator().manual_seed(3)),
         sample_training_tau(8, torch.Generator().manual_seed(3)),
     )
+
+
+def test_a_low_noise_share_moves_that_share_of_flow_times_to_the_action_end() -> None:
+    n, share = 40_000, 0.3
+    plain = sample_training_tau(n, torch.Generator().manual_seed(5))
+    none = sample_training_tau(n, torch.Generator().manual_seed(5), low_share=0.0)
+    assert torch.equal(plain, none)  # share 0 takes no further draws
+    tau = sample_training_tau(n, torch.Generator().manual_seed(5), low_share=share)
+    assert float(tau.min()) >= TAU_MIN and float(tau.max()) <= 1.0
+    beta_low = ((LOW_TAU_MAX - TAU_MIN) / (1 - TAU_MIN)) ** 1.5  # Beta(1.5, 1)'s own mass there
+    want = share + (1 - share) * beta_low
+    assert abs(float((tau <= LOW_TAU_MAX).float().mean()) - want) < 0.01
+    # The moved draws are uniform on [TAU_MIN, LOW_TAU_MAX]: half of them below its middle.
+    moved = tau[tau != plain]
+    middle = (TAU_MIN + LOW_TAU_MAX) / 2
+    assert abs(float((moved < middle).float().mean()) - 0.5) < 0.02
+    assert abs(len(moved) / n - share) < 0.01
+
+
+@pytest.mark.parametrize("share", [-0.1, 1.01, float("nan")])
+def test_a_low_noise_share_outside_zero_one_is_refused(share: float) -> None:
+    with pytest.raises(FlowTimeConfigError, match="low-noise share"):
+        sample_training_tau(4, None, low_share=share)
 
 
 def test_noise_at_tau_one_and_target_points_from_actions_to_noise() -> None:

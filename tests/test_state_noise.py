@@ -1,6 +1,7 @@
 """Noise on the joint-state input in training (``--state-noise``, base and adapter): only the
 joints move, by the asked std, drawn from the loop's generator, and the trainers use it. State
-dropout (``--state-dropout``): the dropped rows' prefix no longer depends on the state."""
+dropout (``--state-dropout``): the dropped rows' prefix no longer depends on the state. The
+trainer's low-noise flow-time share (``--low-tau-share``) is checked the same way."""
 
 from __future__ import annotations
 
@@ -194,3 +195,19 @@ def test_the_adapter_trainer_trains_on_the_noisy_state(
     lerobot = [*TINY_RUN, "--base", "lerobot:" + str(base), "--out", str(tmp_path / "lr")]
     assert train_adapter_main([*lerobot, "--state-noise", "0.02"]) == 2
     assert "built-in bases only" in capsys.readouterr().err
+
+
+def test_the_trainer_draws_low_noise_flow_times_and_refuses_a_bad_share(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = [*TINY_RUN, "--tiny", "--out", str(tmp_path / "bad"), "--low-tau-share", "2"]
+    assert train_base_main(bad) == 2
+    assert "low-noise share" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    runs = {"plain": [], "zero": ["--low-tau-share", "0"], "low": ["--low-tau-share", "0.5"]}
+    for name, extra in runs.items():
+        argv = [*TINY_RUN, "--tiny", "--seed", "0", "--out", str(tmp_path / name), *extra]
+        assert train_base_main(argv) == 0
+    plain, zero, low = (_weights(tmp_path / name) for name in runs)
+    assert all(torch.equal(plain[k], zero[k]) for k in plain)
+    assert any(not torch.equal(plain[k], low[k]) for k in plain)

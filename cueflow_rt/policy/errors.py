@@ -43,6 +43,10 @@ class AugmentConfigError(PolicyInputError):
     positive number of patches."""
 
 
+class FlowTimeConfigError(PolicyInputError):
+    """A training flow-time distribution that is not one: a low-noise share outside [0, 1]."""
+
+
 class PrefixDriftError(PolicyInputError):
     """A drift of the committed prefixes in training that is negative or not finite, or one
     asked of a base trained without committed prefixes."""

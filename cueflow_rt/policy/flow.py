@@ -17,27 +17,47 @@ import math
 
 import torch
 
-from cueflow_rt.policy.errors import PrefixDriftError
+from cueflow_rt.policy.errors import FlowTimeConfigError, PrefixDriftError
 
 TAU_ALPHA = 1.5
 TAU_BETA = 1.0
 TAU_MIN = 0.001
+# The low-noise end that ``low_share`` adds samples to: the last two of ten Euler steps, where
+# the chunk's final centimetres are set and Beta(1.5, 1) puts 6 % of its mass.
+LOW_TAU_MAX = 0.2
 # Rows over which a drifted prefix's offset fades back to the demonstration.
 PREFIX_FADE_ROWS = 4
 
 
 def sample_training_tau(
-    batch: int, generator: torch.Generator | None = None, device: torch.device | str = "cpu"
+    batch: int,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+    low_share: float = 0.0,
 ) -> torch.Tensor:
     """(batch,) flow times for training, in the runtime convention (1 = noise).
 
     Drawn by inverting the Beta(1.5, 1) CDF F(u) = u**1.5 from a seeded uniform, so a
-    ``torch.Generator`` makes it reproducible (``torch.distributions.Beta`` takes none)."""
+    ``torch.Generator`` makes it reproducible (``torch.distributions.Beta`` takes none). With
+    ``low_share`` > 0 that share of the samples is drawn uniformly from [TAU_MIN, LOW_TAU_MAX]
+    instead; at 0 no further draws are taken, so the sequence is the plain one."""
     if TAU_BETA != 1.0:
         raise NotImplementedError("inverse-CDF sampling is exact only for Beta(alpha, 1)")
+    check_low_tau_share(low_share)
     u = torch.rand(batch, generator=generator, device=device)
     beta_draw = u ** (1.0 / TAU_ALPHA)
-    return TAU_MIN + (1.0 - TAU_MIN) * beta_draw
+    tau = TAU_MIN + (1.0 - TAU_MIN) * beta_draw
+    if low_share == 0.0:
+        return tau
+    pick = torch.rand(batch, generator=generator, device=device) < low_share
+    low = TAU_MIN + (LOW_TAU_MAX - TAU_MIN) * torch.rand(batch, generator=generator, device=device)
+    return torch.where(pick, low, tau)
+
+
+def check_low_tau_share(share: float) -> None:
+    """FlowTimeConfigError unless the low-noise share is a probability."""
+    if not (math.isfinite(share) and 0.0 <= share <= 1.0):
+        raise FlowTimeConfigError(f"the low-noise share must be in [0, 1], got {share}")
 
 
 def noisy_actions(actions: torch.Tensor, noise: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:

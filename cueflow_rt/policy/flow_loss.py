@@ -58,15 +58,18 @@ def base_flow_loss(
     generic_prompt: str | None = None,
     prompt_noise: float = 0.0,
     prefix_drift: float = 0.0,
+    low_tau_share: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """``prefix_drift`` (a base trained with committed prefixes): the std of the per-step drift
-    that :func:`drifted_prefix_offsets` puts on each sample's prefix; 0 keeps them clean."""
+    that :func:`drifted_prefix_offsets` puts on each sample's prefix; 0 keeps them clean.
+    ``low_tau_share``: the share of flow times drawn near the action end
+    (:func:`sample_training_tau`)."""
     instructions = choose_instructions(batch, generic_prompt_prob, generator, generic_prompt)
     instructions = with_prompt_noise(instructions, prompt_noise, generator)
     prefix = model.prefix(batch.observation(tokenizer, instructions))
     actions = model.normalize_actions(batch.actions)
     noise = torch.randn(actions.shape, generator=generator, device=actions.device)
-    tau = sample_training_tau(batch.size, generator, actions.device)
+    tau = sample_training_tau(batch.size, generator, actions.device, low_tau_share)
     weights = model.config.rtc_prefix_delays
     if not weights:
         velocity, _ = model.step(prefix, noisy_actions(actions, noise, tau), tau)

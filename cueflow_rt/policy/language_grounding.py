@@ -90,7 +90,7 @@ def language_grounding_loss(
     tap.memory = None
     flow, metrics = base_flow_loss(
         model, tokenizer, replace(batch, instructions=tuple(prompts)), generator,
-        prompt_noise=config.prompt_noise,
+        prompt_noise=config.prompt_noise, low_tau_share=config.low_tau_share,
     )  # fmt: skip
     if tap.memory is None:
         raise RuntimeError("the prefix tap saw no forward pass")

@@ -42,10 +42,11 @@ from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_g
 from cueflow_rt.policy.errors import (
     AugmentConfigError,
     DistributedTrainingError,
+    FlowTimeConfigError,
     PrefixDriftError,
     ViewConfigError,
 )
-from cueflow_rt.policy.flow import check_prefix_drift
+from cueflow_rt.policy.flow import check_low_tau_share, check_prefix_drift
 from cueflow_rt.policy.flow_loss import base_flow_loss
 from cueflow_rt.policy.language_grounding import LanguageGroundingObjective, check_grounding_weight
 from cueflow_rt.policy.loop import LoopConfig, StepLoss, run_loop
@@ -109,6 +110,7 @@ class FlowObjective:
                 config.generic_prompt,
                 config.prompt_noise,
                 config.prefix_drift,
+                config.low_tau_share,
             )
 
         def save(directory: Path) -> object:
@@ -138,6 +140,7 @@ class BaseTrainConfig:
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)  # off by default
     state_noise: float = 0.0  # std (rad) of the noise on the joint-state input (state_noise.py)
     state_dropout: float = 0.0  # probability that a sample's state token is masked out
+    low_tau_share: float = 0.0  # share of flow times drawn near the action end (flow.py)
 
 
 def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generator) -> Batch:
@@ -402,6 +405,14 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         "of the samples, so that they are acted on from the cameras alone "
         "(policy/state_noise.py); 0: none",
     )
+    parser.add_argument(
+        "--low-tau-share",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="draw a share P of the training flow times uniformly from the low-noise end "
+        "(tau <= 0.2, the last two Euler steps) instead of Beta(1.5, 1) (policy/flow.py); 0: none",
+    )
     for option in options:
         option.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -453,11 +464,14 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         check_state_dropout(args.state_dropout)
         if args.state_dropout > 0 and own_batches:
             raise AugmentConfigError("--state-dropout applies to the flow objective only")
+        check_low_tau_share(args.low_tau_share)
+        if args.low_tau_share > 0 and own_batches:
+            raise AugmentConfigError("--low-tau-share applies to the flow objective only")
         check_prefix_drift_for(
             args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
         )
         check_dataset_views(dataset, model_config)
-    except (AugmentConfigError, PrefixDriftError, ViewConfigError) as error:
+    except (AugmentConfigError, FlowTimeConfigError, PrefixDriftError, ViewConfigError) as error:
         if main_rank:
             print(f"cueflow train base: {error}", file=sys.stderr)
         return 2
@@ -471,6 +485,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         augment=augment,
         state_noise=args.state_noise,
         state_dropout=args.state_dropout,
+        low_tau_share=args.low_tau_share,
     )
     try:
         train_base(
