@@ -22,7 +22,8 @@ def check_chunk_samples(samples: int) -> None:
 
 
 def chunk_samples_arg(text: str) -> int:
-    """The argparse type of ``--chunk-samples``: an integer >= 1."""
+    """The argparse type of ``--chunk-samples`` and the evaluation's ``--flow-steps``: an
+    integer >= 1."""
     try:
         value = int(text)
         check_chunk_samples(value)

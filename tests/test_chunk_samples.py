@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from cueflow_rt.eval.cli import methods_from_args, parser
-from cueflow_rt.eval.methods import MethodSpec
+from cueflow_rt.eval.methods import MethodSpec, build_method
 from cueflow_rt.noise_scale import check_chunk_samples, chunk_samples_arg
 from cueflow_rt.policy import CueflowVLA, save_base, tiny_base_config
 from cueflow_rt.policy.synthetic import SyntheticFlowDataset
@@ -120,6 +120,27 @@ def test_the_evaluation_gives_the_draw_count_to_the_learned_rows_only() -> None:
         MethodSpec("expert", "expert", chunk_samples=4)
     with pytest.raises(SystemExit):
         parser().parse_args(["--base", "b", "--chunk-samples", "0"])
+
+
+def test_the_evaluation_gives_the_flow_steps_to_the_learned_rows_only(tmp_path: Path) -> None:
+    args = ["--base", "b", "--adapter", "a", "--expert", "--flow-steps", "20"]
+    specs = methods_from_args(parser().parse_args(args))
+    assert {s.label: s.flow_steps for s in specs} == {
+        "Base": 20,
+        "Ours": 20,
+        "expert (oracle)": None,
+    }
+    with pytest.raises(ValueError, match="learned policy"):
+        MethodSpec("expert", "expert", flow_steps=20)
+    with pytest.raises(ValueError, match="flow steps"):
+        MethodSpec("Base", "policy", "b", flow_steps=0)
+    with pytest.raises(SystemExit):
+        parser().parse_args(["--base", "b", "--flow-steps", "0"])
+    base, adapter, _ = _checkpoints(tmp_path)
+    steered = build_method(MethodSpec("Ours", "policy", str(base), str(adapter), flow_steps=3))
+    assert steered.predictor.num_steps == 3  # type: ignore[attr-defined]
+    plain = build_method(MethodSpec("Base", "policy", str(base)))
+    assert plain.predictor.num_steps == tiny_base_config().num_steps  # type: ignore[attr-defined]
 
 
 def test_the_draws_share_one_encoding_of_the_observation(tmp_path: Path) -> None:

@@ -34,6 +34,7 @@ from cueflow_rt.eval.runner import RunSettings, run_plan
 from cueflow_rt.noise_scale import (
     add_chunk_samples_argument,
     add_noise_seed_argument,
+    chunk_samples_arg,
     noise_scale_arg,
 )
 from cueflow_rt.sim.scene import Setting, Viewpoint
@@ -80,9 +81,13 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
         specs.append(MethodSpec(f"Ours [{label}]", policy, base, path, strength=strength))
     if args.expert:
         specs.append(MethodSpec(f"expert {ORACLE_TAG}", MethodKind.EXPERT.value))
-    if args.noise_scale != 1.0 or args.chunk_samples != 1:
+    if args.noise_scale != 1.0 or args.chunk_samples != 1 or args.flow_steps is not None:
         learned = (MethodKind.POLICY.value, MethodKind.VISUAL_PROMPT.value)
-        sampling = {"noise_scale": args.noise_scale, "chunk_samples": args.chunk_samples}
+        sampling = {
+            "noise_scale": args.noise_scale,
+            "chunk_samples": args.chunk_samples,
+            "flow_steps": args.flow_steps,
+        }
         specs = [replace(s, **sampling) if s.kind in learned else s for s in specs]
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
@@ -190,6 +195,13 @@ def parser() -> argparse.ArgumentParser:
         help="std of the noise the learned policies' chunks start from (1: the training prior)",
     )
     add_chunk_samples_argument(r)
+    r.add_argument(
+        "--flow-steps",
+        type=chunk_samples_arg,
+        default=None,
+        metavar="N",
+        help="Euler steps per chunk of the learned policies (default: each base's own, 10)",
+    )
     add_noise_seed_argument(r)
     r.add_argument("--workers", type=int, default=1, help="processes (same results as one)")
     r.add_argument("--threads", type=int, default=1, help="torch threads per process")

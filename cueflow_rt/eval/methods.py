@@ -208,6 +208,7 @@ class MethodSpec:
     command_prompt: bool = False  # unsteered: the standardized command, not the raw instruction
     noise_scale: float = 1.0  # std of the noise a learned policy's chunk starts from
     chunk_samples: int = 1  # noise draws a learned policy's chunk averages
+    flow_steps: int | None = None  # Euler steps per chunk of a learned policy; None: the base's
 
     def __post_init__(self) -> None:
         kind = MethodKind(self.kind)
@@ -221,7 +222,10 @@ class MethodSpec:
             raise ValueError(f"{self.label}: only an unsteered base takes the command prompt")
         check_noise_scale(self.noise_scale)
         check_chunk_samples(self.chunk_samples)
+        if self.flow_steps is not None and self.flow_steps < 1:
+            raise ValueError(f"{self.label}: flow steps must be at least 1, got {self.flow_steps}")
         samples_noise = self.noise_scale != 1.0 or self.chunk_samples != 1
+        samples_noise = samples_noise or self.flow_steps is not None
         if samples_noise and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
             raise ValueError(f"{self.label}: only a learned policy samples from noise")
         if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):
@@ -257,13 +261,20 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
         style = read_style(spec.base)
         return VisualPromptMethod(
             ChunkPredictor.from_checkpoints(
-                spec.base, noise_scale=spec.noise_scale, samples=spec.chunk_samples
+                spec.base,
+                num_steps=spec.flow_steps,
+                noise_scale=spec.noise_scale,
+                samples=spec.chunk_samples,
             ),
             OfflineBackend(),
             style,
         )
     predictor = ChunkPredictor.from_checkpoints(
-        spec.base, spec.adapter, noise_scale=spec.noise_scale, samples=spec.chunk_samples
+        spec.base,
+        spec.adapter,
+        num_steps=spec.flow_steps,
+        noise_scale=spec.noise_scale,
+        samples=spec.chunk_samples,
     )
     if spec.adapter is None:
         return PolicyMethod(predictor, command_prompt=spec.command_prompt)
