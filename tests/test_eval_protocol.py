@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cueflow_rt.eval import runner
-from cueflow_rt.eval.cli import methods_from_args, parser
+from cueflow_rt.eval.cli import eval_main, methods_from_args, parser
 from cueflow_rt.eval.episode import EpisodeRecord, EpisodeSpec, EvalTest
 from cueflow_rt.eval.methods import MethodSpec
 from cueflow_rt.eval.protocol import (
@@ -288,3 +288,18 @@ def test_reports_have_the_table_2_shape(tmp_path: Path) -> None:
     assert words["training"]["Base"]["I"]["successes"] == 4
     assert words["training"]["Ours"]["I"]["successes"] == 1
     assert "reactivity" in write_report(build_report(records, EvalTest.REACTIVITY), tmp_path / "r")
+
+
+def test_the_run_settings_are_written_beside_the_tables(tmp_path: Path) -> None:
+    base = Path(__file__).resolve().parents[1] / "checkpoints" / "base"
+    out = tmp_path / "run"
+    argv = ["--base", str(base), "--protocol", "random", "--episodes", "1", "--settings", "I"]
+    argv += ["--viewpoints", "training", "--max-steps", "8", "--flow-steps", "3"]
+    argv += ["--chunk-samples", "2", "--noise-scale", "0.5", "--out", str(out), "--no-progress"]
+    assert eval_main(argv) == 0
+    run = json.loads((out / "run.json").read_text())
+    (row,) = run["methods"]
+    assert row["base"] == str(base) and row["adapter"] is None
+    assert (row["flow_steps"], row["chunk_samples"], row["noise_scale"]) == (3, 2, 0.5)
+    assert run["run"]["max_steps"] == 8 and run["run"]["noise_seed"] is None
+    assert run["scenes"]["first_seed"] == 10_000 and run["scenes"]["settings"] == ["I"]

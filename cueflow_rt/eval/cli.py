@@ -22,7 +22,8 @@ An ablation row takes one as ``LABEL=ADAPTER:phase`` (``:constant`` or nothing: 
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
+import json
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from cueflow_rt.eval.episode import EvalTest
@@ -231,6 +232,24 @@ def _swap_test(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return 0
 
 
+def write_run_settings(
+    out: Path, methods: list[MethodSpec], settings: RunSettings, args: argparse.Namespace
+) -> None:
+    """run.json beside the tables: every row's checkpoints and sampling (noise scale, draws
+    and flow steps per chunk), the loop's settings and the scenes, so that a table says how it
+    was made. A resumed run rewrites it with the settings it finished under."""
+    scenes = {
+        "protocol": args.protocol,
+        "episodes": args.episodes,
+        "settings": list(args.settings),
+        "viewpoints": list(args.viewpoints),
+        "first_seed": args.first_seed,
+        "test": args.test,
+    }
+    data = {"methods": [asdict(m) for m in methods], "run": asdict(settings), "scenes": scenes}
+    (out / "run.json").write_text(json.dumps(data, indent=2) + "\n")
+
+
 def eval_main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
@@ -259,6 +278,10 @@ def eval_main(argv: list[str] | None = None) -> int:
         methods, plan, args.out, settings, workers=args.workers, progress=not args.no_progress
     )
     text = write_report(build_report(records, test), args.out)
+    write_run_settings(args.out, methods, settings, args)
     print(text)
-    print(f"\nwrote {args.out}/table.md, results.json, success.png (episodes.jsonl: per episode)")
+    print(
+        f"\nwrote {args.out}/table.md, results.json, success.png, run.json "
+        "(episodes.jsonl: per episode)"
+    )
     return 0

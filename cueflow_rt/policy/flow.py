@@ -23,7 +23,7 @@ TAU_ALPHA = 1.5
 TAU_BETA = 1.0
 TAU_MIN = 0.001
 # The low-noise end that ``low_share`` adds samples to: the last two of ten Euler steps, where
-# the chunk's final centimetres are set and Beta(1.5, 1) puts 6 % of its mass.
+# the chunk's final centimetres are set and Beta(1.5, 1) puts 9 % of its mass.
 LOW_TAU_MAX = 0.2
 # Rows over which a drifted prefix's offset fades back to the demonstration.
 PREFIX_FADE_ROWS = 4
