@@ -90,6 +90,12 @@ def methods_from_args(args: argparse.Namespace) -> list[MethodSpec]:
             "flow_steps": args.flow_steps,
         }
         specs = [replace(s, **sampling) if s.kind in learned else s for s in specs]
+    if args.ensemble:
+        members = tuple(parse_member(item) for item in args.ensemble)
+        steered = [s for s in specs if s.kind == policy and s.adapter is not None]
+        if not steered:
+            raise SystemExit("cueflow eval: --ensemble needs a steered row (--adapter, --ablation)")
+        specs = [replace(s, members=members) if s in steered else s for s in specs]
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
         # Records are keyed by label: two rows of one label would share (and skip) episodes.
@@ -103,6 +109,14 @@ def parse_base_row(item: str) -> tuple[str, str]:
     if not sep or not label or not path:
         raise SystemExit(f"cueflow eval: --base-row expects LABEL=CKPT, got {item!r}")
     return label, path
+
+
+def parse_member(item: str) -> tuple[str, str]:
+    """``BASE=ADAPTER`` -> (base checkpoint, adapter checkpoint) of an ensemble member."""
+    base, sep, adapter = item.partition("=")
+    if not sep or not base or not adapter:
+        raise SystemExit(f"cueflow eval: --ensemble expects BASE=ADAPTER, got {item!r}")
+    return base, adapter
 
 
 def parse_ablation(item: str) -> tuple[str, str, str]:
@@ -202,6 +216,14 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="Euler steps per chunk of the learned policies (default: each base's own, 10)",
+    )
+    r.add_argument(
+        "--ensemble",
+        action="append",
+        default=[],
+        metavar="BASE=ADAPTER",
+        help="average every steered row's chunks with this pair's, on the same observation and "
+        "cue (repeat for more members; steer/ensemble.py)",
     )
     add_noise_seed_argument(r)
     r.add_argument("--workers", type=int, default=1, help="processes (same results as one)")

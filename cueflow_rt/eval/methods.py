@@ -43,6 +43,7 @@ from cueflow_rt.sim.oracle import OracleBackend, bag_matches
 from cueflow_rt.sim.render import Renderer
 from cueflow_rt.sim.scene import Scene
 from cueflow_rt.steer.adapter import cue_config_for
+from cueflow_rt.steer.ensemble import EnsemblePredictor
 from cueflow_rt.steer.predictor import ChunkPredictor, ServedView
 
 ORACLE_TAG = "(oracle)"
@@ -51,7 +52,7 @@ ORACLE_TAG = "(oracle)"
 class PolicyMethod:
     def __init__(
         self,
-        predictor: ChunkPredictor,
+        predictor: ChunkPredictor | EnsemblePredictor,
         backend: GroundingBackend | None = None,
         *,
         oracle_renderer: Renderer | None = None,
@@ -209,6 +210,9 @@ class MethodSpec:
     noise_scale: float = 1.0  # std of the noise a learned policy's chunk starts from
     chunk_samples: int = 1  # noise draws a learned policy's chunk averages
     flow_steps: int | None = None  # Euler steps per chunk of a learned policy; None: the base's
+    # Further (base, adapter) pairs whose chunks a steered row averages with its own
+    # (steer/ensemble.py); empty: the row's pair alone.
+    members: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         kind = MethodKind(self.kind)
@@ -228,6 +232,8 @@ class MethodSpec:
         samples_noise = samples_noise or self.flow_steps is not None
         if samples_noise and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
             raise ValueError(f"{self.label}: only a learned policy samples from noise")
+        if self.members and (kind is not MethodKind.POLICY or self.adapter is None):
+            raise ValueError(f"{self.label}: only a steered policy averages with other pairs")
         if self.strength != "constant" and (kind is not MethodKind.POLICY or self.adapter is None):
             raise ValueError(f"{self.label}: only a steered policy takes a strength rule")
         if self.reads_ground_truth and ORACLE_TAG not in self.label:
@@ -269,13 +275,18 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
             OfflineBackend(),
             style,
         )
-    predictor = ChunkPredictor.from_checkpoints(
-        spec.base,
-        spec.adapter,
-        num_steps=spec.flow_steps,
-        noise_scale=spec.noise_scale,
-        samples=spec.chunk_samples,
-    )
+    pairs = [(spec.base, spec.adapter), *spec.members]
+    members = [
+        ChunkPredictor.from_checkpoints(
+            base,
+            adapter,
+            num_steps=spec.flow_steps,
+            noise_scale=spec.noise_scale,
+            samples=spec.chunk_samples,
+        )
+        for base, adapter in pairs
+    ]
+    predictor = members[0] if len(members) == 1 else EnsemblePredictor(members)
     if spec.adapter is None:
         return PolicyMethod(predictor, command_prompt=spec.command_prompt)
     strength = strength_rule(spec.strength)
