@@ -88,6 +88,8 @@ tune_dagger2() {
 # The shipped adapter's recipe (the `adapter` stage's defaults) on the frozen base $1, the
 # corpora $2 (comma-separated), into $3, with any further flags: the adapters of the experiment
 # stages below.
+# Flags after the third argument are appended, so they override the recipe's (argparse keeps
+# the last value of a repeated flag).
 adapter_recipe() {
     cueflow train adapter --base "$1" --dataset $DS:load_demo_datasets --dataset-arg roots="$2" \
         --out "$3" --steps 5000 --modulation per_position --generic-prompt-prob 0.5 \
@@ -183,18 +185,22 @@ if only state_noise; then
     # The hue stage with noise on the joint-state input (docs/results/state_noise.md): the same
     # 400-step pass from the views base with --state-noise 0.02 (rad), then the adapter recipe
     # on that base with the hue stage's corpora and hue rotation:
-    # checkpoints/experiments/state_noise. STATE_NOISE sets the std (0.05 was measured too).
+    # checkpoints/experiments/state_noise. STATE_NOISE sets the std (0.05 was measured too);
+    # SEED the seed of both steps (docs/results/precision.md measured 1: the recipe's spread).
     # Needs what STAGE=hue needs.
     VIEWS_BASE=${VIEWS_BASE:-$TRAIN/base_views}
     SIGMA=${STATE_NOISE:-0.02}
+    SEED=${SEED:-0}
+    NAME=$SIGMA
+    [[ $SEED == 0 ]] || NAME=${SIGMA}_seed$SEED
     HUE_CORPORA=$DATA/finetune,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged
     cueflow train base --init "$VIEWS_BASE" --dataset $DS:load_demo_datasets \
-        --dataset-arg roots="$HUE_CORPORA" --out "$TRAIN/base_state_noise_$SIGMA" --steps 400 \
+        --dataset-arg roots="$HUE_CORPORA" --out "$TRAIN/base_state_noise_$NAME" --steps 400 \
         --lr 5e-5 --warmup-steps 20 --generic-prompt-prob 0.3 --save-every 100 \
-        --threads "$THREADS" --seed 0 --hue-rotation 0.5 --state-noise "$SIGMA"
-    adapter_recipe "$TRAIN/base_state_noise_$SIGMA" \
+        --threads "$THREADS" --seed "$SEED" --hue-rotation 0.5 --state-noise "$SIGMA"
+    adapter_recipe "$TRAIN/base_state_noise_$NAME" \
         "$DATA/finetune,$DATA/counterfactual,$DATA/dagger_d2,$DATA/finetune_views,$DATA/pretrain_tagged" \
-        "$TRAIN/adapter_state_noise_$SIGMA" --hue-rotation 0.5
+        "$TRAIN/adapter_state_noise_$NAME" --hue-rotation 0.5 --seed "$SEED"
 fi
 
 if only views_dagger; then
