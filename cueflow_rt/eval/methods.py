@@ -228,8 +228,9 @@ class MethodSpec:
         check_chunk_samples(self.chunk_samples)
         if self.flow_steps is not None and self.flow_steps < 1:
             raise ValueError(f"{self.label}: flow steps must be at least 1, got {self.flow_steps}")
-        samples_noise = self.noise_scale != 1.0 or self.chunk_samples != 1
-        samples_noise = samples_noise or self.flow_steps is not None
+        samples_noise = (
+            self.noise_scale != 1.0 or self.chunk_samples != 1 or self.flow_steps is not None
+        )
         if samples_noise and kind not in (MethodKind.POLICY, MethodKind.VISUAL_PROMPT):
             raise ValueError(f"{self.label}: only a learned policy samples from noise")
         if self.members and (kind is not MethodKind.POLICY or self.adapter is None):
@@ -252,6 +253,17 @@ class MethodSpec:
         return default
 
 
+def _predictor(spec: MethodSpec, base: str, adapter: str | None = None) -> ChunkPredictor:
+    """A learned row's predictor for one (base, adapter) pair, sampled as the spec says."""
+    return ChunkPredictor.from_checkpoints(
+        base,
+        adapter,
+        num_steps=spec.flow_steps,
+        noise_scale=spec.noise_scale,
+        samples=spec.chunk_samples,
+    )
+
+
 def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
     """The method of a spec (a ``ChunkMethod``), loading its checkpoints."""
     kind = MethodKind(spec.kind)
@@ -265,27 +277,9 @@ def build_method(spec: MethodSpec, renderer: Renderer | None = None) -> object:
     assert spec.base is not None
     if kind is MethodKind.VISUAL_PROMPT:
         style = read_style(spec.base)
-        return VisualPromptMethod(
-            ChunkPredictor.from_checkpoints(
-                spec.base,
-                num_steps=spec.flow_steps,
-                noise_scale=spec.noise_scale,
-                samples=spec.chunk_samples,
-            ),
-            OfflineBackend(),
-            style,
-        )
+        return VisualPromptMethod(_predictor(spec, spec.base), OfflineBackend(), style)
     pairs = [(spec.base, spec.adapter), *spec.members]
-    members = [
-        ChunkPredictor.from_checkpoints(
-            base,
-            adapter,
-            num_steps=spec.flow_steps,
-            noise_scale=spec.noise_scale,
-            samples=spec.chunk_samples,
-        )
-        for base, adapter in pairs
-    ]
+    members = [_predictor(spec, base, adapter) for base, adapter in pairs]
     predictor = members[0] if len(members) == 1 else EnsemblePredictor(members)
     if spec.adapter is None:
         return PolicyMethod(predictor, command_prompt=spec.command_prompt)
