@@ -51,7 +51,7 @@ def test_the_chunk_is_the_mean_of_its_draws_each_sampled_alone(tmp_path: Path) -
     obs, cue = one.model_inputs(*args)
     rows = [one.sampler.sample(obs, cue, noise[i : i + 1], one.num_steps, SteerOptions())
             for i in range(4)]  # fmt: skip
-    alone = [one.to_raw(r) for r in rows]
+    alone = [one.to_raw(r, obs.state) for r in rows]
     np.testing.assert_allclose(chunk, np.mean(alone, axis=0), rtol=0, atol=1e-5)
     assert not np.allclose(alone[0], alone[1])  # the draws differ; their mean is not one of them
 

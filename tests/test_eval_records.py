@@ -114,4 +114,22 @@ def test_the_close_table_counts_closes_inside_both_grasp_limits() -> None:
         replace(base, first_close=None),  # never closed
     ]
     row = close_table(records).splitlines()[-1]
-    assert row == f"| {base.method} | {base.episode.cell} | 4 | 3 | 2.0 | 10 | 0.0 | 1 |"
+    assert row == f"| {base.method} | {base.episode.cell} | 4 | 3 | 2.0 | 10 | 0.0 | 1 | - | - |"
+    counted = [
+        replace(records[0], missed_closes=0, first_grasp="bag_black"),  # grasped at once
+        replace(records[1], missed_closes=1, first_grasp=None),  # missed, never again
+        replace(records[2], missed_closes=3, first_grasp="bag_black"),  # missed, retried, held
+        replace(records[3], missed_closes=0, first_grasp=None),
+    ]
+    row = close_table(counted).splitlines()[-1]
+    assert row.endswith("| 1 | 1 | 1 |")
+
+
+def test_missed_closes_read_back_and_a_broken_count_is_refused() -> None:
+    record = EpisodeRecord.from_json(_one() | {"missed_closes": 2})
+    assert record.missed_closes == 2 and record.to_json()["missed_closes"] == 2
+    assert EpisodeRecord.from_json(_one()).missed_closes is None  # older files: unknown
+    assert "missed_closes" not in EpisodeRecord.from_json(_one()).to_json()
+    for broken in (-1, 1.5, True, "2"):
+        with pytest.raises(RecordFormatError, match="missed_closes"):
+            EpisodeRecord.from_json(_one() | {"missed_closes": broken})

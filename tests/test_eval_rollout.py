@@ -3,6 +3,7 @@ the Wilson interval."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -39,6 +40,33 @@ def test_the_expert_succeeds_through_the_harness(recorder: Recorder) -> None:
         assert close is not None and 0 < close.step < result.steps
         assert close.distance_m < 0.03 and close.jaw_deg < 35.0
         assert abs(close.height_m) <= close.distance_m
+        assert result.missed_closes == 0  # its one close caught the bag
+
+
+class _ClapMethod:
+    """Holds the arm where it is and closes, opens, closes, ... the gripper, a chunk each."""
+
+    uses_images = False
+
+    def __init__(self) -> None:
+        self.chunks = 0
+
+    def begin(self, scene: Scene, first_frame: object, instruction: str,
+              cue_instruction: str | None = None) -> None:  # fmt: skip
+        return None
+
+    def chunk(self, images: np.ndarray, state: np.ndarray) -> np.ndarray:
+        rows = np.tile(state.astype(np.float32), (16, 1))
+        rows[:, 6] = 0.0 if self.chunks % 2 == 0 else 0.07
+        self.chunks += 1
+        return rows
+
+
+def test_closes_on_nothing_are_counted(recorder: Recorder) -> None:
+    result = run_episode(scene(0), _ClapMethod(), recorder, "give me the black bag", max_steps=48)
+    # Six chunks of eight steps: three closes, far above every handle, none catching a bag.
+    assert result.first_grasp is None and result.first_close is not None
+    assert result.missed_closes == 3
 
 
 def test_an_untrained_policy_runs_to_a_decided_outcome(recorder: Recorder) -> None:

@@ -163,8 +163,8 @@ def test_several_draws_per_chunk_on_a_lerobot_base(checkpoints: tuple[Path, Path
     many.next_noise()
     noise = many.next_noise()
     obs, cue_t = one.model_inputs(*args)
-    draws = [one.to_raw(one.sampler.sample(obs, cue_t, noise[i : i + 1], one.num_steps))
-             for i in range(3)]  # fmt: skip
+    draws = [one.to_raw(one.sampler.sample(obs, cue_t, noise[i : i + 1], one.num_steps),
+                        obs.state) for i in range(3)]  # fmt: skip
     np.testing.assert_allclose(chunk, np.mean(draws, axis=0), atol=1e-5)
 
 

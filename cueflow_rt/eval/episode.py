@@ -4,8 +4,8 @@ and the reports count it).
 
 Plain data only, no scene or model: the report reads records without loading the simulator.
 ``EpisodeRecord.to_json`` gives the results file's keys in the file's order, and ``from_json``
-reads a line back, a missing ``closest_other_m`` or ``first_close`` as null (some results files
-in ``docs/results`` do not record those figures).
+reads a line back, a missing ``closest_other_m``, ``first_close`` or ``missed_closes`` as null
+(some results files in ``docs/results`` do not record those figures).
 """
 
 from __future__ import annotations
@@ -129,6 +129,9 @@ class EpisodeRecord:
     moved: bool  # the reactivity test moved the instructed bag
     # None where the gripper never closed empty (or in files that predate the field).
     first_close: CloseEvent | None = None
+    # Closes that caught nothing (2 or more: it opened again and retried); None in files that
+    # predate the field.
+    missed_closes: int | None = None
 
     def to_json(self) -> dict[str, object]:
         """The results line's object (JSON has no infinity: a never-reached bag is null; with no
@@ -150,6 +153,8 @@ class EpisodeRecord:
         }
         if self.first_close is not None:
             line["first_close"] = self.first_close.to_dict()
+        if self.missed_closes is not None:
+            line["missed_closes"] = self.missed_closes
         return line
 
     @classmethod
@@ -175,6 +180,7 @@ class EpisodeRecord:
                 delivered=tuple(_check("delivered", bag, str) for bag in delivered),
                 moved=_check("moved", data["moved"], bool),
                 first_close=_first_close(data.get("first_close")),
+                missed_closes=_count("missed_closes", data.get("missed_closes")),
             )
         except KeyError as exc:
             raise RecordFormatError(f"a record without the field {exc}") from exc
@@ -195,6 +201,13 @@ def _number(name: str, value: object) -> float:
 
 def _first_close(value: object) -> CloseEvent | None:
     return None if value is None else CloseEvent.from_dict(value)
+
+
+def _count(name: str, value: object) -> int | None:
+    count = _optional(name, value, int)
+    if count is not None and count < 0:
+        raise RecordFormatError(f"{name}: a count cannot be negative, got {count}")
+    return count
 
 
 def _optional(name: str, value: object, kind: type[T]) -> T | None:

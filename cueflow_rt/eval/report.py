@@ -229,8 +229,9 @@ def close_table(records: Sequence[EpisodeRecord]) -> str:
     lines = [
         "first close with nothing held, against the instructed handle (medians)",
         "",
-        "| method | cell | episodes | closed | distance cm | jaw deg | height cm | inside 3 cm and 35 deg |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| method | cell | episodes | closed | distance cm | jaw deg | height cm | inside 3 cm and 35 deg "
+        "| missed, then closed again | missed, then grasped |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]  # fmt: skip
     for (method, cell), rs in _by_cell(records).items():
         closes = [r.first_close for r in rs if r.first_close is not None]
@@ -242,9 +243,24 @@ def close_table(records: Sequence[EpisodeRecord]) -> str:
         lines.append(
             f"| {method} | {cell} | {len(rs)} | {len(closes)} "
             f"| {_median_cm([c.distance_m for c in closes])} | {'-' if jaw is None else f'{jaw:.0f}'} "
-            f"| {_median_cm([c.height_m for c in closes])} | {inside} |"
+            f"| {_median_cm([c.height_m for c in closes])} | {inside} | {_retries(rs)} |"
         )  # fmt: skip
     return "\n".join(lines)
+
+
+def _retries(records: Sequence[EpisodeRecord]) -> str:
+    """The close table's last two cells: episodes whose gripper closed on nothing and then
+    closed again, and those that grasped a bag after such a miss ("-" where the records
+    predate ``missed_closes``)."""
+    counts = [r.missed_closes for r in records]
+    if any(c is None for c in counts):
+        return "- | -"
+    again = sum(r.missed_closes is not None and r.missed_closes >= 2 for r in records)
+    grasped = sum(
+        r.missed_closes is not None and r.missed_closes >= 1 and r.first_grasp is not None
+        for r in records
+    )
+    return f"{again} | {grasped}"
 
 
 @dataclass(frozen=True)

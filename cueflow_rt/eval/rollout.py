@@ -64,6 +64,8 @@ class EpisodeResult:
     # A policy that heads between two bags has both distances alike.
     closest_other_m: float = float("inf")
     first_close: CloseEvent | None = None  # the gripper's first close with nothing held
+    # Closes that caught nothing: two or more mean the policy opened again and retried.
+    missed_closes: int = 0
 
     @property
     def success(self) -> bool:
@@ -102,6 +104,7 @@ def run_episode(
     chunks, closest, closest_other = 0, float("inf"), float("inf")
     first_grasp: str | None = None
     first_close: CloseEvent | None = None
+    missed_closes = 0
     moved = False
 
     def result(outcome: Outcome) -> EpisodeResult:
@@ -117,6 +120,7 @@ def run_episode(
             moved,
             closest_other,
             first_close,
+            missed_closes,
         )
 
     # Scripted methods that never look at the views (``uses_images = False``) get a blank array
@@ -132,8 +136,11 @@ def run_episode(
         for action in actions[:execution_horizon]:
             was_open = _open_and_empty(world, recorder)
             done = world.step(action).done
-            if first_close is None and was_open and _closed(world, recorder):
+            closed_now = was_open and _closed(world, recorder)
+            if first_close is None and closed_now:
                 first_close = _close_event(scene, target, recorder, world)
+            if closed_now and world.world.attached_bag is None:
+                missed_closes += 1
             if first_grasp is None and world.world.attached_bag is not None:
                 first_grasp = world.world.attached_bag
             closest = min(closest, _distance_to_target(scene, target, recorder, world))

@@ -194,6 +194,7 @@ def make_record(method: MethodSpec, episode: EpisodeSpec, result: EpisodeResult)
         delivered=tuple(result.delivered),
         moved=result.moved,
         first_close=result.first_close,
+        missed_closes=result.missed_closes,
     )
 
 

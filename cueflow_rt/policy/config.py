@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from cueflow_rt.policy.action_frame import check_action_frame
 from cueflow_rt.policy.errors import ViewConfigError
 from cueflow_rt.policy.tokenizer import DEFAULT_VOCAB
 
@@ -72,9 +73,13 @@ class BaseConfig:
     third_person_roi: tuple[int, int, int, int] | None = None
     wrist_fit: str = "letterbox"  # "crop": fill the square, cut the sides (no padding)
     stem_group_norm: bool = False  # GroupNorm after each stem conv
+    # The chunk's frame (policy/action_frame.py): "absolute" joint targets, or "delta", the
+    # joints relative to the observation's state. Served chunks are absolute either way.
+    action_frame: str = "absolute"
 
     def __post_init__(self) -> None:
         self._check_views()
+        check_action_frame(self.action_frame)
         if self.image_size % self.cue_patch:
             raise ValueError("image_size must be a whole number of cue patches")
         if self.image_size % (1 << len(self.image_channels)):

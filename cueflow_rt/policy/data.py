@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from cueflow_rt.policy.action_frame import to_policy_frame
 from cueflow_rt.policy.protocol import Observation
 from cueflow_rt.policy.tokenizer import WordTokenizer
 
@@ -110,14 +111,19 @@ class NormalizationStats:
 
 
 def compute_normalization(
-    dataset: Dataset[FlowSample], max_samples: int = 4096, seed: int = 0
+    dataset: Dataset[FlowSample],
+    max_samples: int = 4096,
+    seed: int = 0,
+    action_frame: str = "absolute",
 ) -> NormalizationStats:
-    """Mean and std of actions (over samples and chunk positions) and of states, from up to
-    ``max_samples`` samples drawn without replacement (all of a small dataset)."""
+    """Mean and std of actions (over samples and chunk positions, in ``action_frame``:
+    ``policy/action_frame.py``) and of states, from up to ``max_samples`` samples drawn without
+    replacement (all of a small dataset)."""
     n = len(dataset)  # type: ignore[arg-type]
     order = np.random.default_rng(seed).permutation(n)[:max_samples]
-    actions = torch.cat([_tensor(dataset[int(i)]["actions"], torch.float32) for i in order])
+    chunks = torch.stack([_tensor(dataset[int(i)]["actions"], torch.float32) for i in order])
     states = torch.stack([_tensor(dataset[int(i)]["state"], torch.float32) for i in order])
+    actions = to_policy_frame(chunks, states, action_frame).flatten(0, 1)
     return NormalizationStats(
         actions.mean(0),
         actions.std(0, unbiased=False),

@@ -55,3 +55,9 @@ class PrefixDriftError(PolicyInputError):
 class ExpertCompileError(PolicyInputError):
     """A compiled action expert asked of a base that is not the built-in one (a LeRobot policy's
     model is not ours to compile)."""
+
+
+class ActionFrameError(PolicyInputError):
+    """An action frame the policy does not know, a delta-frame conversion without the state the
+    chunk is relative to, or a training option that leaves a delta frame nothing to be relative
+    to (the state token dropped)."""

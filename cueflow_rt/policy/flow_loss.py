@@ -67,7 +67,7 @@ def base_flow_loss(
     instructions = choose_instructions(batch, generic_prompt_prob, generator, generic_prompt)
     instructions = with_prompt_noise(instructions, prompt_noise, generator)
     prefix = model.prefix(batch.observation(tokenizer, instructions))
-    actions = model.normalize_actions(batch.actions)
+    actions = model.normalize_actions(batch.actions, batch.state)
     noise = torch.randn(actions.shape, generator=generator, device=actions.device)
     tau = sample_training_tau(batch.size, generator, actions.device, low_tau_share)
     weights = model.config.rtc_prefix_delays

@@ -136,10 +136,16 @@ class LeRobotBase(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.flow.step(prefix, x, tau)
 
-    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+    # LeRobot policies act in absolute targets (their own delta options live inside their
+    # processors), so the state the built-in delta frame needs is not used here.
+    def normalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.flow.normalize_actions(actions)
 
-    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+    def unnormalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.flow.unnormalize_actions(actions)
 
 

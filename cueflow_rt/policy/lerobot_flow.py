@@ -351,13 +351,18 @@ class LeRobotFlowPolicy:
 
     # ---- action space ----------------------------------------------------------------------
 
-    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        """Raw (B, H, real dims) -> the model's normalized, zero-padded (B, H, D)."""
+    def normalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Raw (B, H, real dims) -> the model's normalized, zero-padded (B, H, D); absolute
+        targets, so ``state`` is not used (the protocol's delta frame is the built-in base's)."""
         if self.actions is None:
             return _pad_last(actions.to(torch.float32), self._spec.action_dim)
         return self.actions.normalize(actions)
 
-    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+    def unnormalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
         real = self._spec.real_action_dim
         if self.actions is None:
             return actions[..., :real]

@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
+from cueflow_rt.policy.action_frame import to_absolute, to_policy_frame
 from cueflow_rt.policy.config import BaseConfig
 from cueflow_rt.policy.layers import EncoderBlock, ExpertBlock, sincos_embedding
 from cueflow_rt.policy.protocol import Observation, PolicySpec
@@ -209,11 +210,20 @@ class CueflowVLA(nn.Module):
             self.state_mean.copy_(state_mean)
             self.state_std.copy_(state_std.clamp_min(floor))
 
-    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return (actions - self.action_mean) / self.action_std
+    def normalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Absolute targets (B, H, D) -> the normalized space the flow runs in; ``state``
+        (B, state_dim, raw units) is the observation's, needed by a delta-frame base."""
+        frame = self.config.action_frame
+        return (to_policy_frame(actions, state, frame) - self.action_mean) / self.action_std
 
-    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return actions * self.action_std + self.action_mean
+    def unnormalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The inverse of :meth:`normalize_actions`: absolute targets in raw units."""
+        frame = self.config.action_frame
+        return to_absolute(actions * self.action_std + self.action_mean, state, frame)
 
     # ---- sizes -----------------------------------------------------------------------------
 

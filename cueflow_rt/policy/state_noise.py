@@ -26,10 +26,9 @@ from dataclasses import replace
 
 import torch
 
+from cueflow_rt.policy.action_frame import JOINTS
 from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.errors import AugmentConfigError
-
-JOINTS = 6  # the first six state entries are joint angles (rad); the seventh is the gripper
 
 
 def check_state_noise(sigma: float) -> None:

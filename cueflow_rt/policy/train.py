@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import torch
 from torch.utils.data import Dataset
 
+from cueflow_rt.policy.action_frame import ACTION_FRAMES
 from cueflow_rt.policy.augment import ImageAugmentConfig, augment_images
 from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, load_base, save_base
 from cueflow_rt.policy.config import (
@@ -40,6 +41,7 @@ from cueflow_rt.policy.data import Batch, FlowSample, compute_normalization
 from cueflow_rt.policy.datasets import parse_dataset_args, resolve_dataset
 from cueflow_rt.policy.distributed import current_ranks, on_main_rank, process_group
 from cueflow_rt.policy.errors import (
+    ActionFrameError,
     AugmentConfigError,
     DistributedTrainingError,
     FlowTimeConfigError,
@@ -174,11 +176,14 @@ def train_base(
     stop_after: int | None = None,
     rtc_prefix_delays: tuple[float, ...] | None = None,
     views: dict[str, Any] | None = None,
+    action_frame: str | None = None,
 ) -> CueflowVLA:
     """Train (or resume training) a base; the checkpoint in ``out_dir`` is kept up to date.
     ``rtc_prefix_delays`` (weights of d = 0, 1, ...) trains, or fine-tunes ``init``, with
     committed prefixes (training-time real-time chunking); the checkpoint records them.
-    ``views`` (``BaseConfig.view_options``) fine-tunes ``init`` into other views."""
+    ``views`` (``BaseConfig.view_options``) fine-tunes ``init`` into other views.
+    ``action_frame`` trains in that frame (``policy/action_frame.py``); fine-tuning ``init``
+    into another frame recomputes the action statistics in it."""
     out = Path(out_dir)
     # A kill mid-checkpoint: finish the write (or drop it) first, on rank 0 alone.
     on_main_rank(lambda: out.is_dir() and complete_interrupted_write(out), current_ranks())
@@ -187,10 +192,15 @@ def train_base(
         model = load_base(out, device)
     elif init is not None:
         model = load_base(init, device)
-        if renormalize:
+        moved = action_frame not in (None, model.config.action_frame)
+        if action_frame is not None and moved:
+            model.config = replace(model.config, action_frame=action_frame)
+        if renormalize or moved:
             _set_stats(model, dataset)
     else:
         torch.manual_seed(train_config.loop.seed)
+        if action_frame is not None:
+            model_config = replace(model_config, action_frame=action_frame)
         model = CueflowVLA(model_config).to(device)
         _set_stats(model, dataset)
     if rtc_prefix_delays is not None:
@@ -269,7 +279,7 @@ def check_dataset_views(dataset: Dataset[FlowSample], config: BaseConfig) -> Non
 
 
 def _set_stats(model: CueflowVLA, dataset: Dataset[FlowSample]) -> None:
-    s = compute_normalization(dataset)
+    s = compute_normalization(dataset, action_frame=model.config.action_frame)
     model.set_normalization(s.action_mean, s.action_std, s.state_mean, s.state_std)
 
 
@@ -406,6 +416,13 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         "(policy/state_noise.py); 0: none",
     )
     parser.add_argument(
+        "--action-frame",
+        choices=ACTION_FRAMES,
+        default=None,
+        help="the chunk's frame: absolute joint targets, or delta, the joints relative to the "
+        "observation's state (policy/action_frame.py); default: the --init base's, else absolute",
+    )
+    parser.add_argument(
         "--low-tau-share",
         type=float,
         default=0.0,
@@ -462,6 +479,10 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         if args.state_noise > 0 and own_batches:
             raise AugmentConfigError("--state-noise applies to the flow objective only")
         check_state_dropout(args.state_dropout)
+        frame = args.action_frame or model_config.action_frame
+        if args.state_dropout > 0 and frame == "delta":
+            raise ActionFrameError("--state-dropout hides the state a delta-frame chunk is "
+                                   "relative to: use one or the other")  # fmt: skip
         if args.state_dropout > 0 and own_batches:
             raise AugmentConfigError("--state-dropout applies to the flow objective only")
         check_low_tau_share(args.low_tau_share)
@@ -471,7 +492,13 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
             args.rtc_prefix_drift, args.rtc_prefix_delays or model_config.rtc_prefix_delays
         )
         check_dataset_views(dataset, model_config)
-    except (AugmentConfigError, FlowTimeConfigError, PrefixDriftError, ViewConfigError) as error:
+    except (
+        ActionFrameError,
+        AugmentConfigError,
+        FlowTimeConfigError,
+        PrefixDriftError,
+        ViewConfigError,
+    ) as error:
         if main_rank:
             print(f"cueflow train base: {error}", file=sys.stderr)
         return 2
@@ -499,6 +526,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
             device=device,
             rtc_prefix_delays=args.rtc_prefix_delays,
             views=model_config.view_options if args.init is not None else None,
+            action_frame=args.action_frame,
         )
     except KeyboardInterrupt:
         if main_rank:

@@ -166,7 +166,7 @@ class ChunkPredictor:
             mask=None if rtc_mask is None else torch.as_tensor(np.asarray(rtc_mask, np.float32)),
         )
         normalized = self.sampler.sample(obs, cue_t, self.next_noise(), self.num_steps, options)
-        return self.to_raw(normalized)
+        return self.to_raw(normalized, obs.state)
 
     def model_inputs(
         self,
@@ -205,12 +205,14 @@ class ChunkPredictor:
             noise = noise * self.noise_scale
         return noise.to(self.device)
 
-    def to_raw(self, normalized: torch.Tensor) -> npt.NDArray[np.float32]:
+    def to_raw(self, normalized: torch.Tensor, state: torch.Tensor) -> npt.NDArray[np.float32]:
         """Sampled (samples, H, D) chunks in the normalized space -> their mean, (H, D) float32
-        in raw units. The mean of several draws is a lower-variance estimate of the chunk the
-        policy expects for this observation (docs/results/chunk_samples.md)."""
+        absolute targets in raw units; ``state`` (1, state_dim) is the observation's (a
+        delta-frame base's chunk is relative to it). The mean of several draws is a
+        lower-variance estimate of the chunk the policy expects for this observation
+        (docs/results/chunk_samples.md)."""
         with torch.no_grad():
             mean = normalized.to(self.device).mean(dim=0, keepdim=True)
-            actions = self.base.unnormalize_actions(mean)
+            actions = self.base.unnormalize_actions(mean, state.to(self.device))
         out: npt.NDArray[np.float32] = actions[0].cpu().numpy().astype(np.float32)
         return out

@@ -108,7 +108,7 @@ def predict_rtc(
         raise RtcRequestError(str(error)) from error
     padded = torch.as_tensor(pad_leftover(real, c.horizon))[None].to(predictor.device)
     with torch.no_grad():
-        target = predictor.base.normalize_actions(padded)
+        target = predictor.base.normalize_actions(padded, obs.state)
     noise, options = predictor.next_noise(), SteerOptions(strength)
     if chosen == "trained":  # trained with committed prefixes: the leftover is the prefix
         # No longer a prefix than training drew: the queue drops the rows for steps already run.
@@ -119,4 +119,4 @@ def predict_rtc(
     else:
         rtc = RtcInputs(target, int(delay_steps), s, max_guidance)
         normalized = predictor.sampler.sample(obs, cue_t, noise, predictor.num_steps, options, rtc)
-    return predictor.to_raw(normalized)
+    return predictor.to_raw(normalized, obs.state)

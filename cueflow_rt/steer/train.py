@@ -94,7 +94,9 @@ LEROBOT_PREFIX = "lerobot:"  # --base lerobot:DIR, --dataset lerobot:ROOT
 class TrainablePolicy(FlowPolicy[Any], Protocol):
     """What adapter training needs beyond ``FlowPolicy``: the map into its action space."""
 
-    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor: ...
+    def normalize_actions(
+        self, actions: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -160,7 +162,7 @@ def adapter_batch_loss(
     obs = Observation(batch.images, batch.state, tokens.to(device), token_mask.to(device), keep)
     with torch.no_grad():
         prefix = base.encode_prefix(obs)
-        a = base.normalize_actions(actions)
+        a = base.normalize_actions(actions, batch.state)
         noise = torch.randn(a.shape, generator=generator, device=a.device)
         tau = sample_training_tau(batch.size, generator, a.device)
         committed = None
