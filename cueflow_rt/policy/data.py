@@ -51,6 +51,7 @@ class Batch:
     instructions: tuple[str, ...]
     deploy_instructions: tuple[str | None, ...]
     state_keep: torch.Tensor | None = None  # (B,) bool: rows whose state token is attended to
+    visual_keep: torch.Tensor | None = None  # (B, visual tokens) bool: image tokens attended to
 
     @property
     def size(self) -> int:
@@ -62,8 +63,10 @@ class Batch:
         instructions: Sequence[str] | None = None,
         visual_keep: torch.Tensor | None = None,
     ) -> Observation:
+        """The model's input; ``visual_keep`` given here overrides the batch's own."""
         tokens, mask = tokenizer(list(instructions or self.instructions))
-        return Observation(self.images, self.state, tokens, mask, visual_keep, self.state_keep)
+        keep = self.visual_keep if visual_keep is None else visual_keep
+        return Observation(self.images, self.state, tokens, mask, keep, self.state_keep)
 
     def to(self, device: torch.device | str) -> Batch:
         return Batch(
@@ -75,6 +78,7 @@ class Batch:
             self.instructions,
             self.deploy_instructions,
             None if self.state_keep is None else self.state_keep.to(device),
+            None if self.visual_keep is None else self.visual_keep.to(device),
         )
 
 

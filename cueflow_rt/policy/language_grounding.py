@@ -119,7 +119,7 @@ class LanguageGroundingObjective:
         head, tap = head_for_run(model, out, resuming)
 
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-            batch = training_batch(batch, config, g)
+            batch = training_batch(batch, config, g, model.config.image_tokens_per_camera)
             return language_grounding_loss(model, head, tap, tokenizer, batch, g, config,
                                            self.weight)  # fmt: skip
 

@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 
 from cueflow_rt.policy.action_frame import ACTION_FRAMES
 from cueflow_rt.policy.augment import ImageAugmentConfig, augment_images
+from cueflow_rt.policy.camera_dropout import check_third_person_dropout, dropped_third_person
 from cueflow_rt.policy.checkpoint import CONFIG, complete_interrupted_write, load_base, save_base
 from cueflow_rt.policy.config import (
     BaseConfig,
@@ -101,8 +102,10 @@ class FlowObjective:
         out: Path,
         resuming: bool,
     ) -> ObjectiveParts:
+        tokens = model.config.image_tokens_per_camera
+
         def loss_fn(batch: Batch, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-            batch = training_batch(batch, config, g)
+            batch = training_batch(batch, config, g, tokens)
             return base_flow_loss(
                 model,
                 tokenizer,
@@ -143,6 +146,7 @@ class BaseTrainConfig:
     state_noise: float = 0.0  # std (rad) of the noise on the joint-state input (state_noise.py)
     state_dropout: float = 0.0  # probability that a sample's state token is masked out
     low_tau_share: float = 0.0  # share of flow times drawn near the action end (flow.py)
+    third_person_dropout: float = 0.0  # probability that a sample's third-person view is masked
 
 
 def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generator) -> Batch:
@@ -156,11 +160,22 @@ def augmented(batch: Batch, config: ImageAugmentConfig, generator: torch.Generat
     return replace(batch, images=images, cue=batch.cue if cue is None else cue)
 
 
-def training_batch(batch: Batch, config: BaseTrainConfig, generator: torch.Generator) -> Batch:
+def training_batch(
+    batch: Batch,
+    config: BaseTrainConfig,
+    generator: torch.Generator,
+    tokens_per_camera: int | None = None,
+) -> Batch:
     """What a base objective trains on: the batch's images augmented, then its joint state
-    made noisy and its state token dropped, as ``config`` says."""
+    made noisy, its state token and third-person view dropped, as ``config`` says
+    (``tokens_per_camera``, the model's, is needed for the last one)."""
     batch = noisy_state(augmented(batch, config.augment, generator), config.state_noise, generator)
-    return dropped_state(batch, config.state_dropout, generator)
+    batch = dropped_state(batch, config.state_dropout, generator)
+    if config.third_person_dropout == 0.0:
+        return batch
+    if tokens_per_camera is None:
+        raise AugmentConfigError("--third-person-dropout needs the model's tokens per camera")
+    return dropped_third_person(batch, config.third_person_dropout, tokens_per_camera, generator)
 
 
 def train_base(
@@ -416,6 +431,15 @@ def train_base_main(argv: list[str] | None = None, options: Sequence[ObjectiveOp
         "(policy/state_noise.py); 0: none",
     )
     parser.add_argument(
+        "--third-person-dropout",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="training augmentation: mask the third-person camera's tokens out of the prefix "
+        "for a fraction P of the samples, so that they are acted on from the wrist view "
+        "(policy/camera_dropout.py); 0: none",
+    )
+    parser.add_argument(
         "--action-frame",
         choices=ACTION_FRAMES,
         default=None,
@@ -485,6 +509,9 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
                                    "relative to: use one or the other")  # fmt: skip
         if args.state_dropout > 0 and own_batches:
             raise AugmentConfigError("--state-dropout applies to the flow objective only")
+        check_third_person_dropout(args.third_person_dropout)
+        if args.third_person_dropout > 0 and own_batches:
+            raise AugmentConfigError("--third-person-dropout applies to the flow objective only")
         check_low_tau_share(args.low_tau_share)
         if args.low_tau_share > 0 and own_batches:
             raise AugmentConfigError("--low-tau-share applies to the flow objective only")
@@ -513,6 +540,7 @@ def _train_base_command(args: argparse.Namespace, objective: BaseObjective, devi
         state_noise=args.state_noise,
         state_dropout=args.state_dropout,
         low_tau_share=args.low_tau_share,
+        third_person_dropout=args.third_person_dropout,
     )
     try:
         train_base(
