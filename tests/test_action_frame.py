@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_runs import TINY_RUN
 
 from cueflow_rt.policy import CueflowVLA, save_base, tiny_base_config
 from cueflow_rt.policy.action_frame import JOINTS, check_action_frame, to_absolute, to_policy_frame
@@ -23,7 +24,6 @@ from cueflow_rt.steer.predictor import ChunkPredictor
 from cueflow_rt.steer.rtc_predict import predict_rtc
 
 torch.set_num_threads(1)
-TINY_RUN = ["--dataset", "synthetic:3", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
 
 
 def test_the_delta_frame_moves_the_joints_by_the_state_and_leaves_the_gripper() -> None:

@@ -10,28 +10,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_runs import TINY_RUN, random_batch, tiny_base_weights
 
 from cueflow_rt.policy.camera_dropout import check_third_person_dropout, dropped_third_person
 from cueflow_rt.policy.checkpoint import load_base
-from cueflow_rt.policy.data import Batch
 from cueflow_rt.policy.errors import AugmentConfigError
 from cueflow_rt.policy.model import CueflowVLA
 from cueflow_rt.policy.tokenizer import WordTokenizer
 from cueflow_rt.policy.train import BaseTrainConfig, train_base_main, training_batch
-
-TINY_RUN = ["--dataset", "synthetic:3", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
-
-
-def _batch(size: int = 4, image: int = 16) -> Batch:
-    return Batch(
-        images=torch.randint(0, 256, (size, 2, 3, image, image), dtype=torch.uint8),
-        state=torch.randn(size, 7),
-        actions=torch.randn(size, 8, 7),
-        cue=torch.rand(size, 4, 4),
-        episode=torch.arange(size),
-        instructions=("a",) * size,
-        deploy_instructions=(None,) * size,
-    )
 
 
 def _generator(seed: int = 0) -> torch.Generator:
@@ -39,7 +25,7 @@ def _generator(seed: int = 0) -> torch.Generator:
 
 
 def test_no_dropout_is_the_same_batch_and_no_draw() -> None:
-    batch, g = _batch(), _generator()
+    batch, g = random_batch(), _generator()
     before = g.get_state()
     assert dropped_third_person(batch, 0.0, 4, g) is batch
     assert training_batch(batch, BaseTrainConfig(), g) is batch
@@ -47,7 +33,7 @@ def test_no_dropout_is_the_same_batch_and_no_draw() -> None:
 
 
 def test_dropout_masks_the_third_person_tokens_of_the_asked_share_of_rows() -> None:
-    batch = _batch(4000)
+    batch = random_batch(4000)
     out = dropped_third_person(batch, 0.3, 4, _generator(3))
     assert out.visual_keep is not None and out.visual_keep.shape == (4000, 8)
     keep = out.visual_keep.view(4000, 2, 4)
@@ -67,7 +53,7 @@ def test_a_masked_third_person_view_does_not_reach_the_actions(tmp_path: Path) -
     model: CueflowVLA = load_base(tmp_path / "b")
     c = model.config
     tokenizer = WordTokenizer(c.vocab, c.max_tokens)
-    batch = _batch(2, c.image_size)
+    batch = random_batch(2, c.image_size)
     images = batch.images.clone()
     images[:, 0] = 255 - images[:, 0]  # another third-person view in both rows
     other = replace(batch, images=images)
@@ -99,9 +85,6 @@ def test_the_trainer_drops_the_view_and_refuses_a_bad_probability(
     assert not (tmp_path / "bad").exists()
     runs = {"plain": [], "zero": ["--third-person-dropout", "0"],
             "dropped": ["--third-person-dropout", "0.5"]}  # fmt: skip
-    for name, extra in runs.items():
-        argv = [*TINY_RUN, "--tiny", "--seed", "0", "--out", str(tmp_path / name), *extra]
-        assert train_base_main(argv) == 0
-    plain, zero, dropped = (load_base(tmp_path / n).state_dict() for n in runs)
+    plain, zero, dropped = tiny_base_weights(tmp_path, runs).values()
     assert all(torch.equal(plain[k], zero[k]) for k in plain)
     assert any(not torch.equal(plain[k], dropped[k]) for k in plain)

@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 import torch
 from safetensors.torch import save_file
+from tiny_runs import TINY_RUN
 
 from cueflow_rt.policy import BaseConfig, CueflowVLA, load_base, save_base, tiny_base_config
 from cueflow_rt.policy.checkpoint import (
@@ -32,10 +33,6 @@ from cueflow_rt.steer import AdapterConfig, CueAdapter, load_adapter, save_adapt
 from cueflow_rt.steer.train import AdapterTrainConfig, train_adapter, train_adapter_main
 
 torch.set_num_threads(1)
-
-
-# The smallest training run the trainers' command lines accept: 2 steps on 3 synthetic episodes.
-TINY_RUN = ["--dataset", "synthetic:3", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
 
 
 def test_config_json_round_trip_and_strictness() -> None:

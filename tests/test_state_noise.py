@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_runs import TINY_RUN, random_batch, tiny_base_weights
 
 from cueflow_rt.policy.checkpoint import load_base
 from cueflow_rt.policy.data import Batch
@@ -28,20 +29,6 @@ from cueflow_rt.policy.train import BaseTrainConfig, train_base_main, training_b
 from cueflow_rt.steer.adapter import load_adapter
 from cueflow_rt.steer.train import train_adapter_main
 
-TINY_RUN = ["--dataset", "synthetic:3", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1"]
-
-
-def _batch(size: int = 4) -> Batch:
-    return Batch(
-        images=torch.randint(0, 256, (size, 2, 3, 16, 16), dtype=torch.uint8),
-        state=torch.randn(size, 7),
-        actions=torch.randn(size, 8, 7),
-        cue=torch.rand(size, 4, 4),
-        episode=torch.arange(size),
-        instructions=("a",) * size,
-        deploy_instructions=(None,) * size,
-    )
-
 
 def _generator(seed: int = 0) -> torch.Generator:
     g = torch.Generator()
@@ -50,7 +37,7 @@ def _generator(seed: int = 0) -> torch.Generator:
 
 
 def test_no_noise_is_the_same_batch_and_no_draw() -> None:
-    batch, g = _batch(), _generator()
+    batch, g = random_batch(), _generator()
     before = g.get_state()
     assert noisy_state(batch, 0.0, g) is batch
     assert training_batch(batch, BaseTrainConfig(), g) is batch
@@ -58,7 +45,7 @@ def test_no_noise_is_the_same_batch_and_no_draw() -> None:
 
 
 def test_noise_moves_the_joints_by_the_asked_std_and_leaves_the_rest() -> None:
-    batch = _batch(4000)
+    batch = random_batch(4000)
     original = batch.state.clone()
     out = noisy_state(batch, 0.05, _generator(1))
     assert torch.equal(batch.state, original)  # the input batch is not written to
@@ -72,7 +59,7 @@ def test_noise_moves_the_joints_by_the_asked_std_and_leaves_the_rest() -> None:
 
 
 def test_training_batch_applies_the_configured_noise() -> None:
-    batch = _batch()
+    batch = random_batch()
     out = training_batch(batch, BaseTrainConfig(state_noise=0.1), _generator())
     assert not torch.equal(out.state[:, :JOINTS], batch.state[:, :JOINTS])
 
@@ -90,16 +77,9 @@ def test_the_trainer_refuses_a_bad_std(tmp_path: Path, capsys: pytest.CaptureFix
     assert not (tmp_path / "b").exists()
 
 
-def _weights(directory: Path) -> dict[str, torch.Tensor]:
-    return load_base(directory).state_dict()
-
-
 def test_the_trainer_trains_on_the_noisy_state(tmp_path: Path) -> None:
     runs = {"plain": [], "zero": ["--state-noise", "0"], "noisy": ["--state-noise", "0.2"]}
-    for name, extra in runs.items():
-        argv = [*TINY_RUN, "--tiny", "--seed", "0", "--out", str(tmp_path / name), *extra]
-        assert train_base_main(argv) == 0
-    plain, zero, noisy = (_weights(tmp_path / name) for name in runs)
+    plain, zero, noisy = tiny_base_weights(tmp_path, runs).values()
     assert all(torch.equal(plain[k], zero[k]) for k in plain)  # 0 is the plain run
     assert any(not torch.equal(plain[k], noisy[k]) for k in plain)
 
@@ -108,14 +88,14 @@ def test_the_trainer_trains_on_the_noisy_state(tmp_path: Path) -> None:
 
 
 def test_no_dropout_is_the_same_batch_and_no_draw() -> None:
-    batch, g = _batch(), _generator()
+    batch, g = random_batch(), _generator()
     before = g.get_state()
     assert dropped_state(batch, 0.0, g) is batch
     assert torch.equal(g.get_state(), before)
 
 
 def test_dropout_masks_the_asked_fraction_of_rows_and_nothing_else() -> None:
-    batch = _batch(4000)
+    batch = random_batch(4000)
     out = dropped_state(batch, 0.3, _generator(2))
     assert out.state_keep is not None and out.state_keep.dtype == torch.bool
     assert abs(float((~out.state_keep).float().mean()) - 0.3) < 0.03
@@ -131,7 +111,7 @@ def test_a_dropped_state_token_does_not_reach_the_actions(tmp_path: Path) -> Non
     model: CueflowVLA = load_base(tmp_path / "b")
     c = model.config
     tokenizer = WordTokenizer(c.vocab, c.max_tokens)
-    batch = replace_state_dims(_batch(2), c.state_dim, c.num_cameras, c.image_size)
+    batch = replace_state_dims(random_batch(2), c.state_dim, c.num_cameras, c.image_size)
     other = replace(batch, state=batch.state + 1.0)  # every row's state differs
     keep = torch.tensor([False, True])
     x = torch.randn(2, c.horizon, c.action_dim)
@@ -167,10 +147,7 @@ def test_the_trainer_drops_the_state_and_refuses_a_bad_probability(
     assert train_base_main(bad) == 2
     assert "--state-dropout" in capsys.readouterr().err
     runs = {"plain": [], "dropped": ["--state-dropout", "0.5"]}
-    for name, extra in runs.items():
-        argv = [*TINY_RUN, "--tiny", "--seed", "0", "--out", str(tmp_path / name), *extra]
-        assert train_base_main(argv) == 0
-    plain, dropped = (_weights(tmp_path / name) for name in runs)
+    plain, dropped = tiny_base_weights(tmp_path, runs).values()
     assert any(not torch.equal(plain[k], dropped[k]) for k in plain)
 
 
@@ -205,9 +182,6 @@ def test_the_trainer_draws_low_noise_flow_times_and_refuses_a_bad_share(
     assert "low-noise share" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
     runs = {"plain": [], "zero": ["--low-tau-share", "0"], "low": ["--low-tau-share", "0.5"]}
-    for name, extra in runs.items():
-        argv = [*TINY_RUN, "--tiny", "--seed", "0", "--out", str(tmp_path / name), *extra]
-        assert train_base_main(argv) == 0
-    plain, zero, low = (_weights(tmp_path / name) for name in runs)
+    plain, zero, low = tiny_base_weights(tmp_path, runs).values()
     assert all(torch.equal(plain[k], zero[k]) for k in plain)
     assert any(not torch.equal(plain[k], low[k]) for k in plain)

@@ -252,14 +252,11 @@ def _retries(records: Sequence[EpisodeRecord]) -> str:
     """The close table's last two cells: episodes whose gripper closed on nothing and then
     closed again, and those that grasped a bag after such a miss ("-" where the records
     predate ``missed_closes``)."""
-    counts = [r.missed_closes for r in records]
-    if any(c is None for c in counts):
+    counted = [(r.missed_closes, r.first_grasp) for r in records if r.missed_closes is not None]
+    if len(counted) < len(records):
         return "- | -"
-    again = sum(r.missed_closes is not None and r.missed_closes >= 2 for r in records)
-    grasped = sum(
-        r.missed_closes is not None and r.missed_closes >= 1 and r.first_grasp is not None
-        for r in records
-    )
+    again = sum(missed >= 2 for missed, _ in counted)
+    grasped = sum(missed >= 1 and grasp is not None for missed, grasp in counted)
     return f"{again} | {grasped}"
 
 

@@ -41,6 +41,7 @@ def dropped_third_person(
     draw = torch.rand(b, generator=generator, device=generator.device).to(batch.state.device)
     keep = torch.ones(b, cameras, tokens_per_camera, dtype=torch.bool, device=batch.state.device)
     keep[:, THIRD_PERSON] = (draw >= prob)[:, None]
+    tokens = keep.flatten(1)
     if batch.visual_keep is not None:
-        keep = keep.flatten(1) & batch.visual_keep.to(keep.device)
-    return replace(batch, visual_keep=keep.flatten(1))
+        tokens = tokens & batch.visual_keep.to(tokens.device)
+    return replace(batch, visual_keep=tokens)

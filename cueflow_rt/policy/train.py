@@ -207,10 +207,10 @@ def train_base(
         model = load_base(out, device)
     elif init is not None:
         model = load_base(init, device)
-        moved = action_frame not in (None, model.config.action_frame)
-        if action_frame is not None and moved:
+        if action_frame is not None and action_frame != model.config.action_frame:
             model.config = replace(model.config, action_frame=action_frame)
-        if renormalize or moved:
+            renormalize = True  # the statistics are the frame's
+        if renormalize:
             _set_stats(model, dataset)
     else:
         torch.manual_seed(train_config.loop.seed)
