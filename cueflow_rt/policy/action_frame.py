@@ -22,9 +22,8 @@ import torch
 from cueflow_rt.policy.errors import ActionFrameError
 
 ACTION_FRAMES = ("absolute", "delta")
-JOINTS = (
-    6  # the first six action and state entries are joint angles (rad); the seventh, the gripper
-)
+# The first six action and state entries are joint angles (rad); the seventh is the gripper.
+JOINTS = 6
 
 
 def check_action_frame(frame: str) -> None:
